@@ -1,0 +1,239 @@
+//! Fidelity tests of the rapier ant against the MuJoCo model's facts.
+
+use sim_workers::ant::{hinge_range, Ant, AntConfig, AntState, Physics, ACTUATOR_HINGE, OBS_DIM};
+use sim_workers::maze::Maze;
+use sim_workers::rng::Rng;
+use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
+use std::sync::Arc;
+
+fn d4rl() -> AntConfig {
+    AntConfig::new(Physics::D4rl)
+}
+
+fn random_action(rng: &mut Rng) -> [f32; 8] {
+    std::array::from_fn(|_| rng.uniform(-1.0, 1.0) as f32)
+}
+
+#[test]
+fn mass_and_degrees_of_freedom() {
+    let maze = Maze::named("medium").unwrap();
+    let ant = Ant::new(&maze, &d4rl(), &AntState::rest(0.0, 0.0));
+    assert!((ant.total_mass() - 0.9109).abs() < 0.001, "mass {}", ant.total_mass());
+    assert_eq!(ant.ndofs(), 14);
+}
+
+#[test]
+fn observation_reads_back_the_state_it_was_given() {
+    let maze = Maze::named("medium").unwrap();
+    let mut qpos = [0.0f32; 15];
+    qpos[..3].copy_from_slice(&[4.0, 8.0, 0.8]);
+    // A 90 deg yaw: (w, x, y, z) = (cos 45, 0, 0, sin 45).
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    qpos[3..7].copy_from_slice(&[h, 0.0, 0.0, h]);
+    let hinges = [0.1, 0.6, -0.2, -0.7, 0.3, -0.9, -0.25, 1.0];
+    qpos[7..].copy_from_slice(&hinges);
+    let mut qvel = [0.0f32; 14];
+    qvel[..3].copy_from_slice(&[0.3, -0.2, 0.1]);
+    qvel[3..6].copy_from_slice(&[0.5, 0.0, -0.4]); // body frame
+    for k in 0..8 {
+        qvel[6 + k] = 0.1 * (k as f32 + 1.0) * if k % 2 == 0 { 1.0 } else { -1.0 };
+    }
+    let state = AntState { qpos, qvel };
+    let ant = Ant::new(&maze, &d4rl(), &state);
+    let mut obs = [0.0f32; OBS_DIM];
+    ant.observe(&mut obs);
+    for i in 0..15 {
+        assert!((obs[i] - qpos[i]).abs() < 1e-5, "qpos[{i}]: {} vs {}", obs[i], qpos[i]);
+    }
+    for i in 0..14 {
+        assert!((obs[15 + i] - qvel[i]).abs() < 1e-4, "qvel[{i}]: {} vs {}", obs[15 + i], qvel[i]);
+    }
+    // Where the bodies are: with the 90 deg yaw, leg 1's thigh (direction (+1, +1) in the
+    // torso frame) starts at torso + R (0.2, 0.2, 0) = torso + (-0.2, 0.2, 0).
+    let thigh1 = ant.body_positions()[1];
+    assert!((thigh1[0] - 3.8).abs() < 1e-5 && (thigh1[1] - 8.2).abs() < 1e-5 && (thigh1[2] - 0.8).abs() < 1e-5, "{thigh1:?}");
+}
+
+#[test]
+fn quaternion_is_canonical() {
+    let maze = Maze::named("medium").unwrap();
+    let mut s = AntState::rest(0.0, 0.0);
+    // A 20 deg yaw written as -q (w < 0) must read back as q (w >= 0), the same rotation.
+    let half = 20f32.to_radians() / 2.0;
+    s.qpos[3..7].copy_from_slice(&[-half.cos(), 0.0, 0.0, -half.sin()]);
+    let ant = Ant::new(&maze, &d4rl(), &s);
+    let mut obs = [0.0f32; OBS_DIM];
+    ant.observe(&mut obs);
+    assert!(obs[3] >= 0.0);
+    assert!((obs[3] - half.cos().abs()).abs() < 1e-5 && (obs[6] - half.sin()).abs() < 1e-5, "{:?}", &obs[3..7]);
+}
+
+#[test]
+fn positive_torque_increases_each_hinge_angle() {
+    let maze = Maze::named("medium").unwrap();
+    for k in 0..8 {
+        let mut ant = Ant::new(&maze, &d4rl(), &AntState::rest(0.0, 0.0));
+        // Start each hinge mid-range so that both directions are free.
+        let r = hinge_range(k);
+        let mut s = AntState::rest(0.0, 0.0);
+        s.qpos[7 + k] = 0.5 * (r[0] + r[1]);
+        ant = Ant::new(&maze, &d4rl(), &s).also(|_| drop(ant));
+        let before = ant.hinge_angles()[k];
+        let actuator = ACTUATOR_HINGE.iter().position(|&h| h == k).unwrap();
+        let mut a = [0.0f32; 8];
+        a[actuator] = 0.5;
+        ant.step(&a);
+        let after = ant.hinge_angles()[k];
+        assert!(after > before + 0.01, "hinge {k}: {before} -> {after}");
+    }
+}
+
+trait Also: Sized {
+    fn also(self, f: impl FnOnce(&Self)) -> Self {
+        f(&self);
+        self
+    }
+}
+impl<T> Also for T {}
+
+#[test]
+fn random_actions_keep_limits_never_flip_and_stay_in_height_band() {
+    let maze = Maze::named("large").unwrap();
+    for seed in 0..3u64 {
+        let mut rng = Rng::new(seed);
+        let mut ant = Ant::new(&maze, &d4rl(), &AntState::d4rl_reset(0.0, 0.0, &mut rng));
+        let (mut zmin, mut zmax, mut overshoot) = (f32::MAX, f32::MIN, 0.0f32);
+        let mut obs = [0.0f32; OBS_DIM];
+        for step in 0..10_000 {
+            ant.step(&random_action(&mut rng));
+            ant.check().unwrap_or_else(|e| panic!("seed {seed} step {step}: {e}"));
+            ant.observe(&mut obs);
+            // Up-vector z of the torso: 1 - 2 (qx^2 + qy^2). Flipped means below 0.
+            let up_z = 1.0 - 2.0 * (obs[4] * obs[4] + obs[5] * obs[5]);
+            assert!(up_z > 0.0, "seed {seed} step {step}: flipped (up_z {up_z})");
+            if step > 20 {
+                zmin = zmin.min(obs[2]);
+                zmax = zmax.max(obs[2]);
+            }
+            for k in 0..8 {
+                let r = hinge_range(k);
+                overshoot = overshoot.max(r[0] - obs[7 + k]).max(obs[7 + k] - r[1]);
+            }
+        }
+        assert!(zmin > 0.25 && zmax < 1.0, "seed {seed}: torso z in [{zmin}, {zmax}]");
+        assert!(overshoot.to_degrees() < 5.0, "seed {seed}: joint limit overshoot {} deg", overshoot.to_degrees());
+    }
+}
+
+#[test]
+fn ant_driven_into_a_wall_never_enters_the_wall_cell() {
+    // medium: cell (1, 1) has a wall at (0, 1) below it (y = -4) and (1, 0) to its left.
+    let maze = Maze::named("medium").unwrap();
+    let spec = Arc::new(EnvSpec::parse("antmaze-medium", None, None).unwrap());
+    let mut env = sim_workers::Env::new(spec);
+    let mut obs = vec![0.0f32; OBS_DIM];
+    let task = sample_tasks(&maze, TaskSet::D4rl { episodes: 1 }, 0).unwrap()[0];
+    env.reset(task, &mut obs);
+    // Scripted trot of the reference (section 5), always toward -y then -x.
+    let legs_phi = [45f32, 135.0, 225.0, 315.0].map(|d| d.to_radians());
+    for (dir, steps) in [([0.0f32, -1.0f32], 300), ([-1.0, 0.0], 300)] {
+        for t in 0..steps {
+            let yaw = (2.0 * (obs[3] * obs[6] + obs[4] * obs[5])).atan2(1.0 - 2.0 * (obs[5] * obs[5] + obs[6] * obs[6]));
+            let (s, c) = (-yaw).sin_cos();
+            let ub = [c * dir[0] - s * dir[1], s * dir[0] + c * dir[1]];
+            let mut target = [0.0f32; 8];
+            for l in 0..4 {
+                let theta = 2.0 * std::f32::consts::PI * 1.0 * (t as f32 * 0.1) + if l % 2 == 1 { std::f32::consts::PI } else { 0.0 };
+                
+                let tang = [-legs_phi[l].sin(), legs_phi[l].cos()];
+                let hip = (30f32.to_radians() * (ub[0] * tang[0] + ub[1] * tang[1])).clamp(-0.52, 0.52) * theta.cos();
+                let swing = (-theta.sin()).max(0.0);
+                let mag = (70f32 + (40.0 - 70.0) * swing).to_radians();
+                let sign = if hinge_range(2 * l + 1)[0] > 0.0 { 1.0 } else { -1.0 };
+                target[2 * l] = hip;
+                target[2 * l + 1] = sign * mag;
+            }
+            let mut action = [0.0f32; 8];
+            for (a, &k) in action.iter_mut().zip(ACTUATOR_HINGE.iter()) {
+                *a = (1.0 * (target[k] - obs[7 + k]) - 0.05 * obs[21 + k]).clamp(-1.0, 1.0);
+            }
+            let st = env.step(&action, &mut obs);
+            assert!(!st.physics_error());
+            let ant = env.ant().unwrap();
+            for p in ant.body_positions() {
+                let cell = maze.cell_of([p[0] as f64, p[1] as f64]).unwrap();
+                assert!(maze.is_free(cell), "a body entered wall cell {cell:?} at {p:?}");
+            }
+        }
+        // It did push: the torso ended against the wall it was driven into (the wall face is
+        // at -2 m; the legs keep the torso about 1 m off it).
+        let xy = env.xy();
+        let along = if dir[0] != 0.0 { xy[0] } else { xy[1] };
+        assert!(along < -0.9, "driven along {dir:?}, torso at {xy:?}");
+    }
+}
+
+#[test]
+fn same_seed_and_actions_give_bitwise_identical_trajectories() {
+    let run = || {
+        let spec = Arc::new(EnvSpec::parse("antmaze-umaze", None, None).unwrap());
+        let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: 2 }, 11).unwrap();
+        let mut batch = EnvBatch::new(spec, 2);
+        let mut obs = vec![0.0f32; 2 * OBS_DIM];
+        let mut status = vec![Default::default(); 2];
+        for (i, t) in tasks.into_iter().enumerate() {
+            batch.reset(i, t, &mut obs).unwrap();
+        }
+        let mut rng = Rng::new(5);
+        let mut trace = Vec::new();
+        for _ in 0..200 {
+            let a: Vec<f32> = (0..16).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+            batch.step(&a, &mut obs, &mut status).unwrap();
+            trace.extend(obs.iter().map(|v| v.to_bits()));
+        }
+        trace
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn nan_action_ends_the_episode_and_never_reaches_the_physics() {
+    let spec = Arc::new(EnvSpec::parse("antmaze-medium", None, None).unwrap());
+    let task = sample_tasks(&spec.maze, TaskSet::D4rl { episodes: 1 }, 0).unwrap()[0];
+    let mut env = sim_workers::Env::new(spec);
+    let mut obs = vec![0.0f32; OBS_DIM];
+    env.reset(task, &mut obs);
+    let before = env.ant().unwrap().state();
+    let mut a = [0.1f32; 8];
+    a[3] = f32::NAN;
+    let st = env.step(&a, &mut obs);
+    assert!(st.action_error() && st.is_done() && !st.is_active());
+    assert_eq!(env.ant().unwrap().state(), before, "the state moved");
+    a[3] = f32::INFINITY;
+    // The env is idle now: further steps do nothing and report no flags.
+    let st = env.step(&a, &mut obs);
+    assert_eq!(st.flags, 0);
+    assert_eq!(env.ant().unwrap().state(), before);
+}
+
+#[test]
+fn absurd_state_is_a_physics_blow_up() {
+    let maze = Maze::named("medium").unwrap();
+    let mut s = AntState::rest(0.0, 0.0);
+    s.qvel[0] = 1e4;
+    assert!(Ant::new(&maze, &d4rl(), &s).check().is_err());
+    let mut s = AntState::rest(0.0, 0.0);
+    s.qpos[2] = f32::NAN;
+    s.qpos[2] = 0.75;
+    s.qvel[7] = f32::NAN;
+    assert!(Ant::new(&maze, &d4rl(), &s).check().is_err());
+    assert!(Ant::new(&maze, &d4rl(), &AntState::rest(0.0, 0.0)).check().is_ok());
+}
+
+#[test]
+fn gymnasium_variant_has_its_timestep_and_torque() {
+    let c = AntConfig::new(Physics::Gymnasium);
+    assert_eq!((c.timestep, c.frame_skip, c.max_torque), (0.01, 5, 150.0));
+    let d = d4rl();
+    assert_eq!((d.timestep, d.frame_skip, d.max_torque), (0.02, 5, 30.0));
+}
