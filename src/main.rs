@@ -1,1 +1,314 @@
-fn main() {}
+//! `qphil`: the command-line program. One subcommand per job; see `qphil --help`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use serde_json::json;
+
+use qphil::render::{read_trajectories, Picture};
+use sim_workers::ant::Physics;
+use sim_workers::maze::{Maze, BUILTIN_MAZES};
+use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
+
+#[derive(Parser)]
+#[command(name = "qphil", version, about = "Offline goal-conditioned RL for long-range navigation (QPHIL) on a rapier AntMaze")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The small built-in default job: random-action episodes of the ant and the point mass
+    /// on the medium maze, timed and drawn.
+    Demo {
+        /// Output folder.
+        #[arg(long, default_value = "qphil-demo")]
+        out: PathBuf,
+        /// Seed of tasks and actions.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// List the built-in mazes.
+    Mazes {
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Facts about an env.
+    Env {
+        #[command(subcommand)]
+        command: EnvCommand,
+    },
+    /// Draw a maze top-down as PNG, optionally with trajectories over it.
+    Render {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// Output PNG file.
+        #[arg(long)]
+        out: PathBuf,
+        /// Trajectory file(s): one `x y` (or `x,y`) per line, a blank line between trajectories.
+        #[arg(long)]
+        trajectory: Vec<PathBuf>,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum EnvCommand {
+    /// obs_dim, act_dim, maze size, free cells, episode limit, physics, timestep, frame_skip.
+    Info {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Env steps per second of a batch of envs under random actions (one thread).
+    Sim {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// Envs in the batch.
+        #[arg(long, default_value_t = 1)]
+        envs: usize,
+        /// Batch steps.
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        /// rapier solver iterations of the ant (default: the ant's default).
+        #[arg(long)]
+        solver_iterations: Option<usize>,
+        /// One wall box per wall cell instead of one per horizontal run.
+        #[arg(long)]
+        no_merge_walls: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PhysicsArg {
+    /// D4RL / OGBench: timestep 0.02 s, frame_skip 5, 30 N m.
+    D4rl,
+    /// Gymnasium-Robotics: timestep 0.01 s, frame_skip 5, 150 N m.
+    Gymnasium,
+}
+
+#[derive(Args)]
+struct EnvArgs {
+    /// antmaze-MAZE or pointmaze-MAZE; MAZE is a built-in (`qphil mazes`) or `custom`.
+    env: String,
+    /// A maze text file, for antmaze-custom / pointmaze-custom.
+    #[arg(long)]
+    maze_file: Option<PathBuf>,
+    /// Ant physics variant (default d4rl).
+    #[arg(long, value_enum)]
+    physics: Option<PhysicsArg>,
+}
+
+impl EnvArgs {
+    fn spec(&self) -> Result<EnvSpec> {
+        let physics = self.physics.map(|p| match p {
+            PhysicsArg::D4rl => Physics::D4rl,
+            PhysicsArg::Gymnasium => Physics::Gymnasium,
+        });
+        EnvSpec::parse(&self.env, self.maze_file.as_deref(), physics).map_err(anyhow::Error::msg)
+    }
+}
+
+fn main() {
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Mazes { json } => mazes(json),
+        Command::Env { command: EnvCommand::Info { env, json } } => env_info(&env.spec()?, json),
+        Command::Render { env, out, trajectory } => render(&env.spec()?, &out, &trajectory),
+        Command::Bench { command: BenchCommand::Sim { env, envs, steps, solver_iterations, no_merge_walls, seed, json } } => {
+            let mut spec = env.spec()?;
+            if let Some(n) = solver_iterations {
+                if n == 0 {
+                    bail!("--solver-iterations must be at least 1");
+                }
+                spec.ant.solver_iterations = n;
+            }
+            spec.ant.merge_walls = !no_merge_walls;
+            if envs == 0 || steps == 0 {
+                bail!("--envs and --steps must be at least 1");
+            }
+            let r = qphil::bench::sim(Arc::new(spec), envs, steps, seed).map_err(anyhow::Error::msg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} ({}, {} envs x {} steps): {:.0} env steps/s, {:.1} us per env step, {:.0} physics steps/s, {} episodes reset, {} physics errors",
+                    r.env, r.physics, r.envs, r.steps_per_env, r.env_steps_per_s, r.us_per_env_step, r.physics_steps_per_s, r.episodes_reset, r.physics_errors
+                );
+            }
+            Ok(())
+        }
+        Command::Demo { out, seed } => demo(&out, seed),
+    }
+}
+
+fn maze_row(m: &Maze) -> serde_json::Value {
+    let b = m.builtin();
+    let (longest, _, _) = m.longest_shortest_path();
+    json!({
+        "name": m.name(),
+        "rows": m.rows(),
+        "cols": m.cols(),
+        "free_cells": m.free_cells().len(),
+        "vertex_cells": m.vertex_cells().len(),
+        "longest_shortest_path_cells": longest,
+        "independent_cycles": m.independent_cycles(),
+        "episode_limit": m.episode_limit(),
+        "origin": b.map(|b| b.origin).unwrap_or("user map"),
+    })
+}
+
+fn mazes(as_json: bool) -> Result<()> {
+    let rows: Vec<_> = BUILTIN_MAZES.iter().map(|b| maze_row(&Maze::named(b.name).unwrap())).collect();
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!("{:<8} {:>7} {:>5} {:>13} {:>6} {:>6}  origin", "maze", "grid", "free", "longest path", "loops", "limit");
+    for r in rows {
+        println!(
+            "{:<8} {:>7} {:>5} {:>13} {:>6} {:>6}  {}",
+            r["name"].as_str().unwrap(),
+            format!("{}x{}", r["rows"], r["cols"]),
+            r["free_cells"].to_string(),
+            r["longest_shortest_path_cells"].to_string(),
+            r["independent_cycles"].to_string(),
+            r["episode_limit"].to_string(),
+            r["origin"].as_str().unwrap()
+        );
+    }
+    Ok(())
+}
+
+fn env_info(spec: &EnvSpec, as_json: bool) -> Result<()> {
+    let m = &spec.maze;
+    let ([x0, y0], [x1, y1]) = m.world_bounds();
+    let mut info = maze_row(m);
+    let extra = json!({
+        "env": spec.name,
+        "embodiment": spec.embodiment.prefix(),
+        "obs_dim": spec.obs_dim(),
+        "act_dim": spec.act_dim(),
+        "maze": m.name(),
+        "maze_size_m": [x1 - x0, y1 - y0],
+        "world_bounds": [[x0, y0], [x1, y1]],
+        "physics": spec.physics_name(),
+        "timestep": spec.timestep(),
+        "frame_skip": spec.frame_skip(),
+        "control_dt": (spec.timestep() * spec.frame_skip() as f64 * 1e9).round() / 1e9,
+        "episode_limit": spec.episode_limit,
+        "success_radius": spec.success_radius,
+        "solver_iterations": (spec.embodiment == sim_workers::Embodiment::Ant).then_some(spec.ant.solver_iterations),
+        "max_torque": (spec.embodiment == sim_workers::Embodiment::Ant).then_some(spec.ant.max_torque),
+        "grid": m.to_text(),
+    });
+    info.as_object_mut().unwrap().remove("name");
+    info.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&info)?);
+        return Ok(());
+    }
+    let keys = [
+        "env", "obs_dim", "act_dim", "maze", "rows", "cols", "maze_size_m", "free_cells", "vertex_cells", "longest_shortest_path_cells",
+        "independent_cycles", "episode_limit", "success_radius", "physics", "timestep", "frame_skip", "control_dt", "max_torque", "solver_iterations", "origin",
+    ];
+    for k in keys {
+        let v = &info[k];
+        if !v.is_null() {
+            println!("{k:<28} {}", v.as_str().map(str::to_string).unwrap_or_else(|| v.to_string()));
+        }
+    }
+    print!("{}", m.to_text());
+    Ok(())
+}
+
+fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf]) -> Result<()> {
+    let mut pic = Picture::of_maze(&spec.maze);
+    let mut k = 0;
+    for f in trajectories {
+        for t in read_trajectories(f)? {
+            pic.trajectory(&t, k);
+            k += 1;
+        }
+    }
+    pic.save(out)?;
+    let (w, h) = pic.size();
+    println!("wrote {} ({w} x {h} px, {k} trajectories)", out.display());
+    Ok(())
+}
+
+/// Random-action episodes on the medium maze for both embodiments: speed and a picture.
+fn demo(out: &Path, seed: u64) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut summary = Vec::new();
+    for env in ["antmaze-medium", "pointmaze-medium"] {
+        let spec = Arc::new(EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?);
+        let envs = 4;
+        let steps = 300;
+        let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: envs }, seed).map_err(anyhow::Error::msg)?;
+        let mut batch = EnvBatch::new(spec.clone(), envs);
+        let (od, ad) = (spec.obs_dim(), spec.act_dim());
+        let mut obs = vec![0.0f32; envs * od];
+        let mut status = vec![Default::default(); envs];
+        for (i, t) in tasks.iter().enumerate() {
+            batch.reset(i, *t, &mut obs)?;
+        }
+        let mut paths: Vec<Vec<[f64; 2]>> = (0..envs).map(|i| vec![[obs[i * od] as f64, obs[i * od + 1] as f64]]).collect();
+        let mut rng = sim_workers::rng::Rng::new(seed);
+        let mut actions = vec![0.0f32; envs * ad];
+        let t0 = std::time::Instant::now();
+        for _ in 0..steps {
+            // Random actions, held for 10 steps at a time so the point mass wanders.
+            for a in actions.iter_mut() {
+                if rng.below(10) == 0 {
+                    *a = rng.uniform(-1.0, 1.0) as f32;
+                }
+            }
+            batch.step(&actions, &mut obs, &mut status)?;
+            for (i, p) in paths.iter_mut().enumerate() {
+                if batch.env(i).status().is_active() {
+                    p.push([obs[i * od] as f64, obs[i * od + 1] as f64]);
+                }
+            }
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        let mut pic = Picture::of_maze(&spec.maze);
+        for (k, p) in paths.iter().enumerate() {
+            pic.trajectory(p, k);
+        }
+        let png = out.join(format!("{env}.png"));
+        pic.save(&png)?;
+        let rate = (envs * steps) as f64 / secs;
+        println!("{env}: {envs} envs x {steps} random-action steps, {rate:.0} env steps/s; drawn in {}", png.display());
+        summary.push(json!({"env": env, "envs": envs, "steps": steps, "env_steps_per_s": rate, "picture": png.display().to_string()}));
+    }
+    let path = out.join("summary.json");
+    qphil::write_atomically(&path, |w| Ok(serde_json::to_writer_pretty(w, &summary)?))?;
+    println!("wrote {}", path.display());
+    Ok(())
+}

@@ -94,7 +94,8 @@ impl EnvSpec {
     /// Physics timestep, s.
     pub fn timestep(&self) -> f64 {
         match self.embodiment {
-            Embodiment::Ant => self.ant.timestep as f64,
+            // Through the shortest decimal form of the f32, so 0.02 reads as 0.02.
+            Embodiment::Ant => self.ant.timestep.to_string().parse().unwrap_or(self.ant.timestep as f64),
             Embodiment::Point => point::CONTROL_DT / point::SUBSTEPS as f64,
         }
     }

@@ -1,0 +1,79 @@
+//! `qphil bench sim`: env steps per second of a batch of envs under uniformly random
+//! actions, through the same batch path the runtime uses (tasks reset as episodes end).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use ipc_schemas::EnvStatus;
+use serde::Serialize;
+use sim_workers::rng::Rng;
+use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
+
+#[derive(Debug, Serialize)]
+pub struct SimBench {
+    pub env: String,
+    pub physics: String,
+    pub envs: usize,
+    pub steps_per_env: usize,
+    pub solver_iterations: Option<usize>,
+    pub merge_walls: Option<bool>,
+    pub wall_boxes: Option<usize>,
+    pub seconds: f64,
+    pub env_steps_per_s: f64,
+    pub physics_steps_per_s: f64,
+    pub us_per_env_step: f64,
+    pub episodes_reset: usize,
+    pub physics_errors: usize,
+}
+
+/// Runs `steps` batch steps of `envs` envs. Resets are timed too (they are part of the path).
+pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<SimBench, String> {
+    let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
+    let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: envs + steps * envs / 100 + 16 }, seed)?;
+    let mut next_task = tasks.iter().copied().cycle();
+    let mut batch = EnvBatch::new(spec.clone(), envs);
+    let mut obs = vec![0.0f32; envs * obs_dim];
+    let mut status = vec![EnvStatus::default(); envs];
+    let mut actions = vec![0.0f32; envs * act_dim];
+    let mut rng = Rng::new(seed);
+    let (mut resets, mut errors) = (0, 0);
+    let wall_boxes = match spec.embodiment {
+        sim_workers::Embodiment::Ant => Some(sim_workers::ant::Ant::new(&spec.maze, &spec.ant, &sim_workers::ant::AntState::rest(0.0, 0.0)).static_colliders() - 1),
+        sim_workers::Embodiment::Point => None,
+    };
+    let t0 = Instant::now();
+    for i in 0..envs {
+        batch.reset(i, next_task.next().unwrap(), &mut obs).map_err(|e| e.to_string())?;
+    }
+    for _ in 0..steps {
+        for a in actions.iter_mut() {
+            *a = rng.uniform(-1.0, 1.0) as f32;
+        }
+        batch.step(&actions, &mut obs, &mut status).map_err(|e| e.to_string())?;
+        for (i, s) in status.iter().enumerate() {
+            if s.is_done() {
+                errors += s.physics_error() as usize;
+                resets += 1;
+                batch.reset(i, next_task.next().unwrap(), &mut obs).map_err(|e| e.to_string())?;
+            }
+        }
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let n = (envs * steps) as f64;
+    let is_ant = spec.embodiment == sim_workers::Embodiment::Ant;
+    Ok(SimBench {
+        env: spec.name.clone(),
+        physics: spec.physics_name().to_string(),
+        envs,
+        steps_per_env: steps,
+        solver_iterations: is_ant.then_some(spec.ant.solver_iterations),
+        merge_walls: is_ant.then_some(spec.ant.merge_walls),
+        wall_boxes,
+        seconds,
+        env_steps_per_s: n / seconds,
+        physics_steps_per_s: n * spec.frame_skip() as f64 / seconds,
+        us_per_env_step: seconds * 1e6 / n,
+        episodes_reset: resets,
+        physics_errors: errors,
+    })
+}

@@ -1,0 +1,184 @@
+//! Top-down PNG pictures of a maze, with trajectories drawn over it.
+//!
+//! World y points up in the picture: row 0 of the grid (the smallest y) is at the bottom.
+//! Trajectory files are text: one point per line as `x y` or `x,y` (further columns are
+//! ignored, so an observation CSV works), `#` starts a comment, a blank line starts a new
+//! trajectory.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use sim_workers::maze::{Maze, CELL_SIZE};
+
+/// Pixels per metre.
+const SCALE: f64 = 12.0;
+
+const WALL: [u8; 3] = [60, 64, 72];
+const FREE: [u8; 3] = [238, 236, 230];
+const GRID: [u8; 3] = [215, 212, 204];
+const START: [u8; 3] = [196, 230, 196];
+const GOAL: [u8; 3] = [246, 214, 170];
+const PALETTE: [[u8; 3]; 6] = [[31, 119, 180], [214, 39, 40], [44, 160, 44], [148, 103, 189], [255, 127, 14], [23, 190, 207]];
+
+/// An RGB picture of a maze with world-to-pixel mapping.
+pub struct Picture {
+    width: usize,
+    height: usize,
+    rgb: Vec<u8>,
+    origin: [f64; 2],
+}
+
+impl Picture {
+    /// The maze drawn top-down: walls, free cells, the start cell and goal cells.
+    pub fn of_maze(maze: &Maze) -> Picture {
+        let (lo, hi) = maze.world_bounds();
+        let width = ((hi[0] - lo[0]) * SCALE).round() as usize;
+        let height = ((hi[1] - lo[1]) * SCALE).round() as usize;
+        let mut pic = Picture { width, height, rgb: vec![0; width * height * 3], origin: lo };
+        for i in 0..maze.rows() {
+            for j in 0..maze.cols() {
+                let colour = if maze.is_wall((i, j)) {
+                    WALL
+                } else if maze.start_cell() == Some((i, j)) {
+                    START
+                } else if maze.goal_cells().contains(&(i, j)) {
+                    GOAL
+                } else {
+                    FREE
+                };
+                let c = Maze::cell_center((i, j));
+                let h = CELL_SIZE / 2.0;
+                pic.fill_rect([c[0] - h, c[1] - h], [c[0] + h, c[1] + h], colour);
+                if !maze.is_wall((i, j)) {
+                    pic.outline_rect([c[0] - h, c[1] - h], [c[0] + h, c[1] + h], GRID);
+                }
+            }
+        }
+        pic
+    }
+
+    fn to_px(&self, [x, y]: [f64; 2]) -> (f64, f64) {
+        ((x - self.origin[0]) * SCALE, self.height as f64 - (y - self.origin[1]) * SCALE)
+    }
+
+    fn put(&mut self, px: i64, py: i64, c: [u8; 3]) {
+        if px >= 0 && py >= 0 && (px as usize) < self.width && (py as usize) < self.height {
+            let k = (py as usize * self.width + px as usize) * 3;
+            self.rgb[k..k + 3].copy_from_slice(&c);
+        }
+    }
+
+    fn fill_rect(&mut self, lo: [f64; 2], hi: [f64; 2], c: [u8; 3]) {
+        let (x0, y1) = self.to_px(lo);
+        let (x1, y0) = self.to_px(hi);
+        for py in y0.round() as i64..y1.round() as i64 {
+            for px in x0.round() as i64..x1.round() as i64 {
+                self.put(px, py, c);
+            }
+        }
+    }
+
+    fn outline_rect(&mut self, lo: [f64; 2], hi: [f64; 2], c: [u8; 3]) {
+        let (x0, y1) = self.to_px(lo);
+        let (x1, y0) = self.to_px(hi);
+        let (x0, x1, y0, y1) = (x0.round() as i64, x1.round() as i64 - 1, y0.round() as i64, y1.round() as i64 - 1);
+        for px in x0..=x1 {
+            self.put(px, y0, c);
+            self.put(px, y1, c);
+        }
+        for py in y0..=y1 {
+            self.put(x0, py, c);
+            self.put(x1, py, c);
+        }
+    }
+
+    /// A filled disc of `radius` pixels at world point `p`.
+    pub fn dot(&mut self, p: [f64; 2], radius: f64, c: [u8; 3]) {
+        let (cx, cy) = self.to_px(p);
+        let r = radius.ceil() as i64;
+        for dy in -r..=r {
+            for dx in -r..=r {
+                if ((dx * dx + dy * dy) as f64) <= radius * radius {
+                    self.put(cx.round() as i64 + dx, cy.round() as i64 + dy, c);
+                }
+            }
+        }
+    }
+
+    /// A line two pixels wide between world points.
+    pub fn line(&mut self, a: [f64; 2], b: [f64; 2], c: [u8; 3]) {
+        let (ax, ay) = self.to_px(a);
+        let (bx, by) = self.to_px(b);
+        let n = ((bx - ax).abs().max((by - ay).abs()).ceil() as usize).max(1);
+        for k in 0..=n {
+            let t = k as f64 / n as f64;
+            let (x, y) = (ax + t * (bx - ax), ay + t * (by - ay));
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                self.put(x.floor() as i64 + dx, y.floor() as i64 + dy, c);
+            }
+        }
+    }
+
+    /// A trajectory as a polyline, with a disc at its start and a ring at its end.
+    pub fn trajectory(&mut self, points: &[[f64; 2]], index: usize) {
+        let c = PALETTE[index % PALETTE.len()];
+        for w in points.windows(2) {
+            self.line(w[0], w[1], c);
+        }
+        if let (Some(&first), Some(&last)) = (points.first(), points.last()) {
+            self.dot(first, 4.0, c);
+            self.dot(last, 5.0, [0, 0, 0]);
+            self.dot(last, 3.0, c);
+        }
+    }
+
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// Writes the picture as PNG through a temporary file renamed into place.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        crate::write_atomically(path, |w| {
+            let mut enc = png::Encoder::new(w, self.width as u32, self.height as u32);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut writer = enc.write_header()?;
+            writer.write_image_data(&self.rgb)?;
+            writer.finish()?;
+            Ok(())
+        })
+    }
+}
+
+/// Reads a trajectory file (see the module doc) into trajectories of (x, y) points.
+pub fn read_trajectories(path: &Path) -> Result<Vec<Vec<[f64; 2]>>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading trajectory file {}", path.display()))?;
+    let mut out: Vec<Vec<[f64; 2]>> = vec![Vec::new()];
+    for (n, raw) in text.lines().enumerate() {
+        let line = raw.split('#').next().unwrap_or("").trim();
+        if line.is_empty() {
+            if !out.last().unwrap().is_empty() {
+                out.push(Vec::new());
+            }
+            continue;
+        }
+        let fields: Vec<&str> = line.split(|c: char| c == ',' || c.is_whitespace()).filter(|f| !f.is_empty()).collect();
+        if fields.len() < 2 {
+            bail!("{}: line {}: expected `x y` or `x,y`, got {raw:?}", path.display(), n + 1);
+        }
+        let parse = |f: &str, what: &str| -> Result<f64> {
+            let v: f64 = f.parse().map_err(|_| anyhow::anyhow!("{}: line {}: {what} {f:?} is not a number", path.display(), n + 1))?;
+            if !v.is_finite() {
+                bail!("{}: line {}: {what} is {v}", path.display(), n + 1);
+            }
+            Ok(v)
+        };
+        let p = [parse(fields[0], "x")?, parse(fields[1], "y")?];
+        out.last_mut().unwrap().push(p);
+    }
+    out.retain(|t| !t.is_empty());
+    if out.is_empty() {
+        bail!("{}: no points", path.display());
+    }
+    Ok(out)
+}

@@ -1,0 +1,92 @@
+//! The `qphil` binary end to end: listing, info, rendering, benchmarking, error messages.
+
+use std::process::Command;
+
+fn qphil(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_qphil")).args(args).output().expect("run qphil");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("qphil-cli-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn mazes_and_env_info() {
+    let (ok, out, _) = qphil(&["mazes", "--json"]);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let names: Vec<_> = v.as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap().to_string()).collect();
+    assert_eq!(names, ["umaze", "medium", "large", "ultra", "giant", "extreme"]);
+
+    let (ok, out, _) = qphil(&["env", "info", "antmaze-large", "--physics", "gymnasium", "--json"]);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["obs_dim"], 29);
+    assert_eq!(v["act_dim"], 8);
+    assert_eq!(v["free_cells"], 46);
+    assert_eq!(v["episode_limit"], 1000);
+    assert_eq!(v["physics"], "gymnasium");
+    assert_eq!(v["timestep"], 0.01);
+    assert_eq!(v["frame_skip"], 5);
+    assert_eq!(v["maze_size_m"], serde_json::json!([48.0, 36.0]));
+
+    let (ok, out, _) = qphil(&["env", "info", "pointmaze-medium"]);
+    assert!(ok && out.contains("obs_dim") && out.contains("#r.##..#"), "{out}");
+}
+
+#[test]
+fn custom_maze_files_and_their_errors() {
+    let d = temp_dir("custom");
+    let good = d.join("mine.txt");
+    std::fs::write(&good, "#######\n#r..#g#\n#.#.#.#\n#.....#\n#######\n").unwrap();
+    let (ok, out, err) = qphil(&["env", "info", "antmaze-custom", "--maze-file", good.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["env"], "antmaze-custom");
+    assert_eq!(v["free_cells"], 12);
+    let bad = d.join("bad.txt");
+    std::fs::write(&bad, "#######\n#r..#g#\n#.#.?.#\n#######\n").unwrap();
+    let (ok, _, err) = qphil(&["render", "pointmaze-custom", "--maze-file", bad.to_str().unwrap(), "--out", d.join("x.png").to_str().unwrap()]);
+    assert!(!ok);
+    assert!(err.contains("unknown character '?' at line 3, column 5"), "{err}");
+    assert!(!d.join("x.png").exists());
+    let (ok, _, err) = qphil(&["env", "info", "antmaze-medium", "--maze-file", good.to_str().unwrap()]);
+    assert!(!ok && err.contains("antmaze-custom"), "{err}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn render_writes_a_png_with_trajectories() {
+    let d = temp_dir("render");
+    let traj = d.join("t.txt");
+    std::fs::write(&traj, "# x y\n0 0\n0,4\n4 4\n\n8 8\n12 8\n").unwrap();
+    let png = d.join("maze.png");
+    let (ok, out, err) = qphil(&["render", "antmaze-medium", "--out", png.to_str().unwrap(), "--trajectory", traj.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("2 trajectories"), "{out}");
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    // 8 x 8 cells of 4 m at 12 px/m.
+    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let reader = decoder.read_info().unwrap();
+    assert_eq!((reader.info().width, reader.info().height), (384, 384));
+    std::fs::write(&traj, "0 0\n1 nan\n").unwrap();
+    let (ok, _, err) = qphil(&["render", "antmaze-medium", "--out", png.to_str().unwrap(), "--trajectory", traj.to_str().unwrap()]);
+    assert!(!ok && err.contains("line 2"), "{err}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn bench_sim_reports_a_rate() {
+    let (ok, out, err) = qphil(&["bench", "sim", "antmaze-umaze", "--envs", "2", "--steps", "20", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["envs"], 2);
+    assert!(v["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert_eq!(v["physics_errors"], 0);
+    let (ok, _, err) = qphil(&["bench", "sim", "pointmaze-umaze", "--envs", "0"]);
+    assert!(!ok && err.contains("at least 1"), "{err}");
+}
