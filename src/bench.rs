@@ -24,6 +24,11 @@ pub struct SimBench {
     pub us_per_env_step: f64,
     pub episodes_reset: usize,
     pub physics_errors: usize,
+    /// Ant fidelity over the run: worst joint-limit overshoot (deg), torso height band (m)
+    /// after the first 20 steps of each episode, and steps with the torso upside down.
+    pub max_limit_overshoot_deg: Option<f32>,
+    pub torso_z_band: Option<[f32; 2]>,
+    pub flipped_steps: Option<usize>,
 }
 
 /// Runs `steps` batch steps of `envs` envs. Resets are timed too (they are part of the path).
@@ -41,6 +46,8 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
         sim_workers::Embodiment::Ant => Some(sim_workers::ant::Ant::new(&spec.maze, &spec.ant, &sim_workers::ant::AntState::rest(0.0, 0.0)).static_colliders() - 1),
         sim_workers::Embodiment::Point => None,
     };
+    let is_ant = spec.embodiment == sim_workers::Embodiment::Ant;
+    let mut fidelity = AntFidelity::default();
     let t0 = Instant::now();
     for i in 0..envs {
         batch.reset(i, next_task.next().unwrap(), &mut obs).map_err(|e| e.to_string())?;
@@ -50,6 +57,13 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
             *a = rng.uniform(-1.0, 1.0) as f32;
         }
         batch.step(&actions, &mut obs, &mut status).map_err(|e| e.to_string())?;
+        if is_ant {
+            for (o, s) in obs.chunks_exact(obs_dim).zip(&status) {
+                if s.steps > 20 && s.is_active() {
+                    fidelity.observe(o);
+                }
+            }
+        }
         for (i, s) in status.iter().enumerate() {
             if s.is_done() {
                 errors += s.physics_error() as usize;
@@ -60,7 +74,6 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
     }
     let seconds = t0.elapsed().as_secs_f64();
     let n = (envs * steps) as f64;
-    let is_ant = spec.embodiment == sim_workers::Embodiment::Ant;
     Ok(SimBench {
         env: spec.name.clone(),
         physics: spec.physics_name().to_string(),
@@ -75,5 +88,37 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
         us_per_env_step: seconds * 1e6 / n,
         episodes_reset: resets,
         physics_errors: errors,
+        max_limit_overshoot_deg: is_ant.then_some(fidelity.overshoot.to_degrees()),
+        torso_z_band: is_ant.then_some([fidelity.z_min, fidelity.z_max]),
+        flipped_steps: is_ant.then_some(fidelity.flipped),
     })
+}
+
+/// Running fidelity figures of ant observations.
+struct AntFidelity {
+    overshoot: f32,
+    z_min: f32,
+    z_max: f32,
+    flipped: usize,
+}
+
+impl Default for AntFidelity {
+    fn default() -> Self {
+        AntFidelity { overshoot: 0.0, z_min: f32::INFINITY, z_max: f32::NEG_INFINITY, flipped: 0 }
+    }
+}
+
+impl AntFidelity {
+    fn observe(&mut self, o: &[f32]) {
+        for k in 0..8 {
+            let r = sim_workers::ant::hinge_range(k);
+            self.overshoot = self.overshoot.max(r[0] - o[7 + k]).max(o[7 + k] - r[1]);
+        }
+        self.z_min = self.z_min.min(o[2]);
+        self.z_max = self.z_max.max(o[2]);
+        // z of the torso's up axis: 1 - 2 (qx^2 + qy^2).
+        if 1.0 - 2.0 * (o[4] * o[4] + o[5] * o[5]) < 0.0 {
+            self.flipped += 1;
+        }
+    }
 }

@@ -237,3 +237,69 @@ fn gymnasium_variant_has_its_timestep_and_torque() {
     let d = d4rl();
     assert_eq!((d.timestep, d.frame_skip, d.max_torque), (0.02, 5, 30.0));
 }
+
+#[test]
+fn d4rl_reset_noise_keeps_ankles_in_range() {
+    let mut rng = Rng::new(42);
+    for _ in 0..1000 {
+        let s = AntState::d4rl_reset(0.0, 0.0, &mut rng);
+        for k in 0..8 {
+            let r = hinge_range(k);
+            if k % 2 == 1 {
+                assert!(s.qpos[7 + k] >= r[0] && s.qpos[7 + k] <= r[1], "ankle {k} at {}", s.qpos[7 + k]);
+            }
+        }
+        assert!((s.qpos[0]).abs() <= 0.1 && (s.qpos[2] - 0.75).abs() <= 0.1);
+        let n: f32 = s.qpos[3..7].iter().map(|q| q * q).sum();
+        assert!((n - 1.0).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn a_physics_blow_up_ends_only_that_episode_and_resets_the_env() {
+    // An absurd torque (1e7 N m) on env 0 only; env 1 gets zero action.
+    let mut spec = EnvSpec::parse("antmaze-medium", None, None).unwrap();
+    spec.ant.max_torque = 1e7;
+    let spec = Arc::new(spec);
+    let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: 2 }, 3).unwrap();
+    let mut batch = EnvBatch::new(spec, 2);
+    let mut obs = vec![0.0f32; 2 * OBS_DIM];
+    let mut status = vec![Default::default(); 2];
+    for (i, t) in tasks.iter().enumerate() {
+        batch.reset(i, *t, &mut obs).unwrap();
+    }
+    let mut actions = [0.0f32; 16];
+    actions[..8].copy_from_slice(&[1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0]);
+    let mut hit = None;
+    for step in 0..50 {
+        batch.step(&actions, &mut obs, &mut status).unwrap();
+        if status[0].physics_error() {
+            hit = Some(step);
+            break;
+        }
+        assert!(!status[0].is_done());
+    }
+    assert!(hit.is_some(), "no blow-up flagged");
+    assert!(status[0].is_done() && !status[0].is_active());
+    assert!(status[1].is_active() && !status[1].is_done(), "{:?}", status[1]);
+    // Env 0 was rebuilt at its task's start, with a finite observation.
+    assert!(obs[..OBS_DIM].iter().all(|v| v.is_finite()));
+    let s = tasks[0].start;
+    assert!((obs[0] as f64 - s[0]).abs() <= 0.11 && (obs[1] as f64 - s[1]).abs() <= 0.11);
+    assert!(batch.env(0).ant().unwrap().check().is_ok());
+}
+
+/// Random actions from random starts all over the maze (near walls too), through the path
+/// `qphil bench sim antmaze-large --envs 16 --steps 2500 --seed 2` runs: never a flip, never
+/// a launch. With 2 solver iterations this very run launched an ant to z 1.08 and flipped it
+/// (1220 flipped steps); 3 iterations, the default, hold.
+#[test]
+fn random_actions_from_random_starts_never_flip_or_launch() {
+    let spec = Arc::new(EnvSpec::parse("antmaze-large", None, None).unwrap());
+    let r = qphil::bench::sim(spec, 16, 2500, 2).unwrap();
+    assert_eq!(r.physics_errors, 0);
+    assert_eq!(r.flipped_steps, Some(0), "{r:?}");
+    let [lo, hi] = r.torso_z_band.unwrap();
+    assert!(lo > 0.25 && hi < 0.95, "torso z in [{lo}, {hi}]");
+    assert!(r.max_limit_overshoot_deg.unwrap() < 5.0, "{r:?}");
+}

@@ -72,14 +72,15 @@ pub struct AntConfig {
     /// Torque at action 1, N m.
     pub max_torque: f32,
     /// rapier solver iterations (substeps) per physics step. Chosen by measurement, see
-    /// BENCHMARKS.md: 2 keeps every fidelity test green at about twice the speed of 4.
+    /// BENCHMARKS.md: 3 is the fewest that keeps every fidelity test green (2 let the ant
+    /// launch and flip once in 40,000 random-action steps from random starts).
     pub solver_iterations: usize,
     /// Merge horizontal runs of wall cells into one box each (fewer colliders).
     pub merge_walls: bool,
 }
 
 /// Default solver iterations (see [`AntConfig::solver_iterations`]).
-pub const DEFAULT_SOLVER_ITERATIONS: usize = 2;
+pub const DEFAULT_SOLVER_ITERATIONS: usize = 3;
 
 impl AntConfig {
     pub fn new(physics: Physics) -> AntConfig {
