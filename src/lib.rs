@@ -1,6 +1,7 @@
 //! The `qphil` command-line program's pieces: rendering, benchmarks and file helpers.
 
 pub mod bench;
+pub mod eval;
 pub mod render;
 
 use std::io::{BufWriter, Write};

@@ -53,6 +53,42 @@ enum Command {
         #[arg(long)]
         trajectory: Vec<PathBuf>,
     },
+    /// Evaluate a policy over tasks and write results.json (success rate with a 95% interval,
+    /// one entry per episode).
+    Eval {
+        /// The policy: `expert` (the scripted expert; QPHIL checkpoints come with the learner).
+        #[arg(long, value_enum)]
+        policy: PolicyArg,
+        /// antmaze-MAZE or pointmaze-MAZE.
+        #[arg(long)]
+        env: String,
+        /// A maze text file, for antmaze-custom / pointmaze-custom.
+        #[arg(long)]
+        maze_file: Option<PathBuf>,
+        /// Ant physics variant (default d4rl).
+        #[arg(long, value_enum)]
+        physics: Option<PhysicsArg>,
+        /// Random start/goal pairs.
+        #[arg(long, conflicts_with = "tasks")]
+        pairs: Option<usize>,
+        /// The benchmark's fixed tasks instead of random pairs.
+        #[arg(long, value_enum)]
+        tasks: Option<TasksArg>,
+        /// Episodes per fixed task (D4RL: of the one pair; OGBench: of each of the 5).
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Threads (default: all cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Envs per thread.
+        #[arg(long, default_value_t = 16)]
+        envs_per_job: usize,
+        /// Output JSON file.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -99,6 +135,20 @@ enum BenchCommand {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
+enum PolicyArg {
+    /// The scripted BFS-waypoint expert (trot for the ant, PD for the point mass).
+    Expert,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TasksArg {
+    /// The D4RL start/goal pair.
+    D4rl,
+    /// OGBench's 5 evaluation tasks.
+    Ogbench,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
 enum PhysicsArg {
     /// D4RL / OGBench: timestep 0.02 s, frame_skip 5, 30 N m.
     D4rl,
@@ -120,12 +170,16 @@ struct EnvArgs {
 
 impl EnvArgs {
     fn spec(&self) -> Result<EnvSpec> {
-        let physics = self.physics.map(|p| match p {
-            PhysicsArg::D4rl => Physics::D4rl,
-            PhysicsArg::Gymnasium => Physics::Gymnasium,
-        });
-        EnvSpec::parse(&self.env, self.maze_file.as_deref(), physics).map_err(anyhow::Error::msg)
+        env_spec(&self.env, self.maze_file.as_deref(), self.physics)
     }
+}
+
+fn env_spec(env: &str, maze_file: Option<&Path>, physics: Option<PhysicsArg>) -> Result<EnvSpec> {
+    let physics = physics.map(|p| match p {
+        PhysicsArg::D4rl => Physics::D4rl,
+        PhysicsArg::Gymnasium => Physics::Gymnasium,
+    });
+    EnvSpec::parse(env, maze_file, physics).map_err(anyhow::Error::msg)
 }
 
 fn main() {
@@ -164,6 +218,44 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { out, seed } => demo(&out, seed),
+        Command::Eval { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, envs_per_job, out } => {
+            let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
+            let set = match (pairs, tasks) {
+                (Some(n), None) => TaskSet::Random { count: n },
+                (None, Some(TasksArg::D4rl)) => TaskSet::D4rl { episodes },
+                (None, Some(TasksArg::Ogbench)) => TaskSet::Ogbench { episodes },
+                _ => bail!("give --pairs N or --tasks d4rl|ogbench"),
+            };
+            let list = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            eprintln!("{}: {} tasks, scripted expert, {jobs} threads x {envs_per_job} envs", spec.name, list.len());
+            let t0 = std::time::Instant::now();
+            let results = qphil::eval::evaluate(spec.clone(), &list, jobs, envs_per_job, |s, n| qphil::eval::ExpertPolicy::new(s, n), true);
+            let secs = t0.elapsed().as_secs_f64();
+            let report = qphil::eval::Report::new(&spec, "expert", &set_name(set), seed, results, secs);
+            qphil::write_atomically(&out, |w| Ok(serde_json::to_writer_pretty(w, &report)?))?;
+            println!(
+                "{}: success {:.1}% (95% interval {:.1}-{:.1}) over {} episodes, median steps to goal {}, {} physics errors, {:.0}s; wrote {}",
+                spec.name,
+                100.0 * report.success_rate,
+                100.0 * report.success_ci95[0],
+                100.0 * report.success_ci95[1],
+                report.episodes.len(),
+                report.median_steps_success.map(|m| m.to_string()).unwrap_or("-".into()),
+                report.physics_errors,
+                secs,
+                out.display()
+            );
+            Ok(())
+        }
+    }
+}
+
+fn set_name(set: TaskSet) -> String {
+    match set {
+        TaskSet::D4rl { episodes } => format!("d4rl x {episodes}"),
+        TaskSet::Ogbench { episodes } => format!("ogbench 5 x {episodes}"),
+        TaskSet::Random { count } => format!("random pairs x {count}"),
     }
 }
 

@@ -4,6 +4,7 @@
 pub mod ant;
 pub mod batch;
 pub mod env;
+pub mod expert;
 pub mod maze;
 pub mod point;
 pub mod rng;

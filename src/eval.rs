@@ -1,0 +1,234 @@
+//! In-process evaluation: run a policy over a list of tasks on batches of envs, one batch per
+//! thread, and gather one result per task. Each task's episode depends only on the task (its
+//! reset noise comes from the task seed) and on the policy, never on which thread or env slot
+//! ran it, so results do not depend on `--jobs` or the batch size.
+
+use std::io::{IsTerminal, Write};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use ipc_schemas::EnvStatus;
+use serde::Serialize;
+use sim_workers::expert::Expert;
+use sim_workers::{EnvBatch, EnvSpec, Task};
+
+/// The outcome of one task's episode.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct EpisodeResult {
+    pub task_id: u64,
+    /// OGBench task number (1..=5), 0 otherwise.
+    pub group: u32,
+    pub start: [f64; 2],
+    pub goal: [f64; 2],
+    pub success: bool,
+    pub steps: u32,
+    pub final_distance: f32,
+    /// The episode ended on a physics blow-up (its result is void).
+    pub physics_error: bool,
+    pub final_position: [f32; 2],
+}
+
+/// A policy acting for every env of a batch: fills `actions` ([n x act_dim]) from `obs`.
+/// `start` is called when env `i` begins `task`.
+pub trait BatchPolicy: Send {
+    fn start(&mut self, i: usize, task: &Task);
+    fn act(&mut self, i: usize, obs: &[f32], action: &mut [f32]);
+}
+
+/// The scripted expert, one per env slot.
+pub struct ExpertPolicy {
+    experts: Vec<Expert>,
+}
+
+impl ExpertPolicy {
+    pub fn new(spec: &EnvSpec, envs: usize) -> ExpertPolicy {
+        ExpertPolicy { experts: (0..envs).map(|_| Expert::new(spec)).collect() }
+    }
+}
+
+impl BatchPolicy for ExpertPolicy {
+    fn start(&mut self, i: usize, task: &Task) {
+        self.experts[i].reset(task.goal);
+    }
+    fn act(&mut self, i: usize, obs: &[f32], action: &mut [f32]) {
+        self.experts[i].act(obs, action);
+    }
+}
+
+/// Live counters for a progress line.
+#[derive(Default)]
+pub struct Progress {
+    pub done: AtomicUsize,
+    pub successes: AtomicUsize,
+    pub env_steps: AtomicUsize,
+}
+
+/// Runs every task once on `jobs` threads of `envs` envs each; results in task order.
+pub fn evaluate<P: BatchPolicy>(
+    spec: Arc<EnvSpec>,
+    tasks: &[Task],
+    jobs: usize,
+    envs: usize,
+    make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
+    show_progress: bool,
+) -> Vec<EpisodeResult> {
+    let next = AtomicUsize::new(0);
+    let results = Mutex::new(Vec::with_capacity(tasks.len()));
+    let progress = Progress::default();
+    let t0 = Instant::now();
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.max(1) {
+            scope.spawn(|| {
+                let local = run_batch(&spec, tasks, &next, envs.max(1), make_policy(&spec, envs.max(1)), &progress);
+                results.lock().unwrap().extend(local);
+            });
+        }
+        if show_progress {
+            scope.spawn(|| {
+                // A live line on a terminal; a line every 10 s in a log.
+                let tty = std::io::stderr().is_terminal();
+                let every = if tty { 250 } else { 10_000 };
+                let mut last = Instant::now();
+                while progress.done.load(Ordering::Relaxed) < tasks.len() {
+                    std::thread::sleep(std::time::Duration::from_millis(50));
+                    if last.elapsed().as_millis() >= every {
+                        print_progress(&progress, tasks.len(), t0, tty);
+                        last = Instant::now();
+                    }
+                }
+                print_progress(&progress, tasks.len(), t0, tty);
+                if tty {
+                    eprintln!();
+                }
+            });
+        }
+    });
+    let mut results = results.into_inner().unwrap();
+    results.sort_by_key(|r| r.task_id);
+    results
+}
+
+fn print_progress(p: &Progress, total: usize, t0: Instant, tty: bool) {
+    let done = p.done.load(Ordering::Relaxed);
+    let succ = p.successes.load(Ordering::Relaxed);
+    let secs = t0.elapsed().as_secs_f64().max(1e-9);
+    let rate = p.env_steps.load(Ordering::Relaxed) as f64 / secs;
+    let eta = if done > 0 { secs * (total - done) as f64 / done as f64 } else { f64::NAN };
+    eprint!(
+        "{}  tasks {done}/{total}  success {:.1}%  {rate:.0} env steps/s  elapsed {secs:.0}s  left ~{eta:.0}s   {}",
+        if tty { "\r" } else { "" },
+        if done > 0 { 100.0 * succ as f64 / done as f64 } else { 0.0 },
+        if tty { "" } else { "\n" }
+    );
+    let _ = std::io::stderr().flush();
+}
+
+fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicUsize, n: usize, mut policy: P, progress: &Progress) -> Vec<EpisodeResult> {
+    let (od, ad) = (spec.obs_dim(), spec.act_dim());
+    let mut batch = EnvBatch::new(spec.clone(), n);
+    let mut obs = vec![0.0f32; n * od];
+    let mut actions = vec![0.0f32; n * ad];
+    let mut status = vec![EnvStatus::default(); n];
+    let mut running: Vec<Option<Task>> = vec![None; n];
+    let mut out = Vec::new();
+    loop {
+        for i in 0..n {
+            if running[i].is_none() {
+                let k = next.fetch_add(1, Ordering::Relaxed);
+                if k < tasks.len() {
+                    batch.reset(i, tasks[k], &mut obs).expect("buffer sizes");
+                    policy.start(i, &tasks[k]);
+                    running[i] = Some(tasks[k]);
+                }
+            }
+        }
+        if running.iter().all(Option::is_none) {
+            return out;
+        }
+        for i in 0..n {
+            if running[i].is_some() {
+                policy.act(i, &obs[i * od..(i + 1) * od], &mut actions[i * ad..(i + 1) * ad]);
+            }
+        }
+        batch.step(&actions, &mut obs, &mut status).expect("buffer sizes");
+        let active = running.iter().filter(|r| r.is_some()).count();
+        progress.env_steps.fetch_add(active, Ordering::Relaxed);
+        for i in 0..n {
+            let s = status[i];
+            if let (Some(task), true) = (running[i], s.is_done()) {
+                out.push(EpisodeResult {
+                    task_id: task.id,
+                    group: task.group,
+                    start: task.start,
+                    goal: task.goal,
+                    success: s.success(),
+                    steps: s.steps,
+                    final_distance: s.goal_distance,
+                    physics_error: s.physics_error(),
+                    final_position: [obs[i * od], obs[i * od + 1]],
+                });
+                progress.done.fetch_add(1, Ordering::Relaxed);
+                progress.successes.fetch_add(s.success() as usize, Ordering::Relaxed);
+                running[i] = None;
+            }
+        }
+    }
+}
+
+/// Wilson 95% interval of a success rate.
+pub fn wilson_interval(successes: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.959_963_984_540_054;
+    let (p, n) = (successes as f64 / n as f64, n as f64);
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// `results.json`: the run's settings, the success rate with its 95% interval, and one entry
+/// per episode in task order.
+#[derive(Debug, Serialize)]
+pub struct Report {
+    pub env: String,
+    pub physics: String,
+    pub policy: String,
+    pub tasks: String,
+    pub seed: u64,
+    pub success_rate: f64,
+    pub success_ci95: [f64; 2],
+    pub successes: usize,
+    pub physics_errors: usize,
+    /// Median episode length of the successful episodes, env steps.
+    pub median_steps_success: Option<u32>,
+    pub wall_seconds: f64,
+    pub env_steps: u64,
+    pub episodes: Vec<EpisodeResult>,
+}
+
+impl Report {
+    pub fn new(spec: &EnvSpec, policy: &str, tasks: &str, seed: u64, episodes: Vec<EpisodeResult>, wall_seconds: f64) -> Report {
+        let successes = episodes.iter().filter(|e| e.success).count();
+        let n = episodes.len();
+        let mut steps: Vec<u32> = episodes.iter().filter(|e| e.success).map(|e| e.steps).collect();
+        steps.sort_unstable();
+        Report {
+            env: spec.name.clone(),
+            physics: spec.physics_name().into(),
+            policy: policy.into(),
+            tasks: tasks.into(),
+            seed,
+            success_rate: if n > 0 { successes as f64 / n as f64 } else { 0.0 },
+            success_ci95: wilson_interval(successes, n),
+            successes,
+            physics_errors: episodes.iter().filter(|e| e.physics_error).count(),
+            median_steps_success: steps.get(steps.len() / 2).copied(),
+            wall_seconds,
+            env_steps: episodes.iter().map(|e| e.steps as u64).sum(),
+            episodes,
+        }
+    }
+}
