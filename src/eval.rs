@@ -3,15 +3,15 @@
 //! reset noise comes from the task seed) and on the policy, never on which thread or env slot
 //! ran it, so results do not depend on `--jobs` or the batch size.
 
-use std::io::{IsTerminal, Write};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
 
 use ipc_schemas::EnvStatus;
 use serde::Serialize;
 use sim_workers::expert::Expert;
 use sim_workers::{EnvBatch, EnvSpec, Task};
+
+use crate::progress::ProgressLine;
 
 /// The outcome of one task's episode.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -76,7 +76,6 @@ pub fn evaluate<P: BatchPolicy>(
     let next = AtomicUsize::new(0);
     let results = Mutex::new(Vec::with_capacity(tasks.len()));
     let progress = Progress::default();
-    let t0 = Instant::now();
     std::thread::scope(|scope| {
         for _ in 0..jobs.max(1) {
             scope.spawn(|| {
@@ -86,20 +85,17 @@ pub fn evaluate<P: BatchPolicy>(
         }
         if show_progress {
             scope.spawn(|| {
-                // A live line on a terminal; a line every 10 s in a log.
-                let tty = std::io::stderr().is_terminal();
-                let every = if tty { 250 } else { 10_000 };
-                let mut last = Instant::now();
-                while progress.done.load(Ordering::Relaxed) < tasks.len() {
-                    std::thread::sleep(std::time::Duration::from_millis(50));
-                    if last.elapsed().as_millis() >= every {
-                        print_progress(&progress, tasks.len(), t0, tty);
-                        last = Instant::now();
+                let line = ProgressLine::new();
+                loop {
+                    let done = progress.done.load(Ordering::Relaxed);
+                    let succ = progress.successes.load(Ordering::Relaxed);
+                    let rate = progress.env_steps.load(Ordering::Relaxed) as f64 / line.elapsed().max(1e-9);
+                    let pct = if done > 0 { 100.0 * succ as f64 / done as f64 } else { 0.0 };
+                    line.update("tasks", done, tasks.len(), &format!("success {pct:.1}%  {rate:.0} env steps/s"));
+                    if done >= tasks.len() {
+                        break;
                     }
-                }
-                print_progress(&progress, tasks.len(), t0, tty);
-                if tty {
-                    eprintln!();
+                    std::thread::sleep(std::time::Duration::from_millis(50));
                 }
             });
         }
@@ -107,21 +103,6 @@ pub fn evaluate<P: BatchPolicy>(
     let mut results = results.into_inner().unwrap();
     results.sort_by_key(|r| r.task_id);
     results
-}
-
-fn print_progress(p: &Progress, total: usize, t0: Instant, tty: bool) {
-    let done = p.done.load(Ordering::Relaxed);
-    let succ = p.successes.load(Ordering::Relaxed);
-    let secs = t0.elapsed().as_secs_f64().max(1e-9);
-    let rate = p.env_steps.load(Ordering::Relaxed) as f64 / secs;
-    let eta = if done > 0 { secs * (total - done) as f64 / done as f64 } else { f64::NAN };
-    eprint!(
-        "{}  tasks {done}/{total}  success {:.1}%  {rate:.0} env steps/s  elapsed {secs:.0}s  left ~{eta:.0}s   {}",
-        if tty { "\r" } else { "" },
-        if done > 0 { 100.0 * succ as f64 / done as f64 } else { 0.0 },
-        if tty { "" } else { "\n" }
-    );
-    let _ = std::io::stderr().flush();
 }
 
 fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicUsize, n: usize, mut policy: P, progress: &Progress) -> Vec<EpisodeResult> {

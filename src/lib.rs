@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod eval;
+pub mod progress;
 pub mod render;
 
 use std::io::{BufWriter, Write};

@@ -10,6 +10,8 @@ use serde_json::json;
 use qphil::render::{read_trajectories, Picture};
 use sim_workers::ant::Physics;
 use sim_workers::maze::{Maze, BUILTIN_MAZES};
+use sim_workers::collect::{collect, CollectConfig, Style};
+use sim_workers::dataset::Dataset;
 use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
 
 #[derive(Parser)]
@@ -52,6 +54,39 @@ enum Command {
         /// Trajectory file(s): one `x y` (or `x,y`) per line, a blank line between trajectories.
         #[arg(long)]
         trajectory: Vec<PathBuf>,
+        /// A dataset (.npz) whose coverage is drawn as a heat map.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+    },
+    /// Collect an offline dataset with the noisy scripted expert (.npz, OGBench's keys).
+    Collect {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// diverse | play | navigate | stitch.
+        #[arg(long, value_enum)]
+        style: StyleArg,
+        /// Episodes (default: the benchmark's size for the style and maze).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Steps per episode (default: the benchmark's).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Standard deviation of the Gaussian action noise.
+        #[arg(long, default_value_t = 0.2)]
+        noise: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Threads (default: all cores). The file does not depend on it.
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Output .npz file (written to a temporary name, then renamed).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Facts about a dataset file.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
     },
     /// Evaluate a policy over tasks and write results.json (success rate with a 95% interval,
     /// one entry per episode).
@@ -106,6 +141,29 @@ enum EnvCommand {
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Transitions, episodes, metadata and per-cell coverage.
+    Info {
+        file: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum StyleArg {
+    /// D4RL-like: random start and goal cells, 1001-step episodes, the goal kept after arrival.
+    Diverse,
+    /// As diverse, goals from the maze's `g` cells.
+    Play,
+    /// OGBench-like: random vertex-cell goals, a new goal on arrival.
+    Navigate,
+    /// OGBench-like: 201-step episodes to a cell exactly 4 BFS steps away.
+    Stitch,
 }
 
 #[derive(Subcommand)]
@@ -193,7 +251,31 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Mazes { json } => mazes(json),
         Command::Env { command: EnvCommand::Info { env, json } } => env_info(&env.spec()?, json),
-        Command::Render { env, out, trajectory } => render(&env.spec()?, &out, &trajectory),
+        Command::Render { env, out, trajectory, dataset } => render(&env.spec()?, &out, &trajectory, dataset.as_deref()),
+        Command::Collect { env, style, episodes, steps, noise, seed, jobs, out } => {
+            let spec = env.spec()?;
+            let style = match style {
+                StyleArg::Diverse => Style::Diverse,
+                StyleArg::Play => Style::Play,
+                StyleArg::Navigate => Style::Navigate,
+                StyleArg::Stitch => Style::Stitch,
+            };
+            let (de, ds) = style.default_size(spec.maze.name());
+            let cfg = CollectConfig { style, episodes: episodes.unwrap_or(de), steps: steps.unwrap_or(ds), noise, seed };
+            let jobs = jobs.unwrap_or_else(default_jobs);
+            eprintln!("{} {}: {} episodes x {} steps, noise {}, seed {}, {jobs} threads", spec.name, style.name(), cfg.episodes, cfg.steps, noise, seed);
+            let line = qphil::progress::ProgressLine::new();
+            let data = collect(&spec, &cfg, jobs, &|done, total| {
+                let rate = (done * cfg.steps) as f64 / line.elapsed().max(1e-9);
+                line.update("episodes", done, total, &format!("{rate:.0} transitions/s"));
+            })
+            .map_err(anyhow::Error::msg)?;
+            let bytes = data.to_npz_bytes();
+            qphil::write_atomically(&out, |w| Ok(std::io::Write::write_all(w, &bytes)?))?;
+            println!("wrote {} ({} transitions, {} episodes, {:.1} MB) in {:.0}s", out.display(), data.len(), cfg.episodes, bytes.len() as f64 / 1e6, line.elapsed());
+            Ok(())
+        }
+        Command::Dataset { command: DatasetCommand::Info { file, json } } => dataset_info(&file, json),
         Command::Bench { command: BenchCommand::Sim { env, envs, steps, solver_iterations, no_merge_walls, seed, json } } => {
             let mut spec = env.spec()?;
             if let Some(n) = solver_iterations {
@@ -227,7 +309,7 @@ fn run(cli: Cli) -> Result<()> {
                 _ => bail!("give --pairs N or --tasks d4rl|ogbench"),
             };
             let list = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
-            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let jobs = jobs.unwrap_or_else(default_jobs);
             eprintln!("{}: {} tasks, scripted expert, {jobs} threads x {envs_per_job} envs", spec.name, list.len());
             let t0 = std::time::Instant::now();
             let results = qphil::eval::evaluate(spec.clone(), &list, jobs, envs_per_job, |s, n| qphil::eval::ExpertPolicy::new(s, n), true);
@@ -249,6 +331,72 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn default_jobs() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+fn dataset_info(file: &Path, as_json: bool) -> Result<()> {
+    let d = Dataset::read(file)?;
+    let episodes = d.episodes();
+    let lengths: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
+    let maze = d.metadata.get("maze_grid").and_then(|g| g.as_str()).map(|g| Maze::parse("dataset", g)).transpose().map_err(|e| anyhow::anyhow!("metadata maze_grid: {e}"))?;
+    let coverage = maze.as_ref().map(|m| {
+        let mut counts = vec![0usize; m.rows() * m.cols()];
+        for r in 0..d.len() {
+            let o = d.observation(r);
+            if let Some((i, j)) = m.cell_of([o[0] as f64, o[1] as f64]) {
+                counts[i * m.cols() + j] += 1;
+            }
+        }
+        counts
+    });
+    let visited = match (&maze, &coverage) {
+        (Some(m), Some(c)) => Some(m.free_cells().iter().filter(|&&(i, j)| c[i * m.cols() + j] > 0).count()),
+        _ => None,
+    };
+    if as_json {
+        let v = json!({
+            "file": file.display().to_string(),
+            "transitions": d.len(),
+            "episodes": episodes.len(),
+            "episode_length_min": lengths.iter().min(),
+            "episode_length_max": lengths.iter().max(),
+            "obs_dim": d.obs_dim,
+            "act_dim": d.act_dim,
+            "has_qpos_qvel": d.qpos.is_some(),
+            "free_cells_visited": visited,
+            "free_cells": maze.as_ref().map(|m| m.free_cells().len()),
+            "coverage_per_cell": coverage.as_ref().zip(maze.as_ref()).map(|(c, m)| m.free_cells().iter().map(|&(i, j)| json!({"cell": [i, j], "transitions": c[i * m.cols() + j]})).collect::<Vec<_>>()),
+            "metadata": d.metadata,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("file          {}", file.display());
+    println!("transitions   {}", d.len());
+    println!("episodes      {} (lengths {}-{})", episodes.len(), lengths.iter().min().unwrap_or(&0), lengths.iter().max().unwrap_or(&0));
+    println!("obs_dim       {}  act_dim {}  qpos/qvel {}", d.obs_dim, d.act_dim, if d.qpos.is_some() { "yes" } else { "no" });
+    println!("metadata      {}", serde_json::to_string(&without_grid(&d.metadata))?);
+    if let (Some(m), Some(c)) = (&maze, &coverage) {
+        println!("coverage      {} of {} free cells visited; transitions per cell in 1000s (grid rows as in the maze file, row 0 first):", visited.unwrap_or(0), m.free_cells().len());
+        for i in 0..m.rows() {
+            let row: Vec<String> = (0..m.cols())
+                .map(|j| if m.is_wall((i, j)) { "    #".to_string() } else { format!("{:5.1}", c[i * m.cols() + j] as f64 / 1000.0) })
+                .collect();
+            println!("  {}", row.join(""));
+        }
+    }
+    Ok(())
+}
+
+fn without_grid(meta: &serde_json::Value) -> serde_json::Value {
+    let mut m = meta.clone();
+    if let Some(o) = m.as_object_mut() {
+        o.remove("maze_grid");
+    }
+    m
 }
 
 fn set_name(set: TaskSet) -> String {
@@ -339,8 +487,17 @@ fn env_info(spec: &EnvSpec, as_json: bool) -> Result<()> {
     Ok(())
 }
 
-fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf]) -> Result<()> {
+fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<&Path>) -> Result<()> {
     let mut pic = Picture::of_maze(&spec.maze);
+    if let Some(f) = dataset {
+        let d = Dataset::read(f)?;
+        if let Some(grid) = d.metadata.get("maze_grid").and_then(|g| g.as_str()) {
+            if grid != spec.maze.to_text() {
+                bail!("{} was collected on another maze than {} (its metadata's maze_grid differs)", f.display(), spec.name);
+            }
+        }
+        pic.heat_map(&spec.maze, (0..d.len()).map(|r| [d.observation(r)[0] as f64, d.observation(r)[1] as f64]));
+    }
     let mut k = 0;
     for f in trajectories {
         for t in read_trajectories(f)? {
@@ -350,7 +507,7 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf]) -> Result<()> {
     }
     pic.save(out)?;
     let (w, h) = pic.size();
-    println!("wrote {} ({w} x {h} px, {k} trajectories)", out.display());
+    println!("wrote {} ({w} x {h} px, {k} trajectories{})", out.display(), if dataset.is_some() { ", dataset coverage" } else { "" });
     Ok(())
 }
 

@@ -132,6 +132,37 @@ impl Picture {
         }
     }
 
+    /// A coverage heat map of `points` over the free cells: 0.5 m bins, colour by log count
+    /// (pale yellow for few visits to dark red for the most); bins never visited keep the
+    /// maze's colours.
+    pub fn heat_map(&mut self, maze: &Maze, points: impl Iterator<Item = [f64; 2]>) {
+        let bin = 0.5;
+        let (lo, hi) = maze.world_bounds();
+        let nx = ((hi[0] - lo[0]) / bin).ceil() as usize;
+        let ny = ((hi[1] - lo[1]) / bin).ceil() as usize;
+        let mut counts = vec![0u64; nx * ny];
+        for [x, y] in points {
+            let (bx, by) = (((x - lo[0]) / bin).floor(), ((y - lo[1]) / bin).floor());
+            if bx >= 0.0 && by >= 0.0 && (bx as usize) < nx && (by as usize) < ny {
+                counts[by as usize * nx + bx as usize] += 1;
+            }
+        }
+        let max = counts.iter().copied().max().unwrap_or(0).max(1) as f64;
+        for by in 0..ny {
+            for bx in 0..nx {
+                let c = counts[by * nx + bx];
+                if c == 0 {
+                    continue;
+                }
+                let t = ((c as f64).ln_1p() / max.ln_1p()).clamp(0.0, 1.0);
+                let colour = [255.0 - 75.0 * t, 240.0 - 220.0 * t, 160.0 - 140.0 * t].map(|v| v.round() as u8);
+                let x0 = lo[0] + bx as f64 * bin;
+                let y0 = lo[1] + by as f64 * bin;
+                self.fill_rect([x0, y0], [x0 + bin, y0 + bin], colour);
+            }
+        }
+    }
+
     pub fn size(&self) -> (usize, usize) {
         (self.width, self.height)
     }

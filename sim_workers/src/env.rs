@@ -48,6 +48,9 @@ pub struct EnvSpec {
     pub ant: AntConfig,
     pub episode_limit: u32,
     pub success_radius: f64,
+    /// End the episode on success (evaluation). Dataset collection turns this off to keep
+    /// walking after arrival, as D4RL's fixed-length episodes do.
+    pub end_on_success: bool,
 }
 
 impl EnvSpec {
@@ -76,7 +79,7 @@ impl EnvSpec {
     /// A spec for `maze` with the maze's episode limit.
     pub fn new(embodiment: Embodiment, maze: Maze, ant: AntConfig) -> EnvSpec {
         let name = format!("{}-{}", embodiment.prefix(), if maze.builtin().is_some() { maze.name() } else { "custom" });
-        EnvSpec { name, embodiment, episode_limit: maze.episode_limit(), maze: Arc::new(maze), ant, success_radius: SUCCESS_RADIUS }
+        EnvSpec { name, embodiment, episode_limit: maze.episode_limit(), maze: Arc::new(maze), ant, success_radius: SUCCESS_RADIUS, end_on_success: true }
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -202,6 +205,14 @@ impl Env {
         self.observe(obs);
     }
 
+    /// Moves the running episode's goal (navigate-style collection: a new goal on arrival).
+    pub fn set_goal(&mut self, goal: [f64; 2]) {
+        if let Some(t) = &mut self.task {
+            t.goal = goal;
+        }
+        self.status.goal_distance = self.goal_distance() as f32;
+    }
+
     /// Writes the current observation into `obs` (`obs_dim` values).
     pub fn observe(&self, obs: &mut [f32]) {
         match &self.body {
@@ -248,7 +259,7 @@ impl Env {
         }
         let dist = self.goal_distance();
         self.status.goal_distance = dist as f32;
-        self.status.flags = if dist <= self.spec.success_radius {
+        self.status.flags = if self.spec.end_on_success && dist <= self.spec.success_radius {
             status::SUCCESS
         } else if self.status.steps >= self.spec.episode_limit {
             status::TRUNCATED
