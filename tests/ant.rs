@@ -1,6 +1,7 @@
 //! Fidelity tests of the rapier ant against the MuJoCo model's facts.
 
 use sim_workers::ant::{hinge_range, Ant, AntConfig, AntState, Physics, ACTUATOR_HINGE, OBS_DIM};
+use sim_workers::expert::{AntTrot, TrotParams};
 use sim_workers::maze::Maze;
 use sim_workers::rng::Rng;
 use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
@@ -72,12 +73,11 @@ fn quaternion_is_canonical() {
 fn positive_torque_increases_each_hinge_angle() {
     let maze = Maze::named("medium").unwrap();
     for k in 0..8 {
-        let mut ant = Ant::new(&maze, &d4rl(), &AntState::rest(0.0, 0.0));
-        // Start each hinge mid-range so that both directions are free.
+        // Start the hinge mid-range so that both directions are free.
         let r = hinge_range(k);
         let mut s = AntState::rest(0.0, 0.0);
         s.qpos[7 + k] = 0.5 * (r[0] + r[1]);
-        ant = Ant::new(&maze, &d4rl(), &s).also(|_| drop(ant));
+        let mut ant = Ant::new(&maze, &d4rl(), &s);
         let before = ant.hinge_angles()[k];
         let actuator = ACTUATOR_HINGE.iter().position(|&h| h == k).unwrap();
         let mut a = [0.0f32; 8];
@@ -87,14 +87,6 @@ fn positive_torque_increases_each_hinge_angle() {
         assert!(after > before + 0.01, "hinge {k}: {before} -> {after}");
     }
 }
-
-trait Also: Sized {
-    fn also(self, f: impl FnOnce(&Self)) -> Self {
-        f(&self);
-        self
-    }
-}
-impl<T> Also for T {}
 
 #[test]
 fn random_actions_keep_limits_never_flip_and_stay_in_height_band() {
@@ -134,29 +126,12 @@ fn ant_driven_into_a_wall_never_enters_the_wall_cell() {
     let mut obs = vec![0.0f32; OBS_DIM];
     let task = sample_tasks(&maze, TaskSet::D4rl { episodes: 1 }, 0).unwrap()[0];
     env.reset(task, &mut obs);
-    // Scripted trot of the reference (section 5), always toward -y then -x.
-    let legs_phi = [45f32, 135.0, 225.0, 315.0].map(|d| d.to_radians());
-    for (dir, steps) in [([0.0f32, -1.0f32], 300), ([-1.0, 0.0], 300)] {
-        for t in 0..steps {
-            let yaw = (2.0 * (obs[3] * obs[6] + obs[4] * obs[5])).atan2(1.0 - 2.0 * (obs[5] * obs[5] + obs[6] * obs[6]));
-            let (s, c) = (-yaw).sin_cos();
-            let ub = [c * dir[0] - s * dir[1], s * dir[0] + c * dir[1]];
-            let mut target = [0.0f32; 8];
-            for l in 0..4 {
-                let theta = 2.0 * std::f32::consts::PI * 1.0 * (t as f32 * 0.1) + if l % 2 == 1 { std::f32::consts::PI } else { 0.0 };
-                
-                let tang = [-legs_phi[l].sin(), legs_phi[l].cos()];
-                let hip = (30f32.to_radians() * (ub[0] * tang[0] + ub[1] * tang[1])).clamp(-0.52, 0.52) * theta.cos();
-                let swing = (-theta.sin()).max(0.0);
-                let mag = (70f32 + (40.0 - 70.0) * swing).to_radians();
-                let sign = if hinge_range(2 * l + 1)[0] > 0.0 { 1.0 } else { -1.0 };
-                target[2 * l] = hip;
-                target[2 * l + 1] = sign * mag;
-            }
+    // The expert's trot (the reference's, section 5), driven toward -y, then toward -x.
+    let mut trot = AntTrot::new(TrotParams::default(), 0.1);
+    for (dir, steps) in [([0.0f64, -1.0f64], 300), ([-1.0, 0.0], 300)] {
+        for _ in 0..steps {
             let mut action = [0.0f32; 8];
-            for (a, &k) in action.iter_mut().zip(ACTUATOR_HINGE.iter()) {
-                *a = (1.0 * (target[k] - obs[7 + k]) - 0.05 * obs[21 + k]).clamp(-1.0, 1.0);
-            }
+            trot.act(&obs, dir, &mut action);
             let st = env.step(&action, &mut obs);
             assert!(!st.physics_error());
             let ant = env.ant().unwrap();
