@@ -1,0 +1,67 @@
+//! Adam and AdamW over a flat parameter buffer, with optional global-norm gradient clipping.
+
+use super::{Float, Params};
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Decoupled weight decay (AdamW); 0 gives Adam.
+    pub weight_decay: f64,
+    /// Rescale the gradients to this global L2 norm when they exceed it.
+    pub clip_norm: Option<f64>,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig { lr: 3e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, clip_norm: None }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adam<T> {
+    pub config: AdamConfig,
+    m: Vec<T>,
+    v: Vec<T>,
+    t: u64,
+}
+
+impl<T: Float> Adam<T> {
+    pub fn new(config: AdamConfig, params: &Params<T>) -> Adam<T> {
+        Adam { config, m: vec![T::zero(); params.len()], v: vec![T::zero(); params.len()], t: 0 }
+    }
+
+    /// Steps taken so far.
+    pub fn steps(&self) -> u64 {
+        self.t
+    }
+
+    /// One update from `params.grads` (which it leaves as they are).
+    pub fn step(&mut self, params: &mut Params<T>) {
+        assert_eq!(self.m.len(), params.len(), "optimizer and parameters differ in size");
+        self.t += 1;
+        let c = &self.config;
+        let scale = match c.clip_norm {
+            Some(max) => {
+                let norm = params.grad_norm().to_f64();
+                if norm > max { max / norm } else { 1.0 }
+            }
+            None => 1.0,
+        };
+        let (b1, b2) = (T::from_f64(c.beta1), T::from_f64(c.beta2));
+        let bc1 = 1.0 - c.beta1.powi(self.t as i32);
+        let bc2 = 1.0 - c.beta2.powi(self.t as i32);
+        let step = T::from_f64(c.lr / bc1);
+        let rbc2 = T::from_f64(1.0 / bc2.sqrt());
+        let (eps, decay, scale) = (T::from_f64(c.eps), T::from_f64(1.0 - c.lr * c.weight_decay), T::from_f64(scale));
+        for i in 0..params.len() {
+            let g = params.grads[i] * scale;
+            self.m[i] = b1 * self.m[i] + (T::one() - b1) * g;
+            self.v[i] = b2 * self.v[i] + (T::one() - b2) * g * g;
+            let p = params.values[i] * decay;
+            params.values[i] = p - step * self.m[i] / (self.v[i].sqrt() * rbc2 + eps);
+        }
+    }
+}

@@ -1,0 +1,137 @@
+//! Multi-layer perceptron: Linear -> [LayerNorm] -> activation for each hidden layer, then a
+//! final Linear (OGBench's MLP layout).
+
+use sim_workers::rng::Rng;
+
+use super::activation::Activation;
+use super::layer_norm::LayerNorm;
+use super::linear::Linear;
+use super::{Float, Params};
+
+/// The MLP's shape and options.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MlpConfig {
+    /// Input, hidden..., output widths.
+    pub widths: Vec<usize>,
+    pub activation: Activation,
+    pub layer_norm: bool,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Mlp {
+    pub config: MlpConfig,
+    linears: Vec<Linear>,
+    norms: Vec<LayerNorm>,
+}
+
+/// Per-batch buffers of one MLP: kept between calls, so forward and backward allocate
+/// nothing once they have seen the batch size.
+#[derive(Clone, Debug, Default)]
+pub struct MlpCache<T> {
+    batch: usize,
+    /// Per hidden layer: linear output, normalised output (if LayerNorm), activation output.
+    pre: Vec<Vec<T>>,
+    normed: Vec<Vec<T>>,
+    act: Vec<Vec<T>>,
+    out: Vec<T>,
+    grad_a: Vec<T>,
+    grad_b: Vec<T>,
+}
+
+impl Mlp {
+    pub fn new<T: Float>(params: &mut Params<T>, config: MlpConfig, rng: &mut Rng) -> Mlp {
+        assert!(config.widths.len() >= 2, "an MLP needs input and output widths");
+        let mut linears = Vec::new();
+        let mut norms = Vec::new();
+        for (k, w) in config.widths.windows(2).enumerate() {
+            linears.push(Linear::new(params, w[0], w[1], rng));
+            if config.layer_norm && k + 2 < config.widths.len() {
+                norms.push(LayerNorm::new(params, w[1]));
+            }
+        }
+        Mlp { config, linears, norms }
+    }
+
+    pub fn inputs(&self) -> usize {
+        self.config.widths[0]
+    }
+    pub fn outputs(&self) -> usize {
+        *self.config.widths.last().unwrap()
+    }
+    pub fn num_params(&self) -> usize {
+        self.linears.iter().map(Linear::num_params).sum::<usize>() + self.norms.iter().map(LayerNorm::num_params).sum::<usize>()
+    }
+
+    fn hidden(&self) -> usize {
+        self.linears.len() - 1
+    }
+
+    fn ensure<T: Float>(&self, cache: &mut MlpCache<T>, batch: usize) {
+        if cache.batch == batch && cache.pre.len() == self.hidden() {
+            return;
+        }
+        let h = self.hidden();
+        let widths = &self.config.widths;
+        cache.batch = batch;
+        cache.pre = (0..h).map(|k| vec![T::zero(); widths[k + 1] * batch]).collect();
+        cache.normed = if self.config.layer_norm { cache.pre.clone() } else { Vec::new() };
+        cache.act = cache.pre.clone();
+        cache.out = vec![T::zero(); self.outputs() * batch];
+        let widest = widths.iter().max().unwrap() * batch;
+        cache.grad_a = vec![T::zero(); widest];
+        cache.grad_b = vec![T::zero(); widest];
+    }
+
+    /// Forward pass of `x` `[inputs x batch]`; returns the output `[outputs x batch]`.
+    pub fn forward<'c, T: Float>(&self, params: &[T], x: &[T], batch: usize, cache: &'c mut MlpCache<T>) -> &'c [T] {
+        assert_eq!(x.len(), self.inputs() * batch, "MLP input: expected {} x {batch} values", self.inputs());
+        self.ensure(cache, batch);
+        let h = self.hidden();
+        let MlpCache { pre, normed, act, out, .. } = cache;
+        for k in 0..h {
+            let input: &[T] = if k == 0 { x } else { &act[k - 1] };
+            self.linears[k].forward(params, input, batch, &mut pre[k]);
+            if self.config.layer_norm {
+                self.norms[k].forward(params, &pre[k], batch, &mut normed[k]);
+                self.config.activation.forward(&normed[k], &mut act[k]);
+            } else {
+                self.config.activation.forward(&pre[k], &mut act[k]);
+            }
+        }
+        let input: &[T] = if h == 0 { x } else { &act[h - 1] };
+        self.linears[h].forward(params, input, batch, out);
+        out
+    }
+
+    /// Backward pass after `forward` with the same `x` and cache: accumulates parameter
+    /// gradients into `grads`; writes dL/dx into `dx` when given.
+    pub fn backward<T: Float>(&self, params: &[T], grads: &mut [T], x: &[T], batch: usize, cache: &mut MlpCache<T>, dout: &[T], dx: Option<&mut [T]>) {
+        let widths = self.config.widths.clone();
+        let mut dx = dx;
+        let MlpCache { pre, normed, act, grad_a, grad_b, .. } = cache;
+        // grad_a holds dL/d(output of layer k) as we walk down.
+        grad_a[..dout.len()].copy_from_slice(dout);
+        for k in (0..=self.hidden()).rev() {
+            let n_out = widths[k + 1] * batch;
+            let n_in = widths[k] * batch;
+            if k < self.hidden() {
+                // Through the activation, then the LayerNorm, into grad_a as d(pre).
+                let src: &[T] = if self.config.layer_norm { &normed[k] } else { &pre[k] };
+                self.config.activation.backward(src, &grad_a[..n_out], &mut grad_b[..n_out]);
+                if self.config.layer_norm {
+                    self.norms[k].backward(params, grads, &pre[k], &grad_b[..n_out], batch, &mut grad_a[..n_out]);
+                } else {
+                    grad_a[..n_out].copy_from_slice(&grad_b[..n_out]);
+                }
+            }
+            let input: &[T] = if k == 0 { x } else { &act[k - 1] };
+            if k == 0 {
+                let want = dx.take();
+                self.linears[0].backward(params, grads, input, &grad_a[..n_out], batch, want.map(|d| &mut d[..n_in]));
+            } else {
+                self.linears[k].backward(params, grads, input, &grad_a[..n_out], batch, Some(&mut grad_b[..n_in]));
+                grad_a[..n_in].copy_from_slice(&grad_b[..n_in]);
+            }
+        }
+    }
+}

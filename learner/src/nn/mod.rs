@@ -1,0 +1,129 @@
+//! Neural networks on faer with hand-written forward and backward passes (no autograd tape).
+//!
+//! Conventions:
+//! - Activations are matrices `[features x batch]`, column-major: one sample per column,
+//!   contiguous, so a row-major dataset batch is used as is.
+//! - A model's parameters live in one flat buffer (`Params::values`), its gradients in a
+//!   second of the same length; layers hold offsets into them. Optimisers work on the flat
+//!   buffers.
+//! - Everything is generic over `Float` (f32 for training, f64 for gradient checks).
+//! - Backward passes accumulate into the gradient buffer (`+=`); `Params::zero_grad` clears it.
+
+pub mod activation;
+pub mod adam;
+pub mod layer_norm;
+pub mod linear;
+pub mod loss;
+pub mod mlp;
+
+use faer::{MatMut, MatRef};
+use sim_workers::rng::Rng;
+
+/// The scalar types the networks run in.
+pub trait Float: faer::traits::RealField + num_traits::Float + Copy + Send + Sync + std::fmt::Debug + 'static {
+    fn from_f64(x: f64) -> Self;
+    fn to_f64(self) -> f64;
+    /// tanh: a vectorisable rational approximation for f32 (max error about 1e-7), the exact
+    /// function for f64 (so that f64 gradient checks test the formulas).
+    fn tanh_fast(self) -> Self;
+}
+
+impl Float for f64 {
+    fn from_f64(x: f64) -> Self {
+        x
+    }
+    fn to_f64(self) -> f64 {
+        self
+    }
+    fn tanh_fast(self) -> Self {
+        self.tanh()
+    }
+}
+
+impl Float for f32 {
+    fn from_f64(x: f64) -> Self {
+        x as f32
+    }
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+    #[inline(always)]
+    fn tanh_fast(self) -> Self {
+        fast_tanh_f32(self)
+    }
+}
+
+/// tanh(x) for f32 as a 13/6 rational function on [-7.9, 7.9] (Eigen's `ptanh` coefficients),
+/// clamped outside; branch-free, so loops over it vectorise.
+#[inline(always)]
+pub fn fast_tanh_f32(x: f32) -> f32 {
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let p = x2 * (x2 * (x2 * (x2 * (x2 * (x2 * -2.760_768_5e-16 + 2.000_187_9e-13) + -8.604_671_5e-11) + 5.122_297_3e-8) + 1.485_722_4e-5) + 6.372_619_3e-4) + 4.893_524_6e-3;
+    let q = x2 * (x2 * (x2 * 1.198_258_4e-6 + 1.185_347_1e-4) + 2.268_434_7e-3) + 4.893_525e-3;
+    (x * p) / q
+}
+
+/// Parameters and gradients of a model, flat.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Params<T> {
+    pub values: Vec<T>,
+    pub grads: Vec<T>,
+}
+
+impl<T: Float> Params<T> {
+    pub fn new() -> Params<T> {
+        Params { values: Vec::new(), grads: Vec::new() }
+    }
+    /// Reserves `n` parameters and returns their offset.
+    pub fn alloc(&mut self, n: usize) -> usize {
+        let at = self.values.len();
+        self.values.resize(at + n, T::zero());
+        self.grads.resize(at + n, T::zero());
+        at
+    }
+    pub fn len(&self) -> usize {
+        self.values.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.values.is_empty()
+    }
+    pub fn zero_grad(&mut self) {
+        self.grads.iter_mut().for_each(|g| *g = T::zero());
+    }
+    /// Global L2 norm of the gradients.
+    pub fn grad_norm(&self) -> T {
+        self.grads.iter().fold(T::zero(), |a, &g| a + g * g).sqrt()
+    }
+    /// Polyak averaging of a target copy: `self = tau * online + (1 - tau) * self`.
+    pub fn polyak_from(&mut self, online: &Params<T>, tau: T) {
+        assert_eq!(self.values.len(), online.values.len(), "target and online models differ in size");
+        for (t, &o) in self.values.iter_mut().zip(&online.values) {
+            *t = tau * o + (T::one() - tau) * *t;
+        }
+    }
+}
+
+impl<T: Float> Default for Params<T> {
+    fn default() -> Self {
+        Params::new()
+    }
+}
+
+/// A `[rows x cols]` column-major view of `data`.
+pub fn mat<T>(data: &[T], rows: usize, cols: usize) -> MatRef<'_, T> {
+    MatRef::from_column_major_slice(&data[..rows * cols], rows, cols)
+}
+
+/// A mutable `[rows x cols]` column-major view of `data`.
+pub fn mat_mut<T>(data: &mut [T], rows: usize, cols: usize) -> MatMut<'_, T> {
+    MatMut::from_column_major_slice_mut(&mut data[..rows * cols], rows, cols)
+}
+
+/// PyTorch's default init for a linear layer: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+pub fn uniform_init<T: Float>(out: &mut [T], fan_in: usize, rng: &mut Rng) {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    for v in out.iter_mut() {
+        *v = T::from_f64(rng.uniform(-bound, bound));
+    }
+}

@@ -1,0 +1,236 @@
+//! The network core: finite-difference gradient checks in f64, the fast tanh, learning a
+//! regression, Adam's clipping, Polyak copies and bitwise determinism.
+
+use learner::nn::activation::Activation;
+use learner::nn::adam::{Adam, AdamConfig};
+use learner::nn::layer_norm::LayerNorm;
+use learner::nn::linear::Linear;
+use learner::nn::loss::mse;
+use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
+use learner::nn::{fast_tanh_f32, Params};
+use sim_workers::rng::Rng;
+
+fn randn(n: usize, rng: &mut Rng) -> Vec<f64> {
+    (0..n).map(|_| rng.normal()).collect()
+}
+
+/// Relative error as in cs231n: |a - n| / max(|a| + |n|, 1e-8), worst over all entries.
+fn worst_relative_error(analytic: &[f64], numeric: &[f64]) -> f64 {
+    analytic.iter().zip(numeric).map(|(&a, &n)| (a - n).abs() / (a.abs() + n.abs()).max(1e-8)).fold(0.0, f64::max)
+}
+
+/// Checks d(sum(r * f(p, x)))/dp and /dx by central differences. `f` writes its output; `b`
+/// runs the backward pass with upstream gradient r, accumulating dp into grads and writing dx.
+fn check(
+    params: &mut Params<f64>,
+    x: &mut [f64],
+    out_len: usize,
+    f: &dyn Fn(&[f64], &[f64], &mut [f64]),
+    b: &dyn Fn(&[f64], &mut [f64], &[f64], &[f64], &mut [f64]),
+    what: &str,
+) {
+    let mut rng = Rng::new(99);
+    let r = randn(out_len, &mut rng);
+    let loss = |p: &[f64], x: &[f64]| {
+        let mut y = vec![0.0; out_len];
+        f(p, x, &mut y);
+        y.iter().zip(&r).map(|(a, b)| a * b).sum::<f64>()
+    };
+    params.zero_grad();
+    let mut dx = vec![0.0; x.len()];
+    let values = params.values.clone();
+    b(&values, &mut params.grads, x, &r, &mut dx);
+    let h = 1e-6;
+    let mut num_p = vec![0.0; params.len()];
+    for i in 0..params.len() {
+        let mut p = params.values.clone();
+        p[i] += h;
+        let up = loss(&p, x);
+        p[i] -= 2.0 * h;
+        num_p[i] = (up - loss(&p, x)) / (2.0 * h);
+    }
+    let mut num_x = vec![0.0; x.len()];
+    for i in 0..x.len() {
+        let keep = x[i];
+        x[i] = keep + h;
+        let up = loss(&params.values, x);
+        x[i] = keep - h;
+        num_x[i] = (up - loss(&params.values, x)) / (2.0 * h);
+        x[i] = keep;
+    }
+    let ep = worst_relative_error(&params.grads, &num_p);
+    let ex = worst_relative_error(&dx, &num_x);
+    assert!(ep < 1e-5 && ex < 1e-5, "{what}: worst relative error params {ep:e}, inputs {ex:e}");
+}
+
+#[test]
+fn linear_gradients() {
+    let mut rng = Rng::new(1);
+    let mut params = Params::<f64>::new();
+    let lin = Linear::new(&mut params, 5, 3, &mut rng);
+    let batch = 4;
+    let mut x = randn(5 * batch, &mut rng);
+    let l = lin.clone();
+    check(&mut params, &mut x, 3 * batch, &|p, x, y| l.forward(p, x, batch, y), &|p, g, x, dy, dx| lin.backward(p, g, x, dy, batch, Some(dx)), "linear");
+}
+
+#[test]
+fn activation_gradients() {
+    let mut rng = Rng::new(2);
+    for act in [Activation::Gelu, Activation::Relu] {
+        // Keep ReLU inputs away from its kink.
+        let mut x: Vec<f64> = randn(12, &mut rng).into_iter().map(|v| if v.abs() < 0.05 { v + 0.2 } else { v }).collect();
+        let mut params = Params::<f64>::new();
+        check(&mut params, &mut x, 12, &|_, x, y| act.forward(x, y), &|_, _, x, dy, dx| act.backward(x, dy, dx), &format!("{act:?}"));
+    }
+}
+
+#[test]
+fn layer_norm_gradients() {
+    let mut rng = Rng::new(3);
+    let mut params = Params::<f64>::new();
+    let ln = LayerNorm::new(&mut params, 6);
+    // Non-trivial gamma and beta.
+    for v in params.values.iter_mut() {
+        *v += 0.3 * rng.normal();
+    }
+    let batch = 3;
+    let mut x = randn(6 * batch, &mut rng);
+    let l = ln.clone();
+    check(&mut params, &mut x, 6 * batch, &|p, x, y| l.forward(p, x, batch, y), &|p, g, x, dy, dx| ln.backward(p, g, x, dy, batch, dx), "layer norm");
+}
+
+#[test]
+fn mse_gradient() {
+    let mut rng = Rng::new(4);
+    let target = randn(10, &mut rng);
+    let mut x = randn(10, &mut rng);
+    let mut params = Params::<f64>::new();
+    let t2 = target.clone();
+    // Output = the loss itself (1 value).
+    check(
+        &mut params,
+        &mut x,
+        1,
+        &|_, x, y| {
+            let mut g = vec![0.0; x.len()];
+            y[0] = mse(x, &t2, &mut g);
+        },
+        &|_, _, x, dy, dx| {
+            mse(x, &target, dx);
+            dx.iter_mut().for_each(|d| *d *= dy[0]);
+        },
+        "mse",
+    );
+}
+
+#[test]
+fn mlp_gradients() {
+    for (act, ln) in [(Activation::Gelu, true), (Activation::Relu, false), (Activation::Gelu, false)] {
+        let mut rng = Rng::new(5);
+        let mut params = Params::<f64>::new();
+        let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![4, 7, 6, 3], activation: act, layer_norm: ln }, &mut rng);
+        assert_eq!(mlp.num_params(), params.len());
+        let batch = 5;
+        let mut x = randn(4 * batch, &mut rng);
+        let cache = std::cell::RefCell::new(MlpCache::default());
+        let m = mlp.clone();
+        check(
+            &mut params,
+            &mut x,
+            3 * batch,
+            &|p, x, y| y.copy_from_slice(m.forward(p, x, batch, &mut cache.borrow_mut())),
+            &|p, g, x, dy, dx| {
+                let mut c = MlpCache::default();
+                mlp.forward(p, x, batch, &mut c);
+                mlp.backward(p, g, x, batch, &mut c, dy, Some(dx));
+            },
+            &format!("mlp {act:?} layer_norm={ln}"),
+        );
+    }
+}
+
+#[test]
+fn fast_tanh_is_accurate() {
+    let mut worst = 0.0f64;
+    for k in -200_000..=200_000 {
+        let x = k as f32 * 5e-5;
+        worst = worst.max((fast_tanh_f32(x) as f64 - (x as f64).tanh()).abs());
+    }
+    for x in [-30.0f32, -9.0, 9.0, 30.0] {
+        worst = worst.max((fast_tanh_f32(x) as f64 - (x as f64).tanh()).abs());
+    }
+    assert!(worst < 5e-7, "worst error {worst:e}");
+}
+
+fn regression_data(n: usize, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+    let x: Vec<f32> = (0..2 * n).map(|_| rng.uniform(-2.0, 2.0) as f32).collect();
+    let y: Vec<f32> = x.chunks_exact(2).map(|p| p[0].sin() + 0.5 * p[1] * p[1]).collect();
+    (x, y)
+}
+
+fn train(seed: u64, steps: usize) -> (Params<f32>, f32) {
+    let mut rng = Rng::new(seed);
+    let mut params = Params::<f32>::new();
+    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![2, 64, 64, 1], activation: Activation::Gelu, layer_norm: true }, &mut rng);
+    let mut opt = Adam::new(AdamConfig { lr: 3e-3, ..Default::default() }, &params);
+    let (x, y) = regression_data(256, &mut rng);
+    let mut cache = MlpCache::default();
+    let mut grad = vec![0.0f32; 256];
+    let mut loss = f32::NAN;
+    for _ in 0..steps {
+        params.zero_grad();
+        let out = mlp.forward(&params.values, &x, 256, &mut cache);
+        loss = mse(out, &y, &mut grad);
+        let values = params.values.clone();
+        mlp.backward(&values, &mut params.grads, &x, 256, &mut cache, &grad, None);
+        opt.step(&mut params);
+    }
+    (params, loss)
+}
+
+#[test]
+fn an_mlp_fits_a_small_regression() {
+    let (_, first) = train(0, 1);
+    let (_, last) = train(0, 1500);
+    assert!(first > 0.3, "initial loss {first}");
+    assert!(last < 0.01, "loss after 1500 steps {last}");
+}
+
+#[test]
+fn same_seed_same_parameters_bit_for_bit() {
+    let (a, _) = train(7, 50);
+    let (b, _) = train(7, 50);
+    let (c, _) = train(8, 50);
+    assert!(a.values.iter().zip(&b.values).all(|(x, y)| x.to_bits() == y.to_bits()));
+    assert_ne!(a.values, c.values);
+}
+
+#[test]
+fn adam_clips_the_global_norm_and_polyak_averages() {
+    let mut p = Params::<f64>::new();
+    p.alloc(2);
+    p.grads.copy_from_slice(&[30.0, 40.0]); // norm 50
+    let mut clipped = Adam::new(AdamConfig { lr: 0.1, clip_norm: Some(5.0), ..Default::default() }, &p);
+    let mut q = p.clone();
+    clipped.step(&mut p);
+    // Adam's first step moves each parameter by lr * sign(g) whatever the scale (up to eps).
+    assert!((p.values[0] + 0.1).abs() < 1e-6 && (p.values[1] + 0.1).abs() < 1e-6, "{:?}", p.values);
+    let mut plain = Adam::new(AdamConfig { lr: 0.1, ..Default::default() }, &q);
+    plain.step(&mut q);
+    assert!((q.values[0] - p.values[0]).abs() < 1e-6);
+    // The second step differs: clipped first moments are 10x smaller than unclipped ones.
+    p.grads.copy_from_slice(&[-3.0, -4.0]);
+    q.grads.copy_from_slice(&[-3.0, -4.0]);
+    clipped.step(&mut p);
+    plain.step(&mut q);
+    assert!((p.values[0] - q.values[0]).abs() > 1e-3, "{:?} vs {:?}", p.values, q.values);
+
+    let mut target = Params::<f64>::new();
+    target.alloc(2);
+    let mut online = Params::<f64>::new();
+    online.alloc(2);
+    online.values.copy_from_slice(&[1.0, -2.0]);
+    target.polyak_from(&online, 0.005);
+    assert_eq!(target.values, vec![0.005, -0.01]);
+}
