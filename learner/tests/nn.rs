@@ -234,3 +234,79 @@ fn adam_clips_the_global_norm_and_polyak_averages() {
     target.polyak_from(&online, 0.005);
     assert_eq!(target.values, vec![0.005, -0.01]);
 }
+
+#[test]
+fn checkpoints_round_trip_and_refuse_mismatches() {
+    use learner::nn::checkpoint::{expect_tensors, from_bytes, to_bytes};
+    let mut rng = Rng::new(11);
+    let mut params = Params::<f32>::new();
+    let cfg = MlpConfig { widths: vec![3, 5, 2], activation: Activation::Gelu, layer_norm: true };
+    let mlp = Mlp::new(&mut params, cfg.clone(), &mut rng);
+    let config = serde_json::json!({"widths": [3, 5, 2], "activation": "gelu", "layer_norm": true});
+    let bytes = to_bytes(&mlp.tensors(&params.values, "value"), &config);
+    let (tensors, back_config) = from_bytes(&bytes).unwrap();
+    assert_eq!(back_config, config);
+    assert_eq!(tensors[0].name, "value.layers.0.weight");
+    assert_eq!(tensors[0].shape, vec![5, 3]);
+    let named = expect_tensors(tensors, &mlp.tensor_shapes("value")).unwrap();
+    let mut loaded = Params::<f32>::new();
+    let mlp2 = Mlp::new(&mut loaded, cfg.clone(), &mut Rng::new(12));
+    assert_ne!(loaded.values, params.values);
+    mlp2.load_tensors(&mut loaded.values, &named, "value");
+    assert_eq!(loaded.values, params.values);
+    // Same outputs.
+    let x = [0.1f32, -0.4, 0.9, 1.0, 0.0, -1.0];
+    let (mut c1, mut c2) = (MlpCache::default(), MlpCache::default());
+    assert_eq!(mlp.forward(&params.values, &x, 2, &mut c1), mlp2.forward(&loaded.values, &x, 2, &mut c2));
+
+    // Truncated: cut in the data, cut in the header.
+    let e = from_bytes(&bytes[..bytes.len() - 4]).unwrap_err().to_string();
+    assert!(e.contains("truncated") && e.contains("runs past the end"), "{e}");
+    let e = from_bytes(&bytes[..20]).unwrap_err().to_string();
+    assert!(e.contains("truncated"), "{e}");
+    // A model of another shape refuses the tensors, naming the first that differs.
+    let mut other = Params::<f32>::new();
+    let wide = Mlp::new(&mut other, MlpConfig { widths: vec![3, 6, 2], ..cfg }, &mut rng);
+    let (tensors, _) = from_bytes(&bytes).unwrap();
+    let e = expect_tensors(tensors, &wide.tensor_shapes("value")).unwrap_err().to_string();
+    assert!(e.contains("value.layers.0.weight") && e.contains("[5, 3]") && e.contains("[6, 3]"), "{e}");
+    let (tensors, _) = from_bytes(&bytes).unwrap();
+    let e = expect_tensors(tensors, &mlp.tensor_shapes("policy")).unwrap_err().to_string();
+    assert!(e.contains("policy.layers.0.weight") && e.contains("missing"), "{e}");
+}
+
+/// safetensors' own reader loads qphil checkpoints (`safetensors.numpy`, the same parser as
+/// `safetensors.torch.load_file`). Needs a Python with safetensors and NumPy in QPHIL_PYTHON
+/// (else python3); .ci/run provides one. Without one the test says so and checks nothing more.
+#[test]
+fn safetensors_reads_qphil_checkpoints() {
+    let python = std::env::var("QPHIL_PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok = std::process::Command::new(&python).args(["-c", "import safetensors.numpy"]).output().map(|o| o.status.success()).unwrap_or(false);
+    if !ok {
+        eprintln!("safetensors_reads_qphil_checkpoints: no safetensors in `{python}`, skipped (set QPHIL_PYTHON)");
+        return;
+    }
+    let mut params = Params::<f32>::new();
+    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![3, 4, 2], activation: Activation::Relu, layer_norm: true }, &mut Rng::new(1));
+    let bytes = learner::nn::checkpoint::to_bytes(&mlp.tensors(&params.values, "m"), &serde_json::json!({"widths": [3, 4, 2]}));
+    let f = std::env::temp_dir().join(format!("qphil-st-{}.safetensors", std::process::id()));
+    std::fs::write(&f, &bytes).unwrap();
+    let script = r#"
+import json, sys
+from safetensors import safe_open
+from safetensors.numpy import load_file
+t = load_file(sys.argv[1])
+with safe_open(sys.argv[1], framework="np") as f:
+    meta = f.metadata()
+print(json.dumps({"shapes": {k: list(v.shape) for k, v in t.items()}, "w00": float(t["m.layers.0.weight"][0, 1]), "config": json.loads(meta["config"])}))
+"#;
+    let o = std::process::Command::new(&python).arg("-c").arg(script).arg(&f).output().unwrap();
+    std::fs::remove_file(&f).unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["shapes"]["m.layers.0.weight"], serde_json::json!([4, 3]));
+    assert_eq!(v["shapes"]["m.norms.0.bias"], serde_json::json!([4]));
+    assert_eq!(v["config"]["widths"], serde_json::json!([3, 4, 2]));
+    // Row 0, column 1 of PyTorch's [out, in] weight is W(0, 1): in the flat column-major buffer at 1 * out + 0.
+    assert_eq!(v["w00"].as_f64().unwrap() as f32, params.values[4]);
+}

@@ -11,6 +11,7 @@
 
 pub mod activation;
 pub mod adam;
+pub mod checkpoint;
 pub mod layer_norm;
 pub mod linear;
 pub mod loss;
