@@ -1,5 +1,5 @@
-//! Multi-layer perceptron: Linear -> [LayerNorm] -> activation for each hidden layer, then a
-//! final Linear (OGBench's MLP layout).
+//! Multi-layer perceptron: Linear -> activation -> [LayerNorm] for each hidden layer, then a
+//! final Linear (OGBench's `MLP` layout, and the PyTorch peer's).
 
 use sim_workers::rng::Rng;
 
@@ -29,7 +29,7 @@ pub struct Mlp {
 #[derive(Clone, Debug, Default)]
 pub struct MlpCache<T> {
     batch: usize,
-    /// Per hidden layer: linear output, normalised output (if LayerNorm), activation output.
+    /// Per hidden layer: linear output, activation output, normalised output (with LayerNorm).
     pre: Vec<Vec<T>>,
     normed: Vec<Vec<T>>,
     act: Vec<Vec<T>>,
@@ -87,18 +87,25 @@ impl Mlp {
         assert_eq!(x.len(), self.inputs() * batch, "MLP input: expected {} x {batch} values", self.inputs());
         self.ensure(cache, batch);
         let h = self.hidden();
+        let ln = self.config.layer_norm;
         let MlpCache { pre, normed, act, out, .. } = cache;
         for k in 0..h {
-            let input: &[T] = if k == 0 { x } else { &act[k - 1] };
+            let input: &[T] = match (k, ln) {
+                (0, _) => x,
+                (_, true) => &normed[k - 1],
+                (_, false) => &act[k - 1],
+            };
             self.linears[k].forward(params, input, batch, &mut pre[k]);
-            if self.config.layer_norm {
-                self.norms[k].forward(params, &pre[k], batch, &mut normed[k]);
-                self.config.activation.forward(&normed[k], &mut act[k]);
-            } else {
-                self.config.activation.forward(&pre[k], &mut act[k]);
+            self.config.activation.forward(&pre[k], &mut act[k]);
+            if ln {
+                self.norms[k].forward(params, &act[k], batch, &mut normed[k]);
             }
         }
-        let input: &[T] = if h == 0 { x } else { &act[h - 1] };
+        let input: &[T] = match (h, ln) {
+            (0, _) => x,
+            (_, true) => &normed[h - 1],
+            (_, false) => &act[h - 1],
+        };
         self.linears[h].forward(params, input, batch, out);
         out
     }
@@ -115,16 +122,21 @@ impl Mlp {
             let n_out = widths[k + 1] * batch;
             let n_in = widths[k] * batch;
             if k < self.hidden() {
-                // Through the activation, then the LayerNorm, into grad_a as d(pre).
-                let src: &[T] = if self.config.layer_norm { &normed[k] } else { &pre[k] };
-                self.config.activation.backward(src, &grad_a[..n_out], &mut grad_b[..n_out]);
+                // grad_a is d(layer output): back through the LayerNorm, then the activation,
+                // into grad_a as d(pre).
                 if self.config.layer_norm {
-                    self.norms[k].backward(params, grads, &pre[k], &grad_b[..n_out], batch, &mut grad_a[..n_out]);
+                    self.norms[k].backward(params, grads, &act[k], &grad_a[..n_out], batch, &mut grad_b[..n_out]);
+                    self.config.activation.backward(&pre[k], &grad_b[..n_out], &mut grad_a[..n_out]);
                 } else {
+                    self.config.activation.backward(&pre[k], &grad_a[..n_out], &mut grad_b[..n_out]);
                     grad_a[..n_out].copy_from_slice(&grad_b[..n_out]);
                 }
             }
-            let input: &[T] = if k == 0 { x } else { &act[k - 1] };
+            let input: &[T] = match (k, self.config.layer_norm) {
+                (0, _) => x,
+                (_, true) => &normed[k - 1],
+                (_, false) => &act[k - 1],
+            };
             if k == 0 {
                 let want = dx.take();
                 self.linears[0].backward(params, grads, input, &grad_a[..n_out], batch, want.map(|d| &mut d[..n_in]));
