@@ -11,7 +11,9 @@
 
 pub mod activation;
 pub mod adam;
+pub mod attention;
 pub mod checkpoint;
+pub mod gpt;
 pub mod layer_norm;
 pub mod linear;
 pub mod loss;
@@ -21,7 +23,7 @@ use faer::{MatMut, MatRef};
 use sim_workers::rng::Rng;
 
 /// The scalar types the networks run in.
-pub trait Float: faer::traits::RealField + num_traits::Float + Copy + Send + Sync + std::fmt::Debug + 'static {
+pub trait Float: faer::traits::RealField + num_traits::Float + Copy + Default + Send + Sync + std::fmt::Debug + 'static {
     fn from_f64(x: f64) -> Self;
     fn to_f64(self) -> f64;
     /// tanh: a vectorisable rational approximation for f32 (max error about 1e-7), the exact
