@@ -122,3 +122,104 @@ impl AntFidelity {
         }
     }
 }
+
+/// `qphil bench nn`: the network core's training steps and inference latency, on the shapes
+/// of `../shared/peers/torch_nn.py` (one thread, median over repetitions).
+pub mod nn {
+    use learner::nn::activation::Activation;
+    use learner::nn::adam::{Adam, AdamConfig};
+    use learner::nn::gpt::{Gpt, GptCache, GptConfig};
+    use learner::nn::loss::{cross_entropy, mse};
+    use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
+    use learner::nn::Params;
+    use sim_workers::rng::Rng;
+    use std::time::Instant;
+
+    fn median_secs(mut f: impl FnMut(), warm: usize, reps: usize) -> f64 {
+        for _ in 0..warm {
+            f();
+        }
+        let mut ts: Vec<f64> = (0..reps)
+            .map(|_| {
+                let t0 = Instant::now();
+                f();
+                t0.elapsed().as_secs_f64()
+            })
+            .collect();
+        ts.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        ts[ts.len() / 2]
+    }
+
+    fn mlp(width: usize, rng: &mut Rng, params: &mut Params<f32>) -> Mlp {
+        Mlp::new(params, MlpConfig { widths: vec![58, width, width, width, 8], activation: Activation::Gelu, layer_norm: true }, rng)
+    }
+
+    /// Median ms of one MLP train step (forward, MSE, backward, Adam).
+    pub fn mlp_train_ms(width: usize, batch: usize) -> f64 {
+        let mut rng = Rng::new(0);
+        let mut params = Params::<f32>::new();
+        let net = mlp(width, &mut rng, &mut params);
+        let mut opt = Adam::new(AdamConfig::default(), &params);
+        let x: Vec<f32> = (0..58 * batch).map(|_| rng.normal() as f32).collect();
+        let y: Vec<f32> = (0..8 * batch).map(|_| rng.normal() as f32).collect();
+        let mut cache = MlpCache::default();
+        let mut grad = vec![0.0f32; 8 * batch];
+        1e3 * median_secs(
+            || {
+                params.zero_grad();
+                let out = net.forward(&params.values, &x, batch, &mut cache);
+                mse(out, &y, &mut grad);
+                let Params { values, grads } = &mut params;
+                net.backward(values, grads, &x, batch, &mut cache, &grad, None);
+                opt.step(&mut params);
+            },
+            3,
+            20,
+        )
+    }
+
+    /// Median us of one MLP 512x3 forward pass at `batch`.
+    pub fn mlp_infer_us(batch: usize) -> f64 {
+        let mut rng = Rng::new(0);
+        let mut params = Params::<f32>::new();
+        let net = mlp(512, &mut rng, &mut params);
+        let x: Vec<f32> = (0..58 * batch).map(|_| rng.normal() as f32).collect();
+        let mut cache = MlpCache::default();
+        1e6 * median_secs(
+            || {
+                std::hint::black_box(net.forward(&params.values, std::hint::black_box(&x), batch, &mut cache));
+            },
+            10,
+            200,
+        )
+    }
+
+    /// Median ms of one GPT train step (2 layers, d 128, 4 heads, vocab 64; AdamW).
+    pub fn gpt_train_ms(batch: usize, ctx: usize) -> f64 {
+        let mut rng = Rng::new(0);
+        let mut params = Params::<f32>::new();
+        let gpt = Gpt::new(&mut params, GptConfig { vocab: 64, context: ctx, dim: 128, heads: 4, layers: 2 }, &mut rng);
+        let mut opt = Adam::new(AdamConfig { weight_decay: 0.01, ..Default::default() }, &params);
+        let seqs: Vec<usize> = (0..batch * (ctx + 1)).map(|_| rng.below(64)).collect();
+        let (mut inputs, mut targets) = (Vec::with_capacity(batch * ctx), Vec::with_capacity(batch * ctx));
+        for b in 0..batch {
+            inputs.extend_from_slice(&seqs[b * (ctx + 1)..b * (ctx + 1) + ctx]);
+            targets.extend_from_slice(&seqs[b * (ctx + 1) + 1..(b + 1) * (ctx + 1)]);
+        }
+        let mut cache = GptCache::default();
+        let mut dlogits = vec![0.0f32; 64 * batch * ctx];
+        1e3 * median_secs(
+            || {
+                params.zero_grad();
+                let logits = gpt.forward(&params.values, &inputs, batch, ctx, &mut cache);
+                let logits = logits.to_vec();
+                cross_entropy(&logits, 64, &targets, &mut dlogits);
+                let Params { values, grads } = &mut params;
+                gpt.backward(values, grads, &inputs, batch, ctx, &mut cache, &dlogits);
+                opt.step(&mut params);
+            },
+            2,
+            10,
+        )
+    }
+}

@@ -168,6 +168,15 @@ enum StyleArg {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// The network core: MLP and GPT train steps, MLP inference latency (one thread).
+    Nn {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        /// Also the larger GPT shape (batch 256 x context 64).
+        #[arg(long)]
+        large_gpt: bool,
+    },
     /// Env steps per second of a batch of envs under random actions (one thread).
     Sim {
         #[command(flatten)]
@@ -276,6 +285,27 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Dataset { command: DatasetCommand::Info { file, json } } => dataset_info(&file, json),
+        Command::Bench { command: BenchCommand::Nn { json: as_json, large_gpt } } => {
+            use qphil::bench::nn;
+            let mut r = serde_json::Map::new();
+            r.insert("threads".into(), json!(1));
+            r.insert("mlp_512x3_b1024_train_ms".into(), json!(nn::mlp_train_ms(512, 1024)));
+            r.insert("mlp_256x3_b256_train_ms".into(), json!(nn::mlp_train_ms(256, 256)));
+            r.insert("mlp_512x3_b1_infer_us".into(), json!(nn::mlp_infer_us(1)));
+            r.insert("mlp_512x3_b64_infer_us".into(), json!(nn::mlp_infer_us(64)));
+            r.insert("gpt_2l_d128_b64_ctx32_train_ms".into(), json!(nn::gpt_train_ms(64, 32)));
+            if large_gpt {
+                r.insert("gpt_2l_d128_b256_ctx64_train_ms".into(), json!(nn::gpt_train_ms(256, 64)));
+            }
+            if as_json {
+                println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(r))?);
+            } else {
+                for (k, v) in r {
+                    println!("{k:<34} {v}");
+                }
+            }
+            Ok(())
+        }
         Command::Bench { command: BenchCommand::Sim { env, envs, steps, solver_iterations, no_merge_walls, seed, json } } => {
             let mut spec = env.spec()?;
             if let Some(n) = solver_iterations {

@@ -310,3 +310,23 @@ print(json.dumps({"shapes": {k: list(v.shape) for k, v in t.items()}, "w00": flo
     // Row 0, column 1 of PyTorch's [out, in] weight is W(0, 1): in the flat column-major buffer at 1 * out + 0.
     assert_eq!(v["w00"].as_f64().unwrap() as f32, params.values[4]);
 }
+
+#[test]
+fn an_ensemble_has_independent_members() {
+    use learner::nn::mlp::Ensemble;
+    let mut rng = Rng::new(21);
+    let mut params = Params::<f64>::new();
+    let cfg = MlpConfig { widths: vec![3, 8, 1], activation: Activation::Gelu, layer_norm: true };
+    let ens = Ensemble::new(&mut params, cfg, 2, &mut rng);
+    let per = ens.members[0].num_params();
+    assert_eq!(params.len(), 2 * per);
+    let x = [0.5, -0.2, 0.1, 1.0, 0.3, -0.7];
+    let mut caches = Vec::new();
+    let outs: Vec<Vec<f64>> = ens.forward(&params.values, &x, 2, &mut caches).into_iter().map(|o| o.to_vec()).collect();
+    assert_ne!(outs[0], outs[1], "members share weights");
+    // Member 1's backward touches only member 1's parameters.
+    let values = params.values.clone();
+    ens.backward_member(1, &values, &mut params.grads, &x, 2, &mut caches, &[1.0, 1.0]);
+    assert!(params.grads[..per].iter().all(|&g| g == 0.0));
+    assert!(params.grads[per..].iter().any(|&g| g != 0.0));
+}

@@ -191,7 +191,7 @@ impl Gpt {
             h: vec![T::zero(); d * batch],
             a: vec![T::zero(); d * batch],
             f: vec![T::zero(); 4 * d * batch],
-            scratch: Vec::new(),
+            scratch: Vec::with_capacity(4 * d * batch + self.config.context),
             logits: vec![T::zero(); self.config.vocab * batch],
         }
     }

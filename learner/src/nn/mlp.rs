@@ -199,3 +199,27 @@ impl Mlp {
         }
     }
 }
+
+/// An ensemble of identical MLPs in one parameter buffer (IQL's twin value heads): each member
+/// has its own weights and initialisation; forward gives each member's output.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Ensemble {
+    pub members: Vec<Mlp>,
+}
+
+impl Ensemble {
+    pub fn new<T: Float>(params: &mut Params<T>, config: MlpConfig, members: usize, rng: &mut Rng) -> Ensemble {
+        Ensemble { members: (0..members).map(|_| Mlp::new(params, config.clone(), rng)).collect() }
+    }
+
+    /// Forward of every member on the same input; `caches` holds one cache per member.
+    pub fn forward<'c, T: Float>(&self, params: &[T], x: &[T], batch: usize, caches: &'c mut Vec<MlpCache<T>>) -> Vec<&'c [T]> {
+        caches.resize_with(self.members.len(), MlpCache::default);
+        self.members.iter().zip(caches.iter_mut()).map(|(m, c)| m.forward(params, x, batch, c)).collect()
+    }
+
+    /// Backward of member `k` (its cache from the last forward) with upstream gradient `dout`.
+    pub fn backward_member<T: Float>(&self, k: usize, params: &[T], grads: &mut [T], x: &[T], batch: usize, caches: &mut [MlpCache<T>], dout: &[T]) {
+        self.members[k].backward(params, grads, x, batch, &mut caches[k], dout, None);
+    }
+}
