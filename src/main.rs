@@ -12,7 +12,7 @@ use sim_workers::ant::Physics;
 use sim_workers::maze::{Maze, BUILTIN_MAZES};
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::dataset::Dataset;
-use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
+use sim_workers::{sample_tasks, EnvSpec, TaskSet};
 
 #[derive(Parser)]
 #[command(name = "qphil", version, about = "Offline goal-conditioned RL for long-range navigation (QPHIL) on a rapier AntMaze")]
@@ -23,8 +23,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// The small built-in default job: random-action episodes of the ant and the point mass
-    /// on the medium maze, timed and drawn.
+    /// The small built-in default job on the medium maze: a point-mass dataset from the noisy
+    /// expert with its coverage map, and the expert evaluated on point mass and ant.
     Demo {
         /// Output folder.
         #[arg(long, default_value = "qphil-demo")]
@@ -541,53 +541,56 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<
     Ok(())
 }
 
-/// Random-action episodes on the medium maze for both embodiments: speed and a picture.
+/// The small default job, on the medium maze: collect a point-mass dataset with the noisy
+/// expert and draw its coverage, then evaluate the noise-free expert over 1,000 random pairs
+/// (point mass) and OGBench's 5 tasks (ant), writing results and pictures.
 fn demo(out: &Path, seed: u64) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut summary = Vec::new();
-    for env in ["antmaze-medium", "pointmaze-medium"] {
+    let t0 = std::time::Instant::now();
+    let point = EnvSpec::parse("pointmaze-medium", None, None).map_err(anyhow::Error::msg)?;
+    let cfg = CollectConfig { style: Style::Diverse, episodes: 100, steps: 1001, noise: 0.2, seed };
+    let data = collect(&point, &cfg, default_jobs(), &|_, _| {}).map_err(anyhow::Error::msg)?;
+    let npz = out.join("pointmaze-medium-diverse.npz");
+    let bytes = data.to_npz_bytes();
+    qphil::write_atomically(&npz, |w| Ok(std::io::Write::write_all(w, &bytes)?))?;
+    let mut pic = Picture::of_maze(&point.maze);
+    pic.heat_map(&point.maze, (0..data.len()).map(|r| [data.observation(r)[0] as f64, data.observation(r)[1] as f64]));
+    let coverage = out.join("pointmaze-medium-coverage.png");
+    pic.save(&coverage)?;
+    println!("collected {} transitions ({} episodes, noise 0.2) into {}; coverage in {}", data.len(), cfg.episodes, npz.display(), coverage.display());
+
+    let mut summary = vec![json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string()})];
+    for (env, set) in [("pointmaze-medium", TaskSet::Random { count: 1000 }), ("antmaze-medium", TaskSet::Ogbench { episodes: 2 })] {
         let spec = Arc::new(EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?);
-        let envs = 4;
-        let steps = 300;
-        let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: envs }, seed).map_err(anyhow::Error::msg)?;
-        let mut batch = EnvBatch::new(spec.clone(), envs);
-        let (od, ad) = (spec.obs_dim(), spec.act_dim());
-        let mut obs = vec![0.0f32; envs * od];
-        let mut status = vec![Default::default(); envs];
-        for (i, t) in tasks.iter().enumerate() {
-            batch.reset(i, *t, &mut obs)?;
-        }
-        let mut paths: Vec<Vec<[f64; 2]>> = (0..envs).map(|i| vec![[obs[i * od] as f64, obs[i * od + 1] as f64]]).collect();
-        let mut rng = sim_workers::rng::Rng::new(seed);
-        let mut actions = vec![0.0f32; envs * ad];
-        let t0 = std::time::Instant::now();
-        for _ in 0..steps {
-            // Random actions, held for 10 steps at a time so the point mass wanders.
-            for a in actions.iter_mut() {
-                if rng.below(10) == 0 {
-                    *a = rng.uniform(-1.0, 1.0) as f32;
-                }
-            }
-            batch.step(&actions, &mut obs, &mut status)?;
-            for (i, p) in paths.iter_mut().enumerate() {
-                if batch.env(i).status().is_active() {
-                    p.push([obs[i * od] as f64, obs[i * od + 1] as f64]);
-                }
-            }
-        }
-        let secs = t0.elapsed().as_secs_f64();
+        let tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
+        let t = std::time::Instant::now();
+        let results = qphil::eval::evaluate(spec.clone(), &tasks, default_jobs(), 16, |s, n| qphil::eval::ExpertPolicy::new(s, n), false);
+        let report = qphil::eval::Report::new(&spec, "expert", &set_name(set), seed, results, t.elapsed().as_secs_f64());
+        let json_path = out.join(format!("{env}-expert.json"));
+        qphil::write_atomically(&json_path, |w| Ok(serde_json::to_writer_pretty(w, &report)?))?;
         let mut pic = Picture::of_maze(&spec.maze);
-        for (k, p) in paths.iter().enumerate() {
-            pic.trajectory(p, k);
+        for e in &report.episodes {
+            let end = [e.final_position[0] as f64, e.final_position[1] as f64];
+            pic.line(e.start, end, if e.success { [44, 160, 44] } else { [214, 39, 40] });
+            pic.dot(e.goal, 2.0, [0, 0, 0]);
         }
-        let png = out.join(format!("{env}.png"));
+        let png = out.join(format!("{env}-expert.png"));
         pic.save(&png)?;
-        let rate = (envs * steps) as f64 / secs;
-        println!("{env}: {envs} envs x {steps} random-action steps, {rate:.0} env steps/s; drawn in {}", png.display());
-        summary.push(json!({"env": env, "envs": envs, "steps": steps, "env_steps_per_s": rate, "picture": png.display().to_string()}));
+        println!(
+            "{env}: scripted expert {:.1}% success over {} episodes (95% interval {:.1}-{:.1}), median {} steps, {:.0} s; {} and {}",
+            100.0 * report.success_rate,
+            report.episodes.len(),
+            100.0 * report.success_ci95[0],
+            100.0 * report.success_ci95[1],
+            report.median_steps_success.map(|m| m.to_string()).unwrap_or("-".into()),
+            report.wall_seconds,
+            json_path.display(),
+            png.display()
+        );
+        summary.push(json!({"env": env, "tasks": report.tasks, "success_rate": report.success_rate, "results": json_path.display().to_string(), "picture": png.display().to_string()}));
     }
     let path = out.join("summary.json");
     qphil::write_atomically(&path, |w| Ok(serde_json::to_writer_pretty(w, &summary)?))?;
-    println!("wrote {}", path.display());
+    println!("wrote {} ({:.0} s in all)", path.display(), t0.elapsed().as_secs_f64());
     Ok(())
 }
