@@ -170,3 +170,17 @@ fn env_ids_parse_with_clear_errors() {
     assert!(e.contains("connected components"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn expert_waypoints_handle_goals_off_the_free_cells() {
+    use sim_workers::expert::Waypoints;
+    let maze = Arc::new(Maze::named("umaze").unwrap());
+    // Inside the wall cell (2, 1) between the start row and the goal row: walk to the
+    // nearest free cell, here (1, 1) or (3, 1) at equal distance, whichever comes first.
+    let w = Waypoints::new(maze.clone(), [0.0, 4.0]);
+    assert!(w.cells_to_go([0.0, 0.0]).is_some());
+    // Off the grid entirely.
+    let w = Waypoints::new(maze, [100.0, -50.0]);
+    let t = w.target([0.0, 0.0]);
+    assert!(t[0].is_finite() && t[1].is_finite());
+}

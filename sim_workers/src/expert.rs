@@ -25,8 +25,16 @@ pub struct Waypoints {
 }
 
 impl Waypoints {
+    /// Waypoints toward `goal`. A goal outside the free cells (off the grid or inside a wall)
+    /// is walked toward through the free cell whose centre is nearest to it.
     pub fn new(maze: Arc<Maze>, goal: [f64; 2]) -> Waypoints {
-        let goal_cell = maze.cell_of(goal).expect("goal inside the maze");
+        let goal_cell = maze.cell_of(goal).filter(|&c| maze.is_free(c)).unwrap_or_else(|| {
+            let d = |c: &Cell| {
+                let m = Maze::cell_center(*c);
+                (m[0] - goal[0]).powi(2) + (m[1] - goal[1]).powi(2)
+            };
+            maze.free_cells().into_iter().min_by(|a, b| d(a).total_cmp(&d(b))).expect("a maze has free cells")
+        });
         let to_goal = maze.distances_from(goal_cell);
         Waypoints { maze, goal, goal_cell, to_goal }
     }
