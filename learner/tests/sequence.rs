@@ -225,3 +225,20 @@ fn gpt_learns_a_sequence_and_the_cache_matches_the_full_pass() {
         }
     }
 }
+
+#[test]
+fn gpt_checkpoints_round_trip() {
+    use learner::nn::checkpoint::{expect_tensors, from_bytes, to_bytes};
+    let cfg = GptConfig { vocab: 7, context: 5, dim: 8, heads: 2, layers: 2 };
+    let mut a = Params::<f32>::new();
+    let gpt = Gpt::new(&mut a, cfg.clone(), &mut Rng::new(1));
+    let tensors = gpt.tensors(&a.values, "planner");
+    assert_eq!(tensors.iter().map(|t| t.data.len()).sum::<usize>(), a.len(), "every parameter is in the checkpoint once");
+    let bytes = to_bytes(&tensors, &serde_json::json!({"vocab": 7}));
+    let mut b = Params::<f32>::new();
+    let gpt2 = Gpt::new(&mut b, cfg, &mut Rng::new(2));
+    let (t, _) = from_bytes(&bytes).unwrap();
+    let named = expect_tensors(t, &gpt2.tensor_shapes("planner")).unwrap();
+    gpt2.load_tensors(&mut b.values, &named, "planner");
+    assert_eq!(a.values, b.values);
+}

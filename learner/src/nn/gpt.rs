@@ -231,3 +231,59 @@ impl Gpt {
         &dec.logits
     }
 }
+
+/// Checkpoint names: `PREFIX.tok.weight` [vocab, d] and `PREFIX.pos.weight` [context, d]
+/// (one row per token or position, PyTorch's `nn.Embedding` layout: the flat buffer's
+/// columns), `PREFIX.blocks.I.{ln1, attn.qkv, attn.proj, ln2, fc, out}`, `PREFIX.ln_f`,
+/// `PREFIX.head`, with the Linear and LayerNorm layouts.
+impl Gpt {
+    fn parts(&self, prefix: &str) -> (Vec<(String, &Linear)>, Vec<(String, &LayerNorm)>) {
+        let mut lin = Vec::new();
+        let mut ln = Vec::new();
+        for (i, b) in self.blocks.iter().enumerate() {
+            let p = format!("{prefix}.blocks.{i}");
+            ln.push((format!("{p}.ln1"), &b.ln1));
+            lin.push((format!("{p}.attn.qkv"), &b.attn.qkv));
+            lin.push((format!("{p}.attn.proj"), &b.attn.proj));
+            ln.push((format!("{p}.ln2"), &b.ln2));
+            lin.push((format!("{p}.fc"), &b.fc));
+            lin.push((format!("{p}.out"), &b.out));
+        }
+        ln.push((format!("{prefix}.ln_f"), &self.ln_f));
+        lin.push((format!("{prefix}.head"), &self.head));
+        (lin, ln)
+    }
+
+    pub fn tensor_shapes(&self, prefix: &str) -> Vec<(String, Vec<usize>)> {
+        let d = self.config.dim;
+        let mut v = vec![(format!("{prefix}.tok.weight"), vec![self.config.vocab, d]), (format!("{prefix}.pos.weight"), vec![self.config.context, d])];
+        let (lin, ln) = self.parts(prefix);
+        v.extend(lin.iter().flat_map(|(n, l)| l.tensor_shapes(n)));
+        v.extend(ln.iter().flat_map(|(n, l)| l.tensor_shapes(n)));
+        v
+    }
+
+    pub fn tensors(&self, params: &[f32], prefix: &str) -> Vec<super::checkpoint::Tensor> {
+        let d = self.config.dim;
+        let emb = |e: &Embedding, name: &str| super::checkpoint::Tensor { name: name.into(), shape: vec![e.vocab, d], data: params[e.offset..e.offset + e.vocab * d].to_vec() };
+        let mut v = vec![emb(&self.tok, &format!("{prefix}.tok.weight")), emb(&self.pos, &format!("{prefix}.pos.weight"))];
+        let (lin, ln) = self.parts(prefix);
+        v.extend(lin.iter().flat_map(|(n, l)| l.tensors(params, n)));
+        v.extend(ln.iter().flat_map(|(n, l)| l.tensors(params, n)));
+        v
+    }
+
+    pub fn load_tensors(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, prefix: &str) {
+        let d = self.config.dim;
+        for (e, name) in [(&self.tok, format!("{prefix}.tok.weight")), (&self.pos, format!("{prefix}.pos.weight"))] {
+            params[e.offset..e.offset + e.vocab * d].copy_from_slice(&tensors[&name].data);
+        }
+        let (lin, ln) = self.parts(prefix);
+        for (n, l) in lin {
+            l.load(params, tensors, &n);
+        }
+        for (n, l) in ln {
+            l.load(params, tensors, &n);
+        }
+    }
+}

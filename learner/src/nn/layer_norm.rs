@@ -69,3 +69,24 @@ impl LayerNorm {
         }
     }
 }
+
+/// Checkpoint layout: `NAME.weight` (gamma) and `NAME.bias` (beta), [features].
+impl LayerNorm {
+    pub fn tensor_shapes(&self, name: &str) -> Vec<(String, Vec<usize>)> {
+        vec![(format!("{name}.weight"), vec![self.features]), (format!("{name}.bias"), vec![self.features])]
+    }
+
+    pub fn tensors(&self, params: &[f32], name: &str) -> Vec<super::checkpoint::Tensor> {
+        let f = self.features;
+        vec![
+            super::checkpoint::Tensor { name: format!("{name}.weight"), shape: vec![f], data: params[self.offset..self.offset + f].to_vec() },
+            super::checkpoint::Tensor { name: format!("{name}.bias"), shape: vec![f], data: params[self.offset + f..self.offset + 2 * f].to_vec() },
+        ]
+    }
+
+    pub fn load(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, name: &str) {
+        let f = self.features;
+        params[self.offset..self.offset + f].copy_from_slice(&tensors[&format!("{name}.weight")].data);
+        params[self.offset + f..self.offset + 2 * f].copy_from_slice(&tensors[&format!("{name}.bias")].data);
+    }
+}

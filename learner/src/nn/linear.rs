@@ -60,3 +60,33 @@ impl Linear {
         }
     }
 }
+
+/// Checkpoint layout, PyTorch's: `NAME.weight` [out, in] row-major (the transpose of the
+/// flat buffer's column-major W) and `NAME.bias` [out].
+impl Linear {
+    pub fn tensor_shapes(&self, name: &str) -> Vec<(String, Vec<usize>)> {
+        vec![(format!("{name}.weight"), vec![self.outputs, self.inputs]), (format!("{name}.bias"), vec![self.outputs])]
+    }
+
+    pub fn tensors(&self, params: &[f32], name: &str) -> Vec<super::checkpoint::Tensor> {
+        let w = &params[self.offset..self.offset + self.inputs * self.outputs];
+        let weight = (0..self.outputs).flat_map(|o| (0..self.inputs).map(move |i| w[i * self.outputs + o])).collect();
+        let bias = params[self.offset + self.inputs * self.outputs..self.offset + self.num_params()].to_vec();
+        let [ws, bs] = [vec![self.outputs, self.inputs], vec![self.outputs]];
+        vec![
+            super::checkpoint::Tensor { name: format!("{name}.weight"), shape: ws, data: weight },
+            super::checkpoint::Tensor { name: format!("{name}.bias"), shape: bs, data: bias },
+        ]
+    }
+
+    /// Loads tensors already checked by `checkpoint::expect_tensors`.
+    pub fn load(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, name: &str) {
+        let w = &tensors[&format!("{name}.weight")].data;
+        for o in 0..self.outputs {
+            for i in 0..self.inputs {
+                params[self.offset + i * self.outputs + o] = w[o * self.inputs + i];
+            }
+        }
+        params[self.offset + self.inputs * self.outputs..self.offset + self.num_params()].copy_from_slice(&tensors[&format!("{name}.bias")].data);
+    }
+}

@@ -148,54 +148,29 @@ impl Mlp {
     }
 }
 
-/// Checkpoint names and layouts, PyTorch's: `PREFIX.layers.K.weight` [out, in] (row-major,
-/// so transposed from the flat buffer's column-major W), `PREFIX.layers.K.bias` [out],
-/// `PREFIX.norms.K.weight` / `.bias` [features].
+/// Checkpoint names, PyTorch's layouts: `PREFIX.layers.K.weight` [out, in],
+/// `PREFIX.layers.K.bias` [out], `PREFIX.norms.K.weight` / `.bias` [features].
 impl Mlp {
     pub fn tensor_shapes(&self, prefix: &str) -> Vec<(String, Vec<usize>)> {
-        let mut v = Vec::new();
-        for (k, l) in self.linears.iter().enumerate() {
-            v.push((format!("{prefix}.layers.{k}.weight"), vec![l.outputs, l.inputs]));
-            v.push((format!("{prefix}.layers.{k}.bias"), vec![l.outputs]));
-        }
-        for (k, n) in self.norms.iter().enumerate() {
-            v.push((format!("{prefix}.norms.{k}.weight"), vec![n.features]));
-            v.push((format!("{prefix}.norms.{k}.bias"), vec![n.features]));
-        }
+        let mut v: Vec<_> = self.linears.iter().enumerate().flat_map(|(k, l)| l.tensor_shapes(&format!("{prefix}.layers.{k}"))).collect();
+        v.extend(self.norms.iter().enumerate().flat_map(|(k, n)| n.tensor_shapes(&format!("{prefix}.norms.{k}"))));
         v
     }
 
     /// The parameters as named row-major tensors.
     pub fn tensors(&self, params: &[f32], prefix: &str) -> Vec<super::checkpoint::Tensor> {
-        let shapes = self.tensor_shapes(prefix);
-        let mut data: Vec<Vec<f32>> = Vec::new();
-        for l in &self.linears {
-            let w = &params[l.offset..l.offset + l.inputs * l.outputs];
-            data.push((0..l.outputs).flat_map(|o| (0..l.inputs).map(move |i| w[i * l.outputs + o])).collect());
-            data.push(params[l.offset + l.inputs * l.outputs..l.offset + l.num_params()].to_vec());
-        }
-        for n in &self.norms {
-            data.push(params[n.offset..n.offset + n.features].to_vec());
-            data.push(params[n.offset + n.features..n.offset + 2 * n.features].to_vec());
-        }
-        shapes.into_iter().zip(data).map(|((name, shape), data)| super::checkpoint::Tensor { name, shape, data }).collect()
+        let mut v: Vec<_> = self.linears.iter().enumerate().flat_map(|(k, l)| l.tensors(params, &format!("{prefix}.layers.{k}"))).collect();
+        v.extend(self.norms.iter().enumerate().flat_map(|(k, n)| n.tensors(params, &format!("{prefix}.norms.{k}"))));
+        v
     }
 
     /// Loads named tensors (checked with `checkpoint::expect_tensors`) into `params`.
     pub fn load_tensors(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, prefix: &str) {
         for (k, l) in self.linears.iter().enumerate() {
-            let w = &tensors[&format!("{prefix}.layers.{k}.weight")].data;
-            for o in 0..l.outputs {
-                for i in 0..l.inputs {
-                    params[l.offset + i * l.outputs + o] = w[o * l.inputs + i];
-                }
-            }
-            let b = &tensors[&format!("{prefix}.layers.{k}.bias")].data;
-            params[l.offset + l.inputs * l.outputs..l.offset + l.num_params()].copy_from_slice(b);
+            l.load(params, tensors, &format!("{prefix}.layers.{k}"));
         }
         for (k, n) in self.norms.iter().enumerate() {
-            params[n.offset..n.offset + n.features].copy_from_slice(&tensors[&format!("{prefix}.norms.{k}.weight")].data);
-            params[n.offset + n.features..n.offset + 2 * n.features].copy_from_slice(&tensors[&format!("{prefix}.norms.{k}.bias")].data);
+            n.load(params, tensors, &format!("{prefix}.norms.{k}"));
         }
     }
 }
