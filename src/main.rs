@@ -176,6 +176,9 @@ enum BenchCommand {
         /// Also the larger GPT shape (batch 256 x context 64).
         #[arg(long)]
         large_gpt: bool,
+        /// Threads for large matrix products.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
     },
     /// Env steps per second of a batch of envs under random actions (one thread).
     Sim {
@@ -285,10 +288,11 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Dataset { command: DatasetCommand::Info { file, json } } => dataset_info(&file, json),
-        Command::Bench { command: BenchCommand::Nn { json: as_json, large_gpt } } => {
+        Command::Bench { command: BenchCommand::Nn { json: as_json, large_gpt, threads } } => {
             use qphil::bench::nn;
+            learner::nn::set_threads(threads);
             let mut r = serde_json::Map::new();
-            r.insert("threads".into(), json!(1));
+            r.insert("threads".into(), json!(learner::nn::threads()));
             r.insert("mlp_512x3_b1024_train_ms".into(), json!(nn::mlp_train_ms(512, 1024)));
             r.insert("mlp_256x3_b256_train_ms".into(), json!(nn::mlp_train_ms(256, 256)));
             r.insert("mlp_512x3_b1_infer_us".into(), json!(nn::mlp_infer_us(1)));

@@ -1,10 +1,10 @@
 //! Linear layer: `y = W x + b`, W `[out x in]` column-major and b `[out]` in the flat buffer.
 
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Par};
+use faer::Accum;
 use sim_workers::rng::Rng;
 
-use super::{mat, mat_mut, uniform_init, Float, Params};
+use super::{mat, mat_mut, par_for, uniform_init, Float, Params};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Linear {
@@ -35,7 +35,7 @@ impl Linear {
     pub fn forward<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
         let (w, b) = self.split(params);
         let mut ym = mat_mut(y, self.outputs, batch);
-        matmul(ym.as_mut(), Accum::Replace, mat(w, self.outputs, self.inputs), mat(x, self.inputs, batch), T::one(), Par::Seq);
+        matmul(ym.as_mut(), Accum::Replace, mat(w, self.outputs, self.inputs), mat(x, self.inputs, batch), T::one(), par_for(self.outputs, batch, self.inputs));
         for j in 0..batch {
             let col = &mut y[j * self.outputs..(j + 1) * self.outputs];
             for (v, &bi) in col.iter_mut().zip(b) {
@@ -48,7 +48,7 @@ impl Linear {
     pub fn backward<T: Float>(&self, params: &[T], grads: &mut [T], x: &[T], dy: &[T], batch: usize, dx: Option<&mut [T]>) {
         let wlen = self.inputs * self.outputs;
         let (gw, gb) = grads[self.offset..self.offset + wlen + self.outputs].split_at_mut(wlen);
-        matmul(mat_mut(gw, self.outputs, self.inputs), Accum::Add, mat(dy, self.outputs, batch), mat(x, self.inputs, batch).transpose(), T::one(), Par::Seq);
+        matmul(mat_mut(gw, self.outputs, self.inputs), Accum::Add, mat(dy, self.outputs, batch), mat(x, self.inputs, batch).transpose(), T::one(), par_for(self.outputs, self.inputs, batch));
         for j in 0..batch {
             for (g, &d) in gb.iter_mut().zip(&dy[j * self.outputs..(j + 1) * self.outputs]) {
                 *g += d;
@@ -56,7 +56,7 @@ impl Linear {
         }
         if let Some(dx) = dx {
             let (w, _) = self.split(params);
-            matmul(mat_mut(dx, self.inputs, batch), Accum::Replace, mat(w, self.outputs, self.inputs).transpose(), mat(dy, self.outputs, batch), T::one(), Par::Seq);
+            matmul(mat_mut(dx, self.inputs, batch), Accum::Replace, mat(w, self.outputs, self.inputs).transpose(), mat(dy, self.outputs, batch), T::one(), par_for(self.inputs, batch, self.outputs));
         }
     }
 }

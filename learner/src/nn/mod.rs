@@ -19,7 +19,9 @@ pub mod linear;
 pub mod loss;
 pub mod mlp;
 
-use faer::{MatMut, MatRef};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use faer::{MatMut, MatRef, Par};
 use sim_workers::rng::Rng;
 
 /// The scalar types the networks run in.
@@ -65,6 +67,31 @@ pub fn fast_tanh_f32(x: f32) -> f32 {
     let p = x2 * (x2 * (x2 * (x2 * (x2 * (x2 * -2.760_768_5e-16 + 2.000_187_9e-13) + -8.604_671_5e-11) + 5.122_297_3e-8) + 1.485_722_4e-5) + 6.372_619_3e-4) + 4.893_524_6e-3;
     let q = x2 * (x2 * (x2 * 1.198_258_4e-6 + 1.185_347_1e-4) + 2.268_434_7e-3) + 4.893_525e-3;
     (x * p) / q
+}
+
+static THREADS: AtomicUsize = AtomicUsize::new(1);
+
+/// Matrix products of at least this many multiply-adds use the threads of [`set_threads`];
+/// smaller ones stay on the calling thread (measured in BENCHMARKS.md).
+pub const PARALLEL_MIN_MACS: usize = 1 << 27;
+
+/// Threads for large matrix products (default 1: everything sequential).
+pub fn set_threads(n: usize) {
+    THREADS.store(n.max(1), Ordering::Relaxed);
+}
+
+pub fn threads() -> usize {
+    THREADS.load(Ordering::Relaxed)
+}
+
+/// The parallelism for an `m x k` by `k x n` product.
+pub fn par_for(m: usize, n: usize, k: usize) -> Par {
+    let t = threads();
+    if t > 1 && m.saturating_mul(n).saturating_mul(k) >= PARALLEL_MIN_MACS {
+        Par::rayon(t)
+    } else {
+        Par::Seq
+    }
 }
 
 /// Parameters and gradients of a model, flat.
