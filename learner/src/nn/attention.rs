@@ -3,10 +3,41 @@
 //!
 //! Sequences of a batch are laid out as columns `b * T + t` of a `[d x (B T)]` matrix.
 
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 use sim_workers::rng::Rng;
 
 use super::linear::Linear;
-use super::{Float, Params};
+use super::{mat, mat_mut, Float, Params};
+
+/// The `rows x cols` block at (`row0`, `col0`) of a column-major buffer of `ld` rows.
+fn block<T>(buf: &[T], ld: usize, row0: usize, rows: usize, col0: usize, cols: usize) -> MatRef<'_, T> {
+    assert!(row0 + rows <= ld && (col0 + cols) * ld <= buf.len(), "block out of range");
+    // SAFETY: in bounds (checked above); the view borrows `buf`.
+    unsafe { MatRef::from_raw_parts(buf.as_ptr().add(col0 * ld + row0), rows, cols, 1, ld as isize) }
+}
+
+fn block_mut<T>(buf: &mut [T], ld: usize, row0: usize, rows: usize, col0: usize, cols: usize) -> MatMut<'_, T> {
+    assert!(row0 + rows <= ld && (col0 + cols) * ld <= buf.len(), "block out of range");
+    // SAFETY: in bounds (checked above); the view borrows `buf` mutably.
+    unsafe { MatMut::from_raw_parts_mut(buf.as_mut_ptr().add(col0 * ld + row0), rows, cols, 1, ld as isize) }
+}
+
+/// Softmax of each column t of `st` [len x len] over rows 0..=t; rows past t get 0.
+fn causal_softmax_columns<T: Float>(st: &mut [T], len: usize) {
+    for t in 0..len {
+        let col = &mut st[t * len..(t + 1) * len];
+        let max = col[..=t].iter().fold(T::neg_infinity(), |m, &v| if v > m { v } else { m });
+        let mut sum = T::zero();
+        for v in col[..=t].iter_mut() {
+            *v = (*v - max).exp();
+            sum += *v;
+        }
+        let inv = T::one() / sum;
+        col[..=t].iter_mut().for_each(|v| *v *= inv);
+        col[t + 1..].iter_mut().for_each(|v| *v = T::zero());
+    }
+}
 
 /// An embedding table `[d x vocab]` (column v is the vector of token v).
 #[derive(Clone, Debug, PartialEq)]
@@ -55,11 +86,13 @@ pub struct CausalSelfAttention {
 #[derive(Clone, Debug, Default)]
 pub struct AttentionCache<T> {
     pub qkv: Vec<T>,
-    /// Attention weights, [B][H][T][T] (row t over keys s <= t).
+    /// Attention weights per sequence and head, [len x len] column-major: column t holds
+    /// query t's weights over keys s <= t.
     pub probs: Vec<T>,
     pub mixed: Vec<T>,
     d_mixed: Vec<T>,
     d_qkv: Vec<T>,
+    d_scores: Vec<T>,
 }
 
 /// Keys and values of the positions generated so far, per sequence, for step-by-step decoding.
@@ -91,39 +124,18 @@ impl CausalSelfAttention {
         cache.mixed.resize(d * n, T::zero());
         self.qkv.forward(params, x, n, &mut cache.qkv);
         let scale = T::from_f64(1.0 / (dh as f64).sqrt());
-        let qkv = &cache.qkv;
+        let AttentionCache { qkv, probs, mixed, .. } = cache;
         for b in 0..batch {
             for hd in 0..h {
-                for t in 0..len {
-                    let q = &qkv[(b * len + t) * 3 * d + hd * dh..][..dh];
-                    let p = &mut cache.probs[((b * h + hd) * len + t) * len..][..len];
-                    let mut max = T::neg_infinity();
-                    for s in 0..=t {
-                        let k = &qkv[(b * len + s) * 3 * d + d + hd * dh..][..dh];
-                        let score = q.iter().zip(k).fold(T::zero(), |a, (&u, &v)| a + u * v) * scale;
-                        p[s] = score;
-                        if score > max {
-                            max = score;
-                        }
-                    }
-                    let mut sum = T::zero();
-                    for v in p[..=t].iter_mut() {
-                        *v = (*v - max).exp();
-                        sum += *v;
-                    }
-                    for v in p[..=t].iter_mut() {
-                        *v /= sum;
-                    }
-                    p[t + 1..].iter_mut().for_each(|v| *v = T::zero());
-                    let o = &mut cache.mixed[(b * len + t) * d + hd * dh..][..dh];
-                    o.iter_mut().for_each(|v| *v = T::zero());
-                    for s in 0..=t {
-                        let vv = &qkv[(b * len + s) * 3 * d + 2 * d + hd * dh..][..dh];
-                        for (a, &c) in o.iter_mut().zip(vv) {
-                            *a += p[s] * c;
-                        }
-                    }
-                }
+                // Per sequence and head: St = K^T Q (scores, column t over keys s), a causal
+                // softmax down each column, then O = V St.
+                let q = block(qkv, 3 * d, hd * dh, dh, b * len, len);
+                let k = block(qkv, 3 * d, d + hd * dh, dh, b * len, len);
+                let v = block(qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len);
+                let st = &mut probs[(b * h + hd) * len * len..][..len * len];
+                matmul(mat_mut(st, len, len), Accum::Replace, k.transpose(), q, scale, Par::Seq);
+                causal_softmax_columns(st, len);
+                matmul(block_mut(mixed, d, hd * dh, dh, b * len, len), Accum::Replace, v, mat(st, len, len), T::one(), Par::Seq);
             }
         }
         self.proj.forward(params, &cache.mixed, n, y);
@@ -137,38 +149,31 @@ impl CausalSelfAttention {
         cache.d_mixed.resize(d * n, T::zero());
         cache.d_qkv.resize(3 * d * n, T::zero());
         self.proj.backward(params, grads, &cache.mixed, dy, n, Some(&mut cache.d_mixed));
-        cache.d_qkv.iter_mut().for_each(|v| *v = T::zero());
         let scale = T::from_f64(1.0 / (dh as f64).sqrt());
-        let qkv = &cache.qkv;
-        let mut dp = vec![T::zero(); len];
+        let AttentionCache { qkv, probs, d_mixed, d_qkv, d_scores, .. } = cache;
+        d_scores.resize(len * len, T::zero());
         for b in 0..batch {
             for hd in 0..h {
+                let q = block(qkv, 3 * d, hd * dh, dh, b * len, len);
+                let k = block(qkv, 3 * d, d + hd * dh, dh, b * len, len);
+                let v = block(qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len);
+                let p = &probs[(b * h + hd) * len * len..][..len * len];
+                let dout = block(d_mixed, d, hd * dh, dh, b * len, len);
+                // dP = V^T dO; dV = dO P^T.
+                matmul(mat_mut(d_scores, len, len), Accum::Replace, v.transpose(), dout, T::one(), Par::Seq);
+                matmul(block_mut(d_qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len), Accum::Replace, dout, mat(p, len, len).transpose(), T::one(), Par::Seq);
+                // Softmax backward down each column, scaled: dS = P (dP - sum(P dP)) / sqrt(dh).
                 for t in 0..len {
-                    let p = &cache.probs[((b * h + hd) * len + t) * len..][..len];
-                    let dout = &cache.d_mixed[(b * len + t) * d + hd * dh..][..dh];
-                    // dp[s] = dout . v_s; dv_s += p[s] dout.
-                    let mut dot = T::zero();
+                    let (pc, dc) = (&p[t * len..(t + 1) * len], &mut d_scores[t * len..(t + 1) * len]);
+                    let dot = pc[..=t].iter().zip(dc[..=t].iter()).fold(T::zero(), |a, (&u, &w)| a + u * w);
                     for s in 0..=t {
-                        let vbase = (b * len + s) * 3 * d + 2 * d + hd * dh;
-                        let vv = &qkv[vbase..vbase + dh];
-                        dp[s] = dout.iter().zip(vv).fold(T::zero(), |a, (&u, &w)| a + u * w);
-                        dot += p[s] * dp[s];
-                        for (g, &u) in cache.d_qkv[vbase..vbase + dh].iter_mut().zip(dout) {
-                            *g += p[s] * u;
-                        }
+                        dc[s] = pc[s] * (dc[s] - dot) * scale;
                     }
-                    // Softmax backward, then the scores' gradients into q_t and k_s.
-                    let qbase = (b * len + t) * 3 * d + hd * dh;
-                    for s in 0..=t {
-                        let ds = p[s] * (dp[s] - dot) * scale;
-                        let kbase = (b * len + s) * 3 * d + d + hd * dh;
-                        for i in 0..dh {
-                            let (qi, ki) = (qkv[qbase + i], qkv[kbase + i]);
-                            cache.d_qkv[qbase + i] += ds * ki;
-                            cache.d_qkv[kbase + i] += ds * qi;
-                        }
-                    }
+                    dc[t + 1..].iter_mut().for_each(|v| *v = T::zero());
                 }
+                // St = K^T Q: dQ = K dSt, dK = Q dSt^T.
+                matmul(block_mut(d_qkv, 3 * d, hd * dh, dh, b * len, len), Accum::Replace, k, mat(d_scores, len, len), T::one(), Par::Seq);
+                matmul(block_mut(d_qkv, 3 * d, d + hd * dh, dh, b * len, len), Accum::Replace, q, mat(d_scores, len, len).transpose(), T::one(), Par::Seq);
             }
         }
         self.qkv.backward(params, grads, x, &cache.d_qkv, n, Some(dx));
