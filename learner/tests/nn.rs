@@ -7,7 +7,7 @@ use learner::nn::layer_norm::LayerNorm;
 use learner::nn::linear::Linear;
 use learner::nn::loss::mse;
 use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
-use learner::nn::{fast_tanh_f32, Params};
+use learner::nn::{fast_exp_f32, fast_tanh_f32, Params};
 use sim_workers::rng::Rng;
 
 fn randn(n: usize, rng: &mut Rng) -> Vec<f64> {
@@ -329,4 +329,17 @@ fn an_ensemble_has_independent_members() {
     ens.backward_member(1, &values, &mut params.grads, &x, 2, &mut caches, &[1.0, 1.0]);
     assert!(params.grads[..per].iter().all(|&g| g == 0.0));
     assert!(params.grads[per..].iter().any(|&g| g != 0.0));
+}
+
+#[test]
+fn fast_exp_is_accurate() {
+    let mut worst = 0.0f64;
+    for k in -870_000..=880_000 {
+        let x = k as f32 * 1e-4;
+        let exact = (x as f64).exp();
+        worst = worst.max((fast_exp_f32(x) as f64 - exact).abs() / exact);
+    }
+    assert!(worst < 3e-7, "worst relative error {worst:e}");
+    assert!(fast_exp_f32(-1000.0) > 0.0 && fast_exp_f32(-1000.0) < 1e-37);
+    assert!(fast_exp_f32(1000.0).is_finite());
 }

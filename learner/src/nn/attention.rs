@@ -30,8 +30,10 @@ fn causal_softmax_columns<T: Float>(st: &mut [T], len: usize) {
         let max = col[..=t].iter().fold(T::neg_infinity(), |m, &v| if v > m { v } else { m });
         let mut sum = T::zero();
         for v in col[..=t].iter_mut() {
-            *v = (*v - max).exp();
-            sum += *v;
+            *v = (*v - max).exp_fast();
+        }
+        for &v in col[..=t].iter() {
+            sum += v;
         }
         let inv = T::one() / sum;
         col[..=t].iter_mut().for_each(|v| *v *= inv);
@@ -215,8 +217,10 @@ impl CausalSelfAttention {
                 }
                 let mut sum = T::zero();
                 for v in probs[..=t].iter_mut() {
-                    *v = (*v - max).exp();
-                    sum += *v;
+                    *v = (*v - max).exp_fast();
+                }
+                for &v in probs[..=t].iter() {
+                    sum += v;
                 }
                 let o = &mut mixed[b * d + hd * dh..][..dh];
                 o.iter_mut().for_each(|v| *v = T::zero());

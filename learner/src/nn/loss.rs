@@ -30,8 +30,10 @@ pub fn cross_entropy<T: Float>(logits: &[T], classes: usize, targets: &[usize], 
         let max = col.iter().fold(T::neg_infinity(), |m, &v| if v > m { v } else { m });
         let mut sum = T::zero();
         for (gi, &v) in g.iter_mut().zip(col) {
-            *gi = (v - max).exp();
-            sum += *gi;
+            *gi = (v - max).exp_fast();
+        }
+        for &gi in g.iter() {
+            sum += gi;
         }
         loss += sum.ln() + max - col[t];
         for gi in g.iter_mut() {

@@ -31,6 +31,9 @@ pub trait Float: faer::traits::RealField + num_traits::Float + Copy + Default + 
     /// tanh: a vectorisable rational approximation for f32 (max error about 1e-7), the exact
     /// function for f64 (so that f64 gradient checks test the formulas).
     fn tanh_fast(self) -> Self;
+    /// exp: a branch-free, vectorisable version for f32 (relative error about 1e-7), the exact
+    /// function for f64.
+    fn exp_fast(self) -> Self;
 }
 
 impl Float for f64 {
@@ -42,6 +45,9 @@ impl Float for f64 {
     }
     fn tanh_fast(self) -> Self {
         self.tanh()
+    }
+    fn exp_fast(self) -> Self {
+        self.exp()
     }
 }
 
@@ -56,6 +62,23 @@ impl Float for f32 {
     fn tanh_fast(self) -> Self {
         fast_tanh_f32(self)
     }
+    #[inline(always)]
+    fn exp_fast(self) -> Self {
+        fast_exp_f32(self)
+    }
+}
+
+/// exp(x) for f32: x = n ln 2 + r with n rounded by the 1.5 * 2^23 trick (no `round` call),
+/// r in [-ln2/2, ln2/2] through a two-part ln 2, e^r by its degree-6 Taylor polynomial, and
+/// 2^n written into the exponent bits. Clamped to [-87, 88] (no denormals, no infinities).
+#[inline(always)]
+pub fn fast_exp_f32(x: f32) -> f32 {
+    const SHIFT: f32 = 12_582_912.0; // 1.5 * 2^23
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
 /// tanh(x) for f32 as a 13/6 rational function on [-7.9, 7.9] (Eigen's `ptanh` coefficients),
