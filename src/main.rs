@@ -282,9 +282,8 @@ fn run(cli: Cli) -> Result<()> {
                 line.update("episodes", done, total, &format!("{rate:.0} transitions/s"));
             })
             .map_err(anyhow::Error::msg)?;
-            let bytes = data.to_npz_bytes();
-            qphil::write_atomically(&out, |w| Ok(std::io::Write::write_all(w, &bytes)?))?;
-            println!("wrote {} ({} transitions, {} episodes, {:.1} MB) in {:.0}s", out.display(), data.len(), cfg.episodes, bytes.len() as f64 / 1e6, line.elapsed());
+            let bytes = save_dataset(&data, &out)?;
+            println!("wrote {} ({} transitions, {} episodes, {:.1} MB) in {:.0}s", out.display(), data.len(), cfg.episodes, bytes as f64 / 1e6, line.elapsed());
             Ok(())
         }
         Command::Dataset { command: DatasetCommand::Info { file, json } } => dataset_info(&file, json),
@@ -367,6 +366,13 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// Writes a dataset as `.npz` through a temporary file; returns its size in bytes.
+fn save_dataset(data: &Dataset, path: &Path) -> Result<usize> {
+    let bytes = data.to_npz_bytes();
+    qphil::write_atomically(path, |w| Ok(std::io::Write::write_all(w, &bytes)?))?;
+    Ok(bytes.len())
+}
+
 fn default_jobs() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
@@ -378,11 +384,8 @@ fn dataset_info(file: &Path, as_json: bool) -> Result<()> {
     let maze = d.metadata.get("maze_grid").and_then(|g| g.as_str()).map(|g| Maze::parse("dataset", g)).transpose().map_err(|e| anyhow::anyhow!("metadata maze_grid: {e}"))?;
     let coverage = maze.as_ref().map(|m| {
         let mut counts = vec![0usize; m.rows() * m.cols()];
-        for r in 0..d.len() {
-            let o = d.observation(r);
-            if let Some((i, j)) = m.cell_of([o[0] as f64, o[1] as f64]) {
-                counts[i * m.cols() + j] += 1;
-            }
+        for (i, j) in d.positions().filter_map(|p| m.cell_of(p)) {
+            counts[i * m.cols() + j] += 1;
         }
         counts
     });
@@ -530,7 +533,7 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<
                 bail!("{} was collected on another maze than {} (its metadata's maze_grid differs)", f.display(), spec.name);
             }
         }
-        pic.heat_map(&spec.maze, (0..d.len()).map(|r| [d.observation(r)[0] as f64, d.observation(r)[1] as f64]));
+        pic.heat_map(&spec.maze, d.positions());
     }
     let mut k = 0;
     for f in trajectories {
@@ -555,10 +558,9 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let cfg = CollectConfig { style: Style::Diverse, episodes: 100, steps: 1001, noise: 0.2, seed };
     let data = collect(&point, &cfg, default_jobs(), &|_, _| {}).map_err(anyhow::Error::msg)?;
     let npz = out.join("pointmaze-medium-diverse.npz");
-    let bytes = data.to_npz_bytes();
-    qphil::write_atomically(&npz, |w| Ok(std::io::Write::write_all(w, &bytes)?))?;
+    save_dataset(&data, &npz)?;
     let mut pic = Picture::of_maze(&point.maze);
-    pic.heat_map(&point.maze, (0..data.len()).map(|r| [data.observation(r)[0] as f64, data.observation(r)[1] as f64]));
+    pic.heat_map(&point.maze, data.positions());
     let coverage = out.join("pointmaze-medium-coverage.png");
     pic.save(&coverage)?;
     println!("collected {} transitions ({} episodes, noise 0.2) into {}; coverage in {}", data.len(), cfg.episodes, npz.display(), coverage.display());

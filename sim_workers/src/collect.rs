@@ -23,7 +23,7 @@ use crate::env::{Embodiment, Env, EnvSpec};
 use crate::expert::Expert;
 use crate::maze::{Cell, Maze};
 use crate::rng::{derive_seed, Rng};
-use crate::task::{Task, POSITION_NOISE};
+use crate::task::{noisy_position, Task};
 
 /// Written into every dataset's metadata.
 pub const GENERATOR_VERSION: &str = "qphil-collect/1";
@@ -87,11 +87,6 @@ struct EpisodeData {
     retries: u64,
 }
 
-fn noisy_center(cell: Cell, rng: &mut Rng) -> [f64; 2] {
-    let c = Maze::cell_center(cell);
-    [c[0] + rng.uniform(-POSITION_NOISE, POSITION_NOISE), c[1] + rng.uniform(-POSITION_NOISE, POSITION_NOISE)]
-}
-
 /// Checks that `style` can run on `maze`.
 pub fn check_style(style: Style, maze: &Maze) -> Result<(), String> {
     match style {
@@ -136,8 +131,8 @@ fn collect_episode(spec: &Arc<EnvSpec>, cfg: &CollectConfig, index: usize) -> Ep
                 break (s, g);
             }
         };
-        let start = noisy_center(start_cell, &mut rng);
-        let mut goal_xy = noisy_center(goal, &mut rng);
+        let start = noisy_position(start_cell, &mut rng);
+        let mut goal_xy = noisy_position(goal, &mut rng);
         let task = Task { id: index as u64, start, goal: goal_xy, seed: rng.next_u64(), group: 0 };
         let mut env = Env::new(spec.clone());
         let mut expert = Expert::new(spec);
@@ -164,7 +159,7 @@ fn collect_episode(spec: &Arc<EnvSpec>, cfg: &CollectConfig, index: usize) -> Ep
             if cfg.style == Style::Navigate && st.goal_distance as f64 <= spec.success_radius {
                 let here = spec.maze.cell_of(env.xy()).unwrap_or(goal);
                 let next = goal_cell(Style::Navigate, &spec.maze, here, &mut rng).expect("navigate has vertex cells");
-                goal_xy = noisy_center(next, &mut rng);
+                goal_xy = noisy_position(next, &mut rng);
                 expert.set_goal(goal_xy);
                 env.set_goal(goal_xy);
             }

@@ -64,6 +64,11 @@ impl Dataset {
         &self.observations[row * self.obs_dim..(row + 1) * self.obs_dim]
     }
 
+    /// The planar position (x, y) of every row: the first two observation entries.
+    pub fn positions(&self) -> impl Iterator<Item = [f64; 2]> + '_ {
+        self.observations.chunks_exact(self.obs_dim).map(|o| [o[0] as f64, o[1] as f64])
+    }
+
     /// The arrays in file order.
     fn arrays(&self) -> Vec<(&'static str, NpyArray)> {
         let n = self.len();

@@ -34,7 +34,8 @@ pub enum TaskSet {
     Random { count: usize },
 }
 
-fn noisy(cell: Cell, rng: &mut Rng) -> [f64; 2] {
+/// The centre of `cell` plus U(-1, 1) m per axis ([`POSITION_NOISE`]).
+pub fn noisy_position(cell: Cell, rng: &mut Rng) -> [f64; 2] {
     let c = Maze::cell_center(cell);
     [c[0] + rng.uniform(-POSITION_NOISE, POSITION_NOISE), c[1] + rng.uniform(-POSITION_NOISE, POSITION_NOISE)]
 }
@@ -51,7 +52,7 @@ pub fn sample_tasks(maze: &Maze, set: TaskSet, seed: u64) -> Result<Vec<Task>, S
             Ok((0..episodes as u64)
                 .map(|id| {
                     let mut rng = Rng::new(derive_seed(seed, id));
-                    task(id, Maze::cell_center(s), noisy(g, &mut rng), seed, 0)
+                    task(id, Maze::cell_center(s), noisy_position(g, &mut rng), seed, 0)
                 })
                 .collect())
         }
@@ -66,8 +67,8 @@ pub fn sample_tasks(maze: &Maze, set: TaskSet, seed: u64) -> Result<Vec<Task>, S
                 for e in 0..episodes {
                     let id = (t * episodes + e) as u64;
                     let mut rng = Rng::new(derive_seed(seed, id));
-                    let start = noisy(s, &mut rng);
-                    out.push(task(id, start, noisy(g, &mut rng), seed, t as u32 + 1));
+                    let start = noisy_position(s, &mut rng);
+                    out.push(task(id, start, noisy_position(g, &mut rng), seed, t as u32 + 1));
                 }
             }
             Ok(out)
@@ -87,8 +88,8 @@ pub fn sample_tasks(maze: &Maze, set: TaskSet, seed: u64) -> Result<Vec<Task>, S
                             break g;
                         }
                     };
-                    let start = noisy(s, &mut rng);
-                    task(id, start, noisy(g, &mut rng), seed, 0)
+                    let start = noisy_position(s, &mut rng);
+                    task(id, start, noisy_position(g, &mut rng), seed, 0)
                 })
                 .collect())
         }

@@ -23,20 +23,21 @@ fn block_mut<T>(buf: &mut [T], ld: usize, row0: usize, rows: usize, col0: usize,
     unsafe { MatMut::from_raw_parts_mut(buf.as_mut_ptr().add(col0 * ld + row0), rows, cols, 1, ld as isize) }
 }
 
+/// Softmax of `v` in place (max-shifted, with the fast exp).
+fn softmax_in_place<T: Float>(v: &mut [T]) {
+    let max = v.iter().fold(T::neg_infinity(), |m, &x| if x > m { x } else { m });
+    for x in v.iter_mut() {
+        *x = (*x - max).exp_fast();
+    }
+    let inv = T::one() / v.iter().fold(T::zero(), |a, &x| a + x);
+    v.iter_mut().for_each(|x| *x *= inv);
+}
+
 /// Softmax of each column t of `st` [len x len] over rows 0..=t; rows past t get 0.
 fn causal_softmax_columns<T: Float>(st: &mut [T], len: usize) {
     for t in 0..len {
         let col = &mut st[t * len..(t + 1) * len];
-        let max = col[..=t].iter().fold(T::neg_infinity(), |m, &v| if v > m { v } else { m });
-        let mut sum = T::zero();
-        for v in col[..=t].iter_mut() {
-            *v = (*v - max).exp_fast();
-        }
-        for &v in col[..=t].iter() {
-            sum += v;
-        }
-        let inv = T::one() / sum;
-        col[..=t].iter_mut().for_each(|v| *v *= inv);
+        softmax_in_place(&mut col[..=t]);
         col[t + 1..].iter_mut().for_each(|v| *v = T::zero());
     }
 }
@@ -207,25 +208,15 @@ impl CausalSelfAttention {
         for b in 0..batch {
             for hd in 0..h {
                 let q = &qkv[b * 3 * d + hd * dh..][..dh];
-                let mut max = T::neg_infinity();
                 for s in 0..=t {
                     let k = &kv.keys[(b * kv.max_len + s) * d + hd * dh..][..dh];
                     probs[s] = q.iter().zip(k).fold(T::zero(), |a, (&u, &v)| a + u * v) * scale;
-                    if probs[s] > max {
-                        max = probs[s];
-                    }
                 }
-                let mut sum = T::zero();
-                for v in probs[..=t].iter_mut() {
-                    *v = (*v - max).exp_fast();
-                }
-                for &v in probs[..=t].iter() {
-                    sum += v;
-                }
+                softmax_in_place(&mut probs[..=t]);
                 let o = &mut mixed[b * d + hd * dh..][..dh];
                 o.iter_mut().for_each(|v| *v = T::zero());
                 for s in 0..=t {
-                    let w = probs[s] / sum;
+                    let w = probs[s];
                     let vv = &kv.values[(b * kv.max_len + s) * d + hd * dh..][..dh];
                     for (a, &c) in o.iter_mut().zip(vv) {
                         *a += w * c;

@@ -66,6 +66,16 @@ impl Mlp {
         self.linears.len() - 1
     }
 
+    /// The input of layer `k`: `x` for the first, else the previous hidden layer's output
+    /// (normalised when LayerNorm is on).
+    fn layer_input<'a, T>(&self, k: usize, x: &'a [T], act: &'a [Vec<T>], normed: &'a [Vec<T>]) -> &'a [T] {
+        match (k, self.config.layer_norm) {
+            (0, _) => x,
+            (_, true) => &normed[k - 1],
+            (_, false) => &act[k - 1],
+        }
+    }
+
     fn ensure<T: Float>(&self, cache: &mut MlpCache<T>, batch: usize) {
         if cache.batch == batch && cache.pre.len() == self.hidden() {
             return;
@@ -90,22 +100,14 @@ impl Mlp {
         let ln = self.config.layer_norm;
         let MlpCache { pre, normed, act, out, .. } = cache;
         for k in 0..h {
-            let input: &[T] = match (k, ln) {
-                (0, _) => x,
-                (_, true) => &normed[k - 1],
-                (_, false) => &act[k - 1],
-            };
+            let input = self.layer_input(k, x, act, normed);
             self.linears[k].forward(params, input, batch, &mut pre[k]);
             self.config.activation.forward(&pre[k], &mut act[k]);
             if ln {
                 self.norms[k].forward(params, &act[k], batch, &mut normed[k]);
             }
         }
-        let input: &[T] = match (h, ln) {
-            (0, _) => x,
-            (_, true) => &normed[h - 1],
-            (_, false) => &act[h - 1],
-        };
+        let input = self.layer_input(h, x, act, normed);
         self.linears[h].forward(params, input, batch, out);
         out
     }
@@ -132,11 +134,7 @@ impl Mlp {
                     grad_a[..n_out].copy_from_slice(&grad_b[..n_out]);
                 }
             }
-            let input: &[T] = match (k, self.config.layer_norm) {
-                (0, _) => x,
-                (_, true) => &normed[k - 1],
-                (_, false) => &act[k - 1],
-            };
+            let input = self.layer_input(k, x, act, normed);
             if k == 0 {
                 let want = dx.take();
                 self.linears[0].backward(params, grads, input, &grad_a[..n_out], batch, want.map(|d| &mut d[..n_in]));
