@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex};
 use ipc_schemas::EnvStatus;
 use serde::Serialize;
 use sim_workers::expert::Expert;
-use sim_workers::{EnvBatch, EnvSpec, Task};
+use sim_workers::{sample_tasks, EnvBatch, EnvSpec, Task, TaskSet};
 
 use crate::progress::ProgressLine;
 
@@ -157,6 +157,15 @@ fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicU
     }
 }
 
+/// Draws the tasks of `set` and runs the scripted expert over them: the report of
+/// `qphil eval --policy expert` (and of the demo). `tasks_name` describes `set` in the report.
+pub fn evaluate_expert(spec: Arc<EnvSpec>, set: TaskSet, tasks_name: &str, seed: u64, jobs: usize, envs: usize, show_progress: bool) -> Result<Report, String> {
+    let tasks = sample_tasks(&spec.maze, set, seed)?;
+    let t0 = std::time::Instant::now();
+    let results = evaluate(spec.clone(), &tasks, jobs, envs, ExpertPolicy::new, show_progress);
+    Ok(Report::new(&spec, "expert", tasks_name, seed, results, t0.elapsed().as_secs_f64()))
+}
+
 /// Wilson 95% interval of a success rate.
 pub fn wilson_interval(successes: usize, n: usize) -> [f64; 2] {
     if n == 0 {
@@ -211,5 +220,26 @@ impl Report {
             env_steps: episodes.iter().map(|e| e.steps as u64).sum(),
             episodes,
         }
+    }
+
+    /// One line: success rate, its interval, episodes, median steps, physics errors, time.
+    pub fn summary(&self) -> String {
+        format!(
+            "{} ({}): success {:.1}% (95% interval {:.1}-{:.1}) over {} episodes, median steps to goal {}, {} physics errors, {:.0}s",
+            self.env,
+            self.policy,
+            100.0 * self.success_rate,
+            100.0 * self.success_ci95[0],
+            100.0 * self.success_ci95[1],
+            self.episodes.len(),
+            self.median_steps_success.map(|m| m.to_string()).unwrap_or("-".into()),
+            self.physics_errors,
+            self.wall_seconds
+        )
+    }
+
+    /// Writes the report as JSON through a temporary file.
+    pub fn save(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        crate::write_atomically(path, |w| Ok(serde_json::to_writer_pretty(w, self)?))
     }
 }

@@ -12,7 +12,7 @@ use sim_workers::ant::Physics;
 use sim_workers::maze::{Maze, BUILTIN_MAZES};
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::dataset::Dataset;
-use sim_workers::{sample_tasks, EnvSpec, TaskSet};
+use sim_workers::{EnvSpec, TaskSet};
 
 #[derive(Parser)]
 #[command(name = "qphil", version, about = "Offline goal-conditioned RL for long-range navigation (QPHIL) on a rapier AntMaze")]
@@ -341,26 +341,11 @@ fn run(cli: Cli) -> Result<()> {
                 (None, Some(TasksArg::Ogbench)) => TaskSet::Ogbench { episodes },
                 _ => bail!("give --pairs N or --tasks d4rl|ogbench"),
             };
-            let list = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
             let jobs = jobs.unwrap_or_else(default_jobs);
-            eprintln!("{}: {} tasks, scripted expert, {jobs} threads x {envs_per_job} envs", spec.name, list.len());
-            let t0 = std::time::Instant::now();
-            let results = qphil::eval::evaluate(spec.clone(), &list, jobs, envs_per_job, |s, n| qphil::eval::ExpertPolicy::new(s, n), true);
-            let secs = t0.elapsed().as_secs_f64();
-            let report = qphil::eval::Report::new(&spec, "expert", &set_name(set), seed, results, secs);
-            qphil::write_atomically(&out, |w| Ok(serde_json::to_writer_pretty(w, &report)?))?;
-            println!(
-                "{}: success {:.1}% (95% interval {:.1}-{:.1}) over {} episodes, median steps to goal {}, {} physics errors, {:.0}s; wrote {}",
-                spec.name,
-                100.0 * report.success_rate,
-                100.0 * report.success_ci95[0],
-                100.0 * report.success_ci95[1],
-                report.episodes.len(),
-                report.median_steps_success.map(|m| m.to_string()).unwrap_or("-".into()),
-                report.physics_errors,
-                secs,
-                out.display()
-            );
+            eprintln!("{}: {}, scripted expert, {jobs} threads x {envs_per_job} envs", spec.name, set_name(set));
+            let report = qphil::eval::evaluate_expert(spec, set, &set_name(set), seed, jobs, envs_per_job, true).map_err(anyhow::Error::msg)?;
+            report.save(&out)?;
+            println!("{}; wrote {}", report.summary(), out.display());
             Ok(())
         }
     }
@@ -568,12 +553,9 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let mut summary = vec![json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string()})];
     for (env, set) in [("pointmaze-medium", TaskSet::Random { count: 1000 }), ("antmaze-medium", TaskSet::Ogbench { episodes: 2 })] {
         let spec = Arc::new(EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?);
-        let tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
-        let t = std::time::Instant::now();
-        let results = qphil::eval::evaluate(spec.clone(), &tasks, default_jobs(), 16, |s, n| qphil::eval::ExpertPolicy::new(s, n), false);
-        let report = qphil::eval::Report::new(&spec, "expert", &set_name(set), seed, results, t.elapsed().as_secs_f64());
+        let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, default_jobs(), 16, false).map_err(anyhow::Error::msg)?;
         let json_path = out.join(format!("{env}-expert.json"));
-        qphil::write_atomically(&json_path, |w| Ok(serde_json::to_writer_pretty(w, &report)?))?;
+        report.save(&json_path)?;
         let mut pic = Picture::of_maze(&spec.maze);
         // Per episode: the start (blue), the goal (black) and where it ended (green on
         // success, red on failure).
@@ -585,17 +567,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
         }
         let png = out.join(format!("{env}-expert.png"));
         pic.save(&png)?;
-        println!(
-            "{env}: scripted expert {:.1}% success over {} episodes (95% interval {:.1}-{:.1}), median {} steps, {:.0} s; {} and {}",
-            100.0 * report.success_rate,
-            report.episodes.len(),
-            100.0 * report.success_ci95[0],
-            100.0 * report.success_ci95[1],
-            report.median_steps_success.map(|m| m.to_string()).unwrap_or("-".into()),
-            report.wall_seconds,
-            json_path.display(),
-            png.display()
-        );
+        println!("{}; {} and {}", report.summary(), json_path.display(), png.display());
         summary.push(json!({"env": env, "tasks": report.tasks, "success_rate": report.success_rate, "results": json_path.display().to_string(), "picture": png.display().to_string()}));
     }
     let path = out.join("summary.json");
