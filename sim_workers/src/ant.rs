@@ -473,20 +473,7 @@ impl Ant {
     pub fn check(&self) -> Result<(), PhysicsBlowUp> {
         let mut obs = [0.0; OBS_DIM];
         self.observe(&mut obs);
-        if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
-            return Err(PhysicsBlowUp(format!("observation entry {i} is {}", obs[i])));
-        }
-        let lin = (obs[15] * obs[15] + obs[16] * obs[16] + obs[17] * obs[17]).sqrt();
-        if lin > MAX_LINEAR_SPEED {
-            return Err(PhysicsBlowUp(format!("torso speed {lin:.1} m/s")));
-        }
-        if let Some(i) = obs[18..29].iter().position(|w| w.abs() > MAX_ANGULAR_SPEED) {
-            return Err(PhysicsBlowUp(format!("angular rate {:.1} rad/s at observation entry {}", obs[18 + i], 18 + i)));
-        }
-        if obs[2] < Z_BAND.0 || obs[2] > Z_BAND.1 {
-            return Err(PhysicsBlowUp(format!("torso height {:.2} m", obs[2])));
-        }
-        Ok(())
+        check_observation(&obs)
     }
 
     /// Total mass of the ant's bodies.
@@ -552,3 +539,20 @@ fn add_maze(world: &mut PhysicsWorld, maze: &Maze, merge: bool) {
     }
 }
 
+/// Checks that a 29-d ant observation is finite and plausible (speeds, torso height).
+pub fn check_observation(obs: &[f32]) -> Result<(), PhysicsBlowUp> {
+    if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
+        return Err(PhysicsBlowUp(format!("observation entry {i} is {}", obs[i])));
+    }
+    let lin = (obs[15] * obs[15] + obs[16] * obs[16] + obs[17] * obs[17]).sqrt();
+    if lin > MAX_LINEAR_SPEED {
+        return Err(PhysicsBlowUp(format!("torso speed {lin:.1} m/s")));
+    }
+    if let Some(i) = obs[18..29].iter().position(|w| w.abs() > MAX_ANGULAR_SPEED) {
+        return Err(PhysicsBlowUp(format!("angular rate {:.1} rad/s at observation entry {}", obs[18 + i], 18 + i)));
+    }
+    if obs[2] < Z_BAND.0 || obs[2] > Z_BAND.1 {
+        return Err(PhysicsBlowUp(format!("torso height {:.2} m", obs[2])));
+    }
+    Ok(())
+}

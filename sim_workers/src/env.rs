@@ -239,13 +239,16 @@ impl Env {
         for (c, a) in clipped.iter_mut().zip(action) {
             *c = a.clamp(-1.0, 1.0);
         }
+        // The new observation goes straight into `obs`; the ant's health is read from it.
         let healthy = match &mut self.body {
             Body::Ant(a) => {
                 a.step(clipped);
-                a.check().is_ok()
+                a.observe(obs);
+                ant::check_observation(obs).is_ok()
             }
             Body::Point(p) => {
                 p.step(&self.spec.maze, clipped);
+                p.observe(obs);
                 true
             }
         };
@@ -266,7 +269,6 @@ impl Env {
         } else {
             status::ACTIVE
         };
-        self.observe(obs);
         self.status
     }
 }
