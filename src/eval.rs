@@ -1,20 +1,24 @@
-//! In-process evaluation: run a policy over a list of tasks on batches of envs, one batch per
-//! thread, and gather one result per task. Each task's episode depends only on the task (its
-//! reset noise comes from the task seed) and on the policy, never on which thread or env slot
-//! ran it, so results do not depend on `--jobs` or the batch size.
+//! Evaluation: run a policy over a list of tasks and gather one result per task, either in
+//! this process (batches of envs, one per thread) or through the runtime's worker processes
+//! ([`Execution`]). Each task's episode depends only on the task (its reset noise comes from
+//! the task seed) and on the policy, never on which thread, worker or env slot ran it, so
+//! results do not depend on `--jobs`, `--workers` or the batch size.
 
+use std::collections::HashSet;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
-use ipc_schemas::EnvStatus;
-use serde::Serialize;
+use ipc_schemas::{EnvStatus, TaskSpec};
+use runtime::process::termination_requested;
+use serde::{Deserialize, Serialize};
 use sim_workers::expert::Expert;
 use sim_workers::{sample_tasks, EnvBatch, EnvSpec, Task, TaskSet};
 
 use crate::progress::ProgressLine;
 
 /// The outcome of one task's episode.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct EpisodeResult {
     pub task_id: u64,
     /// OGBench task number (1..=5), 0 otherwise.
@@ -27,6 +31,24 @@ pub struct EpisodeResult {
     /// The episode ended on a physics blow-up (its result is void).
     pub physics_error: bool,
     pub final_position: [f32; 2],
+}
+
+impl EpisodeResult {
+    /// The result of `task` from the status of the step that ended it and the observation
+    /// after that step.
+    pub fn new(task: &Task, s: &EnvStatus, obs: &[f32]) -> EpisodeResult {
+        EpisodeResult {
+            task_id: task.id,
+            group: task.group,
+            start: task.start,
+            goal: task.goal,
+            success: s.success(),
+            steps: s.steps,
+            final_distance: s.goal_distance,
+            physics_error: s.physics_error(),
+            final_position: [obs[0], obs[1]],
+        }
+    }
 }
 
 /// A policy acting for every env of a batch: fills `actions` ([n x act_dim]) from `obs`.
@@ -64,8 +86,80 @@ pub struct Progress {
     pub env_steps: AtomicUsize,
 }
 
-/// Runs every task once on `jobs` threads of `envs` envs each; results in task order.
-pub fn evaluate<P: BatchPolicy>(
+/// Where the episodes run.
+#[derive(Clone, Debug)]
+pub enum Execution {
+    /// In this process: `jobs` threads of `envs` envs each.
+    InProcess { jobs: usize, envs: usize },
+    /// Through the runtime: `workers` worker processes of `envs` envs each, started with
+    /// `command`; a worker silent for `reply_timeout` is replaced.
+    Workers { workers: usize, envs: usize, command: runtime::WorkerCommand, reply_timeout: Duration },
+}
+
+impl Execution {
+    /// The worker command for `spec`'s env: this program's `sim-worker` subcommand.
+    pub fn workers(workers: usize, envs: usize, env_args: Vec<String>, reply_timeout: Duration) -> anyhow::Result<Execution> {
+        let program = std::env::current_exe()?;
+        let mut args = vec!["sim-worker".to_string()];
+        args.extend(env_args);
+        Ok(Execution::Workers { workers, envs, command: runtime::WorkerCommand { program, args }, reply_timeout })
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            Execution::InProcess { jobs, envs } => format!("in process, {jobs} threads x {envs} envs"),
+            Execution::Workers { workers, envs, .. } => format!("{workers} worker processes x {envs} envs"),
+        }
+    }
+}
+
+/// The episodes of a run: in task order; `complete` is false when SIGINT/SIGTERM stopped it.
+pub struct EvalRun {
+    pub results: Vec<EpisodeResult>,
+    pub complete: bool,
+    pub worker_restarts: usize,
+}
+
+/// Runs every task once as `execution` says.
+pub fn evaluate<P: BatchPolicy>(spec: Arc<EnvSpec>, tasks: &[Task], execution: &Execution, make_policy: impl Fn(&EnvSpec, usize) -> P + Sync, show_progress: bool) -> anyhow::Result<EvalRun> {
+    match execution {
+        Execution::InProcess { jobs, envs } => {
+            let results = evaluate_in_process(spec, tasks, *jobs, *envs, make_policy, show_progress);
+            Ok(EvalRun { complete: results.len() == tasks.len(), results, worker_restarts: 0 })
+        }
+        Execution::Workers { workers, envs, command, reply_timeout } => {
+            let config = runtime::RolloutConfig { workers: *workers, envs_per_worker: *envs, obs_dim: spec.obs_dim(), act_dim: spec.act_dim(), reply_timeout: *reply_timeout, max_failures: 3 };
+            let specs: Vec<TaskSpec> = tasks.iter().map(|&t| TaskSpec::from(t)).collect();
+            let mut controller = Slots(make_policy(&spec, workers * envs));
+            let line = ProgressLine::new();
+            let summary = runtime::run_episodes(&config, command, &specs, &mut controller, |p| {
+                if show_progress {
+                    let pct = if p.done > 0 { 100.0 * p.successes as f64 / p.done as f64 } else { 0.0 };
+                    let restarts = if p.restarts > 0 { format!("  {} worker restarts", p.restarts) } else { String::new() };
+                    line.update("tasks", p.done, p.total, &format!("success {pct:.1}%  {:.0} env steps/s{restarts}", p.env_steps as f64 / line.elapsed().max(1e-9)));
+                }
+            })?;
+            let results = summary.outcomes.iter().map(|o| EpisodeResult::new(&Task::from(o.task), &o.status, &o.final_obs)).collect();
+            Ok(EvalRun { results, complete: summary.complete, worker_restarts: summary.progress.restarts })
+        }
+    }
+}
+
+/// A [`BatchPolicy`] over every slot of the runtime's workers.
+struct Slots<P>(P);
+
+impl<P: BatchPolicy> runtime::Controller for Slots<P> {
+    fn start(&mut self, slot: usize, task: &TaskSpec) {
+        self.0.start(slot, &Task::from(*task));
+    }
+    fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
+        self.0.act(slot, obs, action);
+    }
+}
+
+/// Runs every task once on `jobs` threads of `envs` envs each; results in task order. Stops
+/// early (fewer results) on SIGINT/SIGTERM once a handler is installed.
+fn evaluate_in_process<P: BatchPolicy>(
     spec: Arc<EnvSpec>,
     tasks: &[Task],
     jobs: usize,
@@ -76,11 +170,13 @@ pub fn evaluate<P: BatchPolicy>(
     let next = AtomicUsize::new(0);
     let results = Mutex::new(Vec::with_capacity(tasks.len()));
     let progress = Progress::default();
+    let running = AtomicUsize::new(jobs.max(1));
     std::thread::scope(|scope| {
         for _ in 0..jobs.max(1) {
             scope.spawn(|| {
                 let local = run_batch(&spec, tasks, &next, envs.max(1), make_policy(&spec, envs.max(1)), &progress);
                 results.lock().unwrap().extend(local);
+                running.fetch_sub(1, Ordering::SeqCst);
             });
         }
         if show_progress {
@@ -92,7 +188,7 @@ pub fn evaluate<P: BatchPolicy>(
                     let rate = progress.env_steps.load(Ordering::Relaxed) as f64 / line.elapsed().max(1e-9);
                     let pct = if done > 0 { 100.0 * succ as f64 / done as f64 } else { 0.0 };
                     line.update("tasks", done, tasks.len(), &format!("success {pct:.1}%  {rate:.0} env steps/s"));
-                    if done >= tasks.len() {
+                    if done >= tasks.len() || running.load(Ordering::SeqCst) == 0 {
                         break;
                     }
                     std::thread::sleep(std::time::Duration::from_millis(50));
@@ -114,6 +210,9 @@ fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicU
     let mut running: Vec<Option<Task>> = vec![None; n];
     let mut out = Vec::new();
     loop {
+        if termination_requested() {
+            return out;
+        }
         for i in 0..n {
             if running[i].is_none() {
                 let k = next.fetch_add(1, Ordering::Relaxed);
@@ -138,17 +237,7 @@ fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicU
         for i in 0..n {
             let s = status[i];
             if let (Some(task), true) = (running[i], s.is_done()) {
-                out.push(EpisodeResult {
-                    task_id: task.id,
-                    group: task.group,
-                    start: task.start,
-                    goal: task.goal,
-                    success: s.success(),
-                    steps: s.steps,
-                    final_distance: s.goal_distance,
-                    physics_error: s.physics_error(),
-                    final_position: [obs[i * od], obs[i * od + 1]],
-                });
+                out.push(EpisodeResult::new(&task, &s, &obs[i * od..(i + 1) * od]));
                 progress.done.fetch_add(1, Ordering::Relaxed);
                 progress.successes.fetch_add(s.success() as usize, Ordering::Relaxed);
                 running[i] = None;
@@ -159,11 +248,28 @@ fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicU
 
 /// Draws the tasks of `set` and runs the scripted expert over them: the report of
 /// `qphil eval --policy expert` (and of the demo). `tasks_name` describes `set` in the report.
-pub fn evaluate_expert(spec: Arc<EnvSpec>, set: TaskSet, tasks_name: &str, seed: u64, jobs: usize, envs: usize, show_progress: bool) -> Result<Report, String> {
-    let tasks = sample_tasks(&spec.maze, set, seed)?;
+/// With `resume`, the tasks that report already holds are kept and only the others run.
+pub fn evaluate_expert(spec: Arc<EnvSpec>, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
+    let mut tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
+    let mut earlier = Vec::new();
+    let mut wall = 0.0;
+    if let Some(prev) = resume {
+        prev.check_same_run(&spec, "expert", tasks_name, seed)?;
+        let done: HashSet<u64> = prev.episodes.iter().map(|e| e.task_id).collect();
+        tasks.retain(|t| !done.contains(&t.id));
+        earlier = prev.episodes;
+        wall = prev.wall_seconds;
+    }
     let t0 = std::time::Instant::now();
-    let results = evaluate(spec.clone(), &tasks, jobs, envs, ExpertPolicy::new, show_progress);
-    Ok(Report::new(&spec, "expert", tasks_name, seed, results, t0.elapsed().as_secs_f64()))
+    let run = evaluate(spec.clone(), &tasks, execution, ExpertPolicy::new, show_progress)?;
+    let mut episodes = earlier;
+    episodes.extend(run.results);
+    episodes.sort_by_key(|e| e.task_id);
+    let mut report = Report::new(&spec, "expert", tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
+    report.complete = run.complete;
+    report.execution = execution.describe();
+    report.worker_restarts = run.worker_restarts;
+    Ok(report)
 }
 
 /// Wilson 95% interval of a success rate.
@@ -181,8 +287,10 @@ pub fn wilson_interval(successes: usize, n: usize) -> [f64; 2] {
 
 /// `results.json`: the run's settings, the success rate with its 95% interval, and one entry
 /// per episode in task order.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct Report {
+    /// False when the run was interrupted (SIGINT/SIGTERM): `--resume` finishes it.
+    pub complete: bool,
     pub env: String,
     pub physics: String,
     pub policy: String,
@@ -196,6 +304,10 @@ pub struct Report {
     pub median_steps_success: Option<u32>,
     pub wall_seconds: f64,
     pub env_steps: u64,
+    /// Where the episodes ran (in process, or worker processes).
+    pub execution: String,
+    /// Worker processes that died or stopped answering and were replaced.
+    pub worker_restarts: usize,
     pub episodes: Vec<EpisodeResult>,
 }
 
@@ -206,6 +318,7 @@ impl Report {
         let mut steps: Vec<u32> = episodes.iter().filter(|e| e.success).map(|e| e.steps).collect();
         steps.sort_unstable();
         Report {
+            complete: true,
             env: spec.name.clone(),
             physics: spec.physics_name().into(),
             policy: policy.into(),
@@ -218,6 +331,8 @@ impl Report {
             median_steps_success: steps.get(steps.len() / 2).copied(),
             wall_seconds,
             env_steps: episodes.iter().map(|e| e.steps as u64).sum(),
+            execution: String::new(),
+            worker_restarts: 0,
             episodes,
         }
     }
@@ -236,6 +351,22 @@ impl Report {
             self.physics_errors,
             self.wall_seconds
         )
+    }
+
+    /// Reads a `results.json` written by [`Report::save`].
+    pub fn load(path: &std::path::Path) -> anyhow::Result<Report> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{} is not a qphil results file: {e}", path.display()))
+    }
+
+    /// Fails unless this report is of the same env, policy, tasks and seed.
+    pub fn check_same_run(&self, spec: &EnvSpec, policy: &str, tasks: &str, seed: u64) -> anyhow::Result<()> {
+        let mine = (self.env.as_str(), self.physics.as_str(), self.policy.as_str(), self.tasks.as_str(), self.seed);
+        let theirs = (spec.name.as_str(), spec.physics_name(), policy, tasks, seed);
+        if mine != theirs {
+            anyhow::bail!("cannot resume: the results file is of {mine:?} (env, physics, policy, tasks, seed), this run is {theirs:?}");
+        }
+        Ok(())
     }
 
     /// Writes the report as JSON through a temporary file.

@@ -2,11 +2,13 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use serde_json::json;
 
+use qphil::eval::{Execution, Report};
 use qphil::render::{read_trajectories, Picture};
 use sim_workers::ant::Physics;
 use sim_workers::maze::{Maze, BUILTIN_MAZES};
@@ -114,15 +116,30 @@ enum Command {
         episodes: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Threads (default: all cores).
+        /// Threads of the in-process path (`--workers 0`; default: all cores).
         #[arg(long)]
         jobs: Option<usize>,
-        /// Envs per thread.
-        #[arg(long, default_value_t = 16)]
-        envs_per_job: usize,
+        /// Simulator worker processes (the iceoryx2 runtime); 0 runs in this process.
+        #[arg(long, default_value_t = 0)]
+        workers: usize,
+        /// Envs per worker process (or per thread in process).
+        #[arg(long, alias = "envs-per-job", default_value_t = 16)]
+        envs_per_worker: usize,
+        /// Seconds a worker may stay silent before it is treated as dead and replaced.
+        #[arg(long, default_value_t = 30.0)]
+        worker_timeout: f64,
+        /// Finish an interrupted run: keep the episodes already in --out, run the others.
+        #[arg(long)]
+        resume: bool,
         /// Output JSON file.
         #[arg(long)]
         out: PathBuf,
+    },
+    /// A simulator worker process (started by the runtime, not by hand).
+    #[command(hide = true)]
+    SimWorker {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
     },
     /// Benchmarks.
     Bench {
@@ -244,12 +261,15 @@ impl EnvArgs {
     }
 }
 
-fn env_spec(env: &str, maze_file: Option<&Path>, physics: Option<PhysicsArg>) -> Result<EnvSpec> {
-    let physics = physics.map(|p| match p {
+fn physics_of(p: PhysicsArg) -> Physics {
+    match p {
         PhysicsArg::D4rl => Physics::D4rl,
         PhysicsArg::Gymnasium => Physics::Gymnasium,
-    });
-    EnvSpec::parse(env, maze_file, physics).map_err(anyhow::Error::msg)
+    }
+}
+
+fn env_spec(env: &str, maze_file: Option<&Path>, physics: Option<PhysicsArg>) -> Result<EnvSpec> {
+    EnvSpec::parse(env, maze_file, physics.map(physics_of)).map_err(anyhow::Error::msg)
 }
 
 fn main() {
@@ -333,7 +353,8 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { out, seed } => demo(&out, seed),
-        Command::Eval { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, envs_per_job, out } => {
+        Command::SimWorker { args } => std::process::exit(sim_workers::worker::main_with_args(&args)),
+        Command::Eval { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, resume, out } => {
             let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
             let set = match (pairs, tasks) {
                 (Some(n), None) => TaskSet::Random { count: n },
@@ -341,11 +362,36 @@ fn run(cli: Cli) -> Result<()> {
                 (None, Some(TasksArg::Ogbench)) => TaskSet::Ogbench { episodes },
                 _ => bail!("give --pairs N or --tasks d4rl|ogbench"),
             };
-            let jobs = jobs.unwrap_or_else(default_jobs);
-            eprintln!("{}: {}, scripted expert, {jobs} threads x {envs_per_job} envs", spec.name, set_name(set));
-            let report = qphil::eval::evaluate_expert(spec, set, &set_name(set), seed, jobs, envs_per_job, true).map_err(anyhow::Error::msg)?;
+            if envs_per_worker == 0 {
+                bail!("--envs-per-worker must be at least 1");
+            }
+            if !(worker_timeout > 0.0 && worker_timeout.is_finite()) {
+                bail!("--worker-timeout must be a positive number of seconds");
+            }
+            let execution = if workers == 0 {
+                Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
+            } else {
+                let env_args = sim_workers::worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
+                Execution::workers(workers, envs_per_worker, env_args, Duration::from_secs_f64(worker_timeout))?
+            };
+            let previous = if resume {
+                if !out.exists() {
+                    bail!("--resume: {} does not exist", out.display());
+                }
+                Some(Report::load(&out)?)
+            } else {
+                None
+            };
+            // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
+            runtime::process::install_termination_handler();
+            eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());
+            let report = qphil::eval::evaluate_expert(spec, set, &set_name(set), seed, &execution, previous, true)?;
             report.save(&out)?;
             println!("{}; wrote {}", report.summary(), out.display());
+            if !report.complete {
+                eprintln!("interrupted: {} episodes written; `--resume` runs the rest", report.episodes.len());
+                std::process::exit(130);
+            }
             Ok(())
         }
     }
@@ -553,7 +599,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let mut summary = vec![json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string()})];
     for (env, set) in [("pointmaze-medium", TaskSet::Random { count: 1000 }), ("antmaze-medium", TaskSet::Ogbench { episodes: 2 })] {
         let spec = Arc::new(EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?);
-        let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, default_jobs(), 16, false).map_err(anyhow::Error::msg)?;
+        let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &Execution::InProcess { jobs: default_jobs(), envs: 16 }, None, false)?;
         let json_path = out.join(format!("{env}-expert.json"));
         report.save(&json_path)?;
         let mut pic = Picture::of_maze(&spec.maze);

@@ -1,0 +1,48 @@
+//! The rollout runtime: simulator worker processes step batches of envs and write observations
+//! straight into iceoryx2 shared memory; the learner process reads them in place and writes
+//! its actions back the same way.
+//!
+//! - [`transport`]: the run's iceoryx2 services and the two ends of one worker's channel.
+//! - [`process`]: spawning, watching (pidfd) and stopping worker processes; signals.
+//! - [`worker`]: the worker's serve loop.
+//! - [`schedule`]: the task queue and the exactly-once record of results.
+//! - [`rollout`]: the learner's loop over W workers.
+//!
+//! The runtime knows tasks and batches only as `ipc_schemas` types; it never depends on the
+//! simulator or on the learner's networks.
+
+pub mod process;
+pub mod rollout;
+pub mod schedule;
+pub mod transport;
+pub mod worker;
+
+pub use process::WorkerCommand;
+pub use rollout::{run_episodes, Controller, Outcome, RolloutConfig, RunProgress, RunSummary};
+pub use transport::{RunId, Shape};
+pub use worker::{serve, ServeEnd, WorkerArgs};
+
+/// What can go wrong in the runtime; each message names the worker or field at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    #[error("iceoryx2: {0}")]
+    Transport(String),
+    #[error("worker: {0}")]
+    Worker(String),
+    #[error("protocol: {0}")]
+    Protocol(String),
+    #[error("arguments: {0}")]
+    Arguments(String),
+}
+
+impl From<ipc_schemas::SchemaError> for RuntimeError {
+    fn from(e: ipc_schemas::SchemaError) -> Self {
+        RuntimeError::Protocol(e.to_string())
+    }
+}
+
+impl RuntimeError {
+    fn transport(what: &str, e: impl std::fmt::Debug) -> RuntimeError {
+        RuntimeError::Transport(format!("{what}: {e:?}"))
+    }
+}

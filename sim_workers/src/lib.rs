@@ -12,6 +12,7 @@ pub mod npz;
 pub mod point;
 pub mod rng;
 pub mod task;
+pub mod worker;
 
 pub use batch::EnvBatch;
 pub use env::{Embodiment, Env, EnvSpec};

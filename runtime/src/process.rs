@@ -1,0 +1,153 @@
+//! Worker processes: spawning (own process group, death signal tied to the learner), a Linux
+//! pidfd per worker that becomes readable the moment it dies, termination and reaping; and the
+//! SIGINT/SIGTERM flag every qphil process checks between steps.
+
+use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use crate::RuntimeError;
+
+/// How to start one worker process: the program and its arguments; the runtime appends
+/// `--run ID --worker W --generation G --envs M --learner-pid PID`.
+#[derive(Clone, Debug)]
+pub struct WorkerCommand {
+    pub program: PathBuf,
+    pub args: Vec<String>,
+}
+
+/// A running worker process.
+pub struct WorkerProcess {
+    child: Child,
+    pidfd: i32,
+    pub started: Instant,
+}
+
+impl WorkerProcess {
+    /// Spawns the worker in its own process group (a terminal's Ctrl-C reaches the learner
+    /// only, which then stops the workers itself) with SIGTERM as its parent-death signal.
+    /// Spawn from a thread that outlives the worker: Linux sends the death signal when the
+    /// spawning thread ends.
+    pub fn spawn(command: &WorkerCommand, extra: &[String]) -> Result<WorkerProcess, RuntimeError> {
+        let mut cmd = Command::new(&command.program);
+        cmd.args(&command.args).args(extra);
+        // SAFETY: only async-signal-safe calls between fork and exec.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::setpgid(0, 0);
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let child = cmd.spawn().map_err(|e| RuntimeError::Worker(format!("cannot start worker `{}`: {e}", command.program.display())))?;
+        // SAFETY: plain syscall; the pid is our unreaped child, so it cannot be recycled.
+        let pidfd = unsafe { libc::syscall(libc::SYS_pidfd_open, child.id() as libc::pid_t, 0) } as i32;
+        if pidfd < 0 {
+            let err = std::io::Error::last_os_error();
+            let mut child = child;
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(RuntimeError::Worker(format!("pidfd_open failed ({err}); qphil needs Linux 5.3 or newer")));
+        }
+        Ok(WorkerProcess { child, pidfd, started: Instant::now() })
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Readable once the process has died.
+    pub fn pidfd(&self) -> i32 {
+        self.pidfd
+    }
+
+    /// The exit status if the process has ended (reaps it).
+    pub fn try_exit(&mut self) -> Option<ExitStatus> {
+        self.child.try_wait().ok().flatten()
+    }
+
+    /// Kills the process (SIGKILL) and reaps it.
+    pub fn kill(&mut self) -> Option<ExitStatus> {
+        let _ = self.child.kill();
+        self.child.wait().ok()
+    }
+
+    /// SIGTERM, then SIGKILL if it has not exited within `grace`; reaps it.
+    pub fn terminate(&mut self, grace: Duration) -> Option<ExitStatus> {
+        if let Some(s) = self.try_exit() {
+            return Some(s);
+        }
+        // SAFETY: signalling our own unreaped child.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let t0 = Instant::now();
+        while t0.elapsed() < grace {
+            if let Some(s) = self.try_exit() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        self.kill()
+    }
+}
+
+impl Drop for WorkerProcess {
+    fn drop(&mut self) {
+        if self.try_exit().is_none() {
+            self.kill();
+        }
+        // SAFETY: our own descriptor, closed once.
+        unsafe { libc::close(self.pidfd) };
+    }
+}
+
+/// Waits until one of `fds` is readable or `timeout` passes; returns which are readable.
+/// An interrupting signal returns early with none ready.
+pub fn poll_readable(fds: &[i32], timeout: Duration, ready: &mut Vec<usize>) -> Result<(), RuntimeError> {
+    ready.clear();
+    let mut pfds: Vec<libc::pollfd> = fds.iter().map(|&fd| libc::pollfd { fd, events: libc::POLLIN, revents: 0 }).collect();
+    let ts = libc::timespec { tv_sec: timeout.as_secs() as libc::time_t, tv_nsec: timeout.subsec_nanos() as libc::c_long };
+    // SAFETY: pfds is a valid array of pfds.len() entries.
+    let n = unsafe { libc::ppoll(pfds.as_mut_ptr(), pfds.len() as libc::nfds_t, &ts, std::ptr::null()) };
+    if n < 0 {
+        let err = std::io::Error::last_os_error();
+        if err.kind() == std::io::ErrorKind::Interrupted {
+            return Ok(());
+        }
+        return Err(RuntimeError::Transport(format!("ppoll: {err}")));
+    }
+    ready.extend(pfds.iter().enumerate().filter(|(_, p)| p.revents != 0).map(|(i, _)| i));
+    Ok(())
+}
+
+static TERMINATION: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_termination(_: libc::c_int) {
+    TERMINATION.store(true, Ordering::SeqCst);
+}
+
+/// Installs the SIGINT/SIGTERM handler that sets [`termination_requested`] (no SA_RESTART,
+/// so a blocking wait returns early). Safe to call more than once.
+pub fn install_termination_handler() {
+    // SAFETY: the handler only stores to an atomic.
+    unsafe {
+        let mut action: libc::sigaction = std::mem::zeroed();
+        action.sa_sigaction = on_termination as *const () as usize;
+        libc::sigemptyset(&mut action.sa_mask);
+        action.sa_flags = 0;
+        libc::sigaction(libc::SIGINT, &action, std::ptr::null_mut());
+        libc::sigaction(libc::SIGTERM, &action, std::ptr::null_mut());
+    }
+}
+
+/// True once SIGINT or SIGTERM arrived (after [`install_termination_handler`]).
+pub fn termination_requested() -> bool {
+    TERMINATION.load(Ordering::SeqCst)
+}
+
+/// The process's parent pid.
+pub fn parent_pid() -> u32 {
+    // SAFETY: plain syscall.
+    unsafe { libc::getppid() as u32 }
+}

@@ -1,0 +1,270 @@
+//! The learner process's loop: spawn W worker processes of M envs each, serve whichever worker
+//! has answered (so the policy's computation for one overlaps the others' physics), hand tasks
+//! to free env slots, record each task's result once, and replace a worker that died or stopped
+//! answering, re-running its unfinished tasks from their start.
+//!
+//! Slot `w * M + i` is env `i` of worker `w`; the [`Controller`] keeps per-slot state (the
+//! expert's waypoints, an agent's plan) and is told when a slot starts a task. Each task's
+//! episode depends only on its task seed and the controller, never on W, M, which slot ran it
+//! or whether a worker crashed on the way.
+
+use std::time::{Duration, Instant};
+
+use ipc_schemas::{command, message, EnvStatus, Observations, TaskSpec};
+
+use crate::process::{install_termination_handler, poll_readable, termination_requested, WorkerCommand, WorkerProcess};
+use crate::schedule::Schedule;
+use crate::transport::{node, Ipc, LearnerPort, RunId, Shape};
+use crate::worker::WorkerArgs;
+use crate::RuntimeError;
+
+/// The learner-side policy, acting in place on shared-memory rows.
+pub trait Controller {
+    /// Slot `slot` starts `task` (its first observation comes with the next message).
+    fn start(&mut self, slot: usize, task: &TaskSpec);
+    /// Writes the action of `slot` for observation `obs`.
+    fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]);
+}
+
+/// Settings of [`run_episodes`].
+#[derive(Clone, Debug)]
+pub struct RolloutConfig {
+    pub workers: usize,
+    pub envs_per_worker: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// A worker that has not answered (hello or step) within this is killed and replaced.
+    pub reply_timeout: Duration,
+    /// A worker slot that fails this many times in a row without completing a step ends the
+    /// run with an error.
+    pub max_failures: usize,
+}
+
+/// One finished episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Outcome {
+    pub task: TaskSpec,
+    /// The status of the step that ended it.
+    pub status: EnvStatus,
+    /// The observation after that step.
+    pub final_obs: Vec<f32>,
+}
+
+/// Live counters, for a progress line.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RunProgress {
+    pub done: usize,
+    pub total: usize,
+    pub successes: usize,
+    pub env_steps: u64,
+    pub restarts: usize,
+}
+
+/// How a run ended.
+#[derive(Debug)]
+pub struct RunSummary {
+    /// False when SIGINT/SIGTERM stopped the run before every task finished.
+    pub complete: bool,
+    /// In task order: every task when complete, those finished otherwise.
+    pub outcomes: Vec<Outcome>,
+    pub progress: RunProgress,
+}
+
+enum Phase {
+    /// Spawned; waiting for its hello.
+    Starting,
+    /// Sent action message `seq`; waiting for its answer.
+    Waiting { seq: u64 },
+    /// Nothing left to run; wakes up if tasks are re-queued.
+    Idle { next_seq: u64 },
+}
+
+struct Worker {
+    index: u32,
+    generation: u64,
+    port: LearnerPort,
+    process: WorkerProcess,
+    phase: Phase,
+    since: Instant,
+    /// The task running in each env.
+    tasks: Vec<Option<TaskSpec>>,
+    failures_in_a_row: usize,
+}
+
+/// Runs every task once through `config.workers` worker processes started with `command`.
+/// Returns early (complete = false) on SIGINT/SIGTERM, after stopping the workers.
+pub fn run_episodes(
+    config: &RolloutConfig,
+    command: &WorkerCommand,
+    tasks: &[TaskSpec],
+    controller: &mut dyn Controller,
+    mut on_progress: impl FnMut(&RunProgress),
+) -> Result<RunSummary, RuntimeError> {
+    if config.workers == 0 || config.envs_per_worker == 0 {
+        return Err(RuntimeError::Arguments("the runtime needs at least one worker of at least one env".into()));
+    }
+    install_termination_handler();
+    let shape = Shape { envs: config.envs_per_worker, obs_dim: config.obs_dim, act_dim: config.act_dim };
+    let run = RunId::new();
+    let node = node(&run, "learner")?;
+    let mut schedule = Schedule::<Outcome>::new(tasks).map_err(RuntimeError::Arguments)?;
+    let mut progress = RunProgress { total: tasks.len(), ..Default::default() };
+    let mut workers = Vec::with_capacity(config.workers);
+    for w in 0..config.workers as u32 {
+        workers.push(start_worker(&node, &run, command, w, 1, shape)?);
+    }
+    let mut last_report = Instant::now();
+    let mut fds = Vec::new();
+    let mut ready = Vec::new();
+    let complete = loop {
+        if schedule.is_complete() {
+            break true;
+        }
+        if termination_requested() {
+            break false;
+        }
+        // Wait for an answer, a death, or the earliest deadline.
+        fds.clear();
+        let mut wait = Duration::from_millis(200);
+        for w in &workers {
+            fds.push(w.port.wakeup_fd());
+            fds.push(w.process.pidfd());
+            if !matches!(w.phase, Phase::Idle { .. }) {
+                wait = wait.min(config.reply_timeout.saturating_sub(w.since.elapsed()));
+            }
+        }
+        poll_readable(&fds, wait, &mut ready)?;
+        for k in 0..workers.len() {
+            let died = ready.contains(&(2 * k + 1));
+            let late = !matches!(workers[k].phase, Phase::Idle { .. }) && workers[k].since.elapsed() >= config.reply_timeout;
+            let result = if died || late {
+                let why = if died { "died".to_string() } else { format!("did not answer within {:.1}s", config.reply_timeout.as_secs_f64()) };
+                Err(RuntimeError::Worker(why))
+            } else {
+                serve_worker(&mut workers[k], shape, &mut schedule, controller, &mut progress)
+            };
+            if let Err(e) = result {
+                let w = &mut workers[k];
+                let in_flight: Vec<u64> = w.tasks.iter().flatten().map(|t| t.task_id).collect();
+                let status = w.process.kill();
+                schedule.requeue(&in_flight);
+                let failures = w.failures_in_a_row + 1;
+                let what = match status {
+                    Some(s) if died => format!("{e} ({s})"),
+                    _ => e.to_string(),
+                };
+                eprintln!("worker {k} (pid {}, generation {}): {what}; re-queued {} tasks", w.process.pid(), w.generation, in_flight.len());
+                if failures >= config.max_failures {
+                    return Err(RuntimeError::Worker(format!("worker {k} failed {failures} times in a row without completing a step; last: {what}")));
+                }
+                node.try_cleanup_dead_nodes();
+                let generation = w.generation + 1;
+                let mut fresh = start_worker(&node, &run, command, k as u32, generation, shape)?;
+                fresh.failures_in_a_row = failures;
+                workers[k] = fresh;
+                progress.restarts += 1;
+            }
+        }
+        // Re-queued tasks wake idle workers.
+        for w in workers.iter_mut() {
+            if let Phase::Idle { next_seq } = w.phase {
+                if schedule.has_pending() {
+                    send_actions(w, shape, next_seq, None, &mut schedule, controller)?;
+                }
+            }
+        }
+        if last_report.elapsed() > Duration::from_millis(100) {
+            on_progress(&progress);
+            last_report = Instant::now();
+        }
+    };
+    on_progress(&progress);
+    for w in workers.iter_mut() {
+        w.process.terminate(Duration::from_secs(1));
+    }
+    drop(workers);
+    node.try_cleanup_dead_nodes();
+    Ok(RunSummary { complete, outcomes: schedule.into_results(), progress })
+}
+
+fn start_worker(node: &iceoryx2::prelude::Node<Ipc>, run: &RunId, command: &WorkerCommand, index: u32, generation: u64, shape: Shape) -> Result<Worker, RuntimeError> {
+    // The services and the learner's ports exist before the worker does.
+    let port = LearnerPort::create(node, run, index, generation, shape)?;
+    let args = WorkerArgs { run: run.clone(), worker: index, generation, envs: shape.envs, learner_pid: std::process::id() };
+    let process = WorkerProcess::spawn(command, &args.to_args())?;
+    Ok(Worker { index, generation, port, process, phase: Phase::Starting, since: Instant::now(), tasks: vec![None; shape.envs], failures_in_a_row: 0 })
+}
+
+/// Handles every message the worker has sent since the last call.
+fn serve_worker(w: &mut Worker, shape: Shape, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller, progress: &mut RunProgress) -> Result<(), RuntimeError> {
+    w.port.drain_wakeups()?;
+    while let Some(msg) = w.port.receive()? {
+        let (kind, seq) = match w.phase {
+            Phase::Starting => (message::HELLO, 0),
+            Phase::Waiting { seq } => (message::OBSERVATIONS, seq),
+            Phase::Idle { .. } => return Err(RuntimeError::Protocol(format!("worker {} sent a message while idle", w.index))),
+        };
+        let bad = |e: String| RuntimeError::Protocol(format!("bad message from worker {}: {e}", w.index));
+        msg.header().check(&shape.header(kind, w.index, w.generation, seq)).map_err(|e| bad(e.to_string()))?;
+        let view = Observations::view(msg.words(), shape.envs, shape.obs_dim).map_err(|e| bad(e.to_string()))?;
+        if kind == message::OBSERVATIONS {
+            w.failures_in_a_row = 0;
+            for i in 0..shape.envs {
+                let Some(task) = w.tasks[i] else { continue };
+                let s = view.statuses[i];
+                if s.task_id != task.task_id {
+                    return Err(bad(format!("env {i} reports task {}, expected {}", s.task_id, task.task_id)));
+                }
+                progress.env_steps += (s.steps > 0 && (s.is_active() || s.is_done())) as u64;
+                if s.is_done() {
+                    let obs = view.obs[i * shape.obs_dim..(i + 1) * shape.obs_dim].to_vec();
+                    schedule.record(task.task_id, Outcome { task, status: s, final_obs: obs }).map_err(bad)?;
+                    progress.done += 1;
+                    progress.successes += s.success() as usize;
+                    w.tasks[i] = None;
+                }
+            }
+        }
+        send_actions(w, shape, seq + 1, Some(&view), schedule, controller)?;
+    }
+    Ok(())
+}
+
+/// Writes and sends action message `seq`: new tasks into free envs, the controller's actions
+/// for running ones. With no task running or left, the worker goes idle instead.
+fn send_actions(w: &mut Worker, shape: Shape, seq: u64, view: Option<&Observations>, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller) -> Result<(), RuntimeError> {
+    let base = w.index as usize * shape.envs;
+    for i in 0..shape.envs {
+        if w.tasks[i].is_none() {
+            w.tasks[i] = schedule.next();
+        }
+    }
+    if w.tasks.iter().all(Option::is_none) {
+        w.phase = Phase::Idle { next_seq: seq };
+        return Ok(());
+    }
+    let mut out = w.port.loan_actions(seq)?;
+    let msg = ipc_schemas::ActionsMut::view(out.words(), shape.envs, shape.act_dim).map_err(|e| RuntimeError::Protocol(e.to_string()))?;
+    for i in 0..shape.envs {
+        let cmd = &mut msg.commands[i];
+        let action = &mut msg.actions[i * shape.act_dim..(i + 1) * shape.act_dim];
+        match w.tasks[i] {
+            None => cmd.kind = command::IDLE,
+            Some(task) => {
+                let running = view.is_some_and(|v| v.statuses[i].task_id == task.task_id && v.statuses[i].is_active());
+                if running {
+                    cmd.kind = command::STEP;
+                    controller.act(base + i, &view.unwrap().obs[i * shape.obs_dim..(i + 1) * shape.obs_dim], action);
+                } else {
+                    cmd.kind = command::START;
+                    cmd.task = task;
+                    controller.start(base + i, &task);
+                }
+            }
+        }
+    }
+    w.port.send(out)?;
+    w.phase = Phase::Waiting { seq };
+    w.since = Instant::now();
+    Ok(())
+}

@@ -1,0 +1,111 @@
+//! Episode scheduling: a queue of tasks handed to free env slots in task order, the tasks in
+//! flight per slot, and each task's result recorded exactly once by task id. Tasks in flight
+//! on a worker that died go back to the front of the queue, in task order.
+
+use std::collections::{HashMap, VecDeque};
+
+use ipc_schemas::TaskSpec;
+
+/// The queue and the record of a run over a list of tasks.
+pub struct Schedule<R> {
+    /// Position of each task id in the input list (its order of hand-out).
+    order: HashMap<u64, usize>,
+    pending: VecDeque<TaskSpec>,
+    in_flight: HashMap<u64, TaskSpec>,
+    results: HashMap<u64, R>,
+    total: usize,
+}
+
+impl<R> Schedule<R> {
+    /// A schedule over `tasks`; their ids must be distinct.
+    pub fn new(tasks: &[TaskSpec]) -> Result<Schedule<R>, String> {
+        let mut order = HashMap::with_capacity(tasks.len());
+        for (i, t) in tasks.iter().enumerate() {
+            if order.insert(t.task_id, i).is_some() {
+                return Err(format!("task id {} appears twice in the task list", t.task_id));
+            }
+        }
+        Ok(Schedule { order, pending: tasks.iter().copied().collect(), in_flight: HashMap::new(), results: HashMap::new(), total: tasks.len() })
+    }
+
+    /// The next task to start, now in flight.
+    pub fn next(&mut self) -> Option<TaskSpec> {
+        let t = self.pending.pop_front()?;
+        self.in_flight.insert(t.task_id, t);
+        Some(t)
+    }
+
+    pub fn has_pending(&self) -> bool {
+        !self.pending.is_empty()
+    }
+
+    /// Records the result of an in-flight task. A task not in flight (already recorded, or
+    /// re-queued after its worker died) is an error: results are recorded exactly once.
+    pub fn record(&mut self, task_id: u64, result: R) -> Result<(), String> {
+        if self.in_flight.remove(&task_id).is_none() {
+            return Err(format!("result for task {task_id}, which is not in flight"));
+        }
+        self.results.insert(task_id, result);
+        Ok(())
+    }
+
+    /// Puts in-flight tasks back at the front of the queue (their worker died), keeping
+    /// the queue in task order.
+    pub fn requeue(&mut self, task_ids: &[u64]) {
+        let mut back: Vec<TaskSpec> = task_ids.iter().filter_map(|id| self.in_flight.remove(id)).collect();
+        back.sort_by_key(|t| self.order[&t.task_id]);
+        for t in back.into_iter().rev() {
+            self.pending.push_front(t);
+        }
+    }
+
+    pub fn done(&self) -> usize {
+        self.results.len()
+    }
+    pub fn total(&self) -> usize {
+        self.total
+    }
+    pub fn is_complete(&self) -> bool {
+        self.results.len() == self.total
+    }
+
+    /// The results in task order (all of them, or those recorded so far).
+    pub fn into_results(self) -> Vec<R> {
+        let mut r: Vec<(usize, R)> = self.results.into_iter().map(|(id, r)| (self.order[&id], r)).collect();
+        r.sort_by_key(|(i, _)| *i);
+        r.into_iter().map(|(_, r)| r).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn task(id: u64) -> TaskSpec {
+        TaskSpec { task_id: id, ..Default::default() }
+    }
+
+    #[test]
+    fn requeued_tasks_come_back_in_order_and_results_are_recorded_once() {
+        let tasks: Vec<TaskSpec> = [10, 11, 12, 13].map(task).to_vec();
+        let mut s = Schedule::<u64>::new(&tasks).unwrap();
+        let a = s.next().unwrap();
+        let b = s.next().unwrap();
+        let c = s.next().unwrap();
+        s.record(b.task_id, 1).unwrap();
+        assert!(s.record(b.task_id, 1).is_err(), "a second result for one task is refused");
+        s.requeue(&[c.task_id, a.task_id]);
+        assert_eq!([s.next().unwrap().task_id, s.next().unwrap().task_id, s.next().unwrap().task_id], [10, 12, 13]);
+        assert!(s.record(99, 0).is_err());
+        for id in [10, 12, 13] {
+            s.record(id, id).unwrap();
+        }
+        assert!(s.is_complete());
+        assert_eq!(s.into_results(), vec![10, 1, 12, 13]);
+    }
+
+    #[test]
+    fn duplicate_ids_are_refused() {
+        assert!(Schedule::<()>::new(&[task(1), task(1)]).is_err());
+    }
+}
