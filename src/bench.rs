@@ -125,6 +125,9 @@ impl AntFidelity {
 
 /// `qphil bench nn`: the network core's training steps and inference latency, on the shapes
 /// of `../shared/peers/torch_nn.py` (one thread, median over repetitions).
+/// `qphil bench ipc`: learner <-> worker round trips.
+pub mod ipc;
+
 pub mod nn {
     use learner::nn::activation::Activation;
     use learner::nn::adam::{Adam, AdamConfig};

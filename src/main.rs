@@ -135,6 +135,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The trivial worker of `qphil bench ipc` (started by the bench, not by hand).
+    #[command(hide = true)]
+    IpcEchoWorker {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// A simulator worker process (started by the runtime, not by hand).
     #[command(hide = true)]
     SimWorker {
@@ -196,6 +202,19 @@ enum BenchCommand {
         /// Threads for large matrix products.
         #[arg(long, default_value_t = 1)]
         threads: usize,
+    },
+    /// Learner <-> worker round trips (p50, p99, p99.9) through iceoryx2 and a Unix socket,
+    /// one echo worker process with a trivial env step, antmaze-sized messages.
+    Ipc {
+        /// Envs per message (comma-separated list).
+        #[arg(long, value_delimiter = ',', default_values_t = [1usize, 64, 256])]
+        envs: Vec<usize>,
+        /// Timed round trips per transport and env count.
+        #[arg(long, default_value_t = 5000)]
+        round_trips: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Env steps per second of a batch of envs under random actions (one thread).
     Sim {
@@ -353,6 +372,29 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { out, seed } => demo(&out, seed),
+        Command::IpcEchoWorker { args } => std::process::exit(qphil::bench::ipc::echo_worker(&args)),
+        Command::Bench { command: BenchCommand::Ipc { envs, round_trips, json: as_json } } => {
+            if envs.contains(&0) || round_trips == 0 {
+                bail!("--envs and --round-trips must be at least 1");
+            }
+            let mut all = Vec::new();
+            for m in envs {
+                let r = qphil::bench::ipc::ipc(m, round_trips).map_err(anyhow::Error::msg)?;
+                if !as_json {
+                    for (name, t) in [("iceoryx2", &r.iceoryx2), ("unix socket", &r.unix_socket)] {
+                        println!(
+                            "{m:>4} envs, {name:<11}: round trip p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, mean {:.1} us = {:.2} us per env step ({} + {} bytes)",
+                            t.p50_us, t.p99_us, t.p999_us, t.mean_us, t.per_env_step_us, r.action_bytes, r.observation_bytes
+                        );
+                    }
+                }
+                all.push(r);
+            }
+            if as_json {
+                println!("{}", serde_json::to_string_pretty(&all)?);
+            }
+            Ok(())
+        }
         Command::SimWorker { args } => std::process::exit(sim_workers::worker::main_with_args(&args)),
         Command::Eval { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, resume, out } => {
             let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);

@@ -1,0 +1,94 @@
+//! The worker's side of the protocol inside one process (a worker thread): it says hello,
+//! answers well-formed action messages in lockstep, and refuses a malformed one (wrong
+//! dimensions, stale generation, unknown command) with an error naming the field. Two runs
+//! side by side do not meet.
+
+use std::time::Duration;
+
+use ipc_schemas::{command, message, ActionsMut, EnvStatus, Observations};
+use runtime::transport::{node, LearnerPort};
+use runtime::{serve, RunId, RuntimeError, Shape, WorkerArgs};
+
+const SHAPE: Shape = Shape { envs: 2, obs_dim: 3, act_dim: 2 };
+const WAIT: Duration = Duration::from_secs(5);
+
+/// A worker thread whose step echoes each env's first action into its observation row.
+fn start_worker(run: &RunId) -> std::thread::JoinHandle<Result<runtime::ServeEnd, RuntimeError>> {
+    let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs: SHAPE.envs, learner_pid: 0 };
+    std::thread::spawn(move || {
+        serve(&args, SHAPE, |msg, out| {
+            for i in 0..SHAPE.envs {
+                let a = msg.map(|m| m.actions[i * SHAPE.act_dim]).unwrap_or(-1.0);
+                out.obs[i * SHAPE.obs_dim..(i + 1) * SHAPE.obs_dim].fill(a);
+                out.statuses[i] = EnvStatus { task_id: i as u64, steps: 1, ..Default::default() };
+            }
+        })
+    })
+}
+
+fn send(port: &LearnerPort, seq: u64, edit: impl FnOnce(&mut ipc_schemas::StepHeader, &mut ActionsMut)) {
+    let mut out = port.loan_actions(seq).unwrap();
+    let mut header = SHAPE.header(message::ACTIONS, 0, 1, seq);
+    {
+        let mut v = ActionsMut::view(out.words(), SHAPE.envs, SHAPE.act_dim).unwrap();
+        v.commands.iter_mut().for_each(|c| c.kind = command::STEP);
+        v.actions[0] = 0.25;
+        v.actions[2] = 0.75;
+        edit(&mut header, &mut v);
+    }
+    out.set_header(header);
+    port.send(out).unwrap();
+}
+
+fn learner(run: &RunId) -> (iceoryx2::prelude::Node<runtime::transport::Ipc>, LearnerPort) {
+    let node = node(run, "learner").unwrap();
+    let port = LearnerPort::create(&node, run, 0, 1, SHAPE).unwrap();
+    (node, port)
+}
+
+fn expect_error(edit: impl FnOnce(&mut ipc_schemas::StepHeader, &mut ActionsMut), wanted: &str) {
+    let run = RunId::new();
+    let (_node, port) = learner(&run);
+    let worker = start_worker(&run);
+    let hello = port.wait(WAIT).unwrap().expect("hello");
+    assert_eq!(hello.header().kind, message::HELLO);
+    drop(hello);
+    // One good step first: lockstep answers echo the actions.
+    send(&port, 1, |_, _| {});
+    let reply = port.wait(WAIT).unwrap().expect("reply");
+    reply.header().check(&SHAPE.header(message::OBSERVATIONS, 0, 1, 1)).unwrap();
+    let v = Observations::view(reply.words(), SHAPE.envs, SHAPE.obs_dim).unwrap();
+    assert_eq!(v.obs, &[0.25, 0.25, 0.25, 0.75, 0.75, 0.75]);
+    drop(reply);
+    send(&port, 2, edit);
+    let err = worker.join().unwrap().expect_err("the worker refuses the message").to_string();
+    assert!(err.contains(wanted), "`{err}` should name `{wanted}`");
+}
+
+#[test]
+fn wrong_dimensions_are_refused() {
+    expect_error(|h, _| h.obs_dim = 29, "field `obs_dim` is 29, expected 3");
+}
+
+#[test]
+fn a_stale_generation_is_refused() {
+    expect_error(|h, _| h.generation = 0, "field `generation` is 0, expected 1");
+}
+
+#[test]
+fn an_out_of_order_message_is_refused() {
+    expect_error(|h, _| h.seq = 7, "field `seq` is 7, expected 2");
+}
+
+#[test]
+fn an_unknown_command_is_refused() {
+    expect_error(|_, v| v.commands[1].kind = 42, "env 1: unknown command kind 42");
+}
+
+#[test]
+fn run_ids_differ() {
+    let a = RunId::new();
+    std::thread::sleep(Duration::from_micros(2));
+    assert_ne!(a, RunId::new());
+    assert!(RunId::parse("a/b").is_err());
+}

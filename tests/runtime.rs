@@ -1,0 +1,254 @@
+//! The iceoryx2 runtime end to end through the `qphil` binary: worker processes give the
+//! same per-task results as the in-process path, a worker killed mid-run (or stopped) is
+//! replaced and every task still finishes exactly once, a killed learner takes its workers
+//! down and leaves no shared-memory files, SIGINT writes partial results that `--resume`
+//! completes. Each test runs in its own iceoryx2 domain (QPHIL_IPC_DOMAIN), so parallel tests
+//! never meet and each can count its own files.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn domain(name: &str) -> String {
+    format!("t{}{name}", std::process::id())
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("qphil-runtime-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn qphil(domain: &str, args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_qphil"));
+    c.args(args).env("QPHIL_IPC_DOMAIN", domain);
+    c
+}
+
+fn run_ok(domain: &str, args: &[&str]) -> String {
+    let out = qphil(domain, args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "qphil {args:?} failed: {err}");
+    err
+}
+
+fn report(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Pids whose parent is `pid` (from /proc), not counting zombies.
+fn children(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(p) = entry.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{p}/stat")) else { continue };
+        let rest: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
+        if rest[0] != "Z" && rest[1].parse::<u32>().ok() == Some(pid) {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// Alive and not a zombie (an orphan's zombie waits for init to reap it).
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).map(|s| !s[s.rfind(')').unwrap() + 2..].starts_with('Z')).unwrap_or(false)
+}
+
+fn wait_for_children(child: &Child, n: usize) -> Vec<u32> {
+    let t0 = Instant::now();
+    loop {
+        let c = children(child.id());
+        if c.len() >= n {
+            return c;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "workers did not start");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The files of `domain` in /dev/shm and iceoryx2's folder, except the domain's persistent
+/// node counter (`.global_mgmt`, which iceoryx2 keeps per domain by design).
+fn domain_files(domain: &str) -> Vec<PathBuf> {
+    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
+        let Ok(rd) = std::fs::read_dir(dir) else { return };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, prefix, out);
+            } else {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.starts_with(prefix) && !name.ends_with(".global_mgmt") {
+                    out.push(p);
+                }
+            }
+        }
+    }
+    let prefix = format!("iox2_{domain}_");
+    let mut out = Vec::new();
+    walk(Path::new("/dev/shm"), &prefix, &mut out);
+    walk(&std::env::temp_dir().join("iceoryx2"), &prefix, &mut out);
+    out
+}
+
+/// Removes the domain's node counter once its test is over.
+fn forget_domain(domain: &str) {
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with(&format!("iox2_{domain}_")) && name.ends_with(".global_mgmt") {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+fn episodes(v: &serde_json::Value) -> &Vec<serde_json::Value> {
+    v["episodes"].as_array().unwrap()
+}
+
+#[test]
+fn workers_give_the_in_process_results_task_for_task() {
+    let d = domain("lockstep");
+    let dir = temp_dir("lockstep");
+    for (env, pairs) in [("pointmaze-medium", "150"), ("antmaze-umaze", "6")] {
+        let local = dir.join(format!("{env}-local.json"));
+        run_ok(&d, &["eval", "--policy", "expert", "--env", env, "--pairs", pairs, "--jobs", "2", "--envs-per-worker", "5", "--out", local.to_str().unwrap()]);
+        for (w, m) in [("1", "4"), ("2", "3")] {
+            let path = dir.join(format!("{env}-w{w}.json"));
+            run_ok(&d, &["eval", "--policy", "expert", "--env", env, "--pairs", pairs, "--workers", w, "--envs-per-worker", m, "--out", path.to_str().unwrap()]);
+            let (a, b) = (report(&local), report(&path));
+            assert_eq!(episodes(&a).len(), pairs.parse::<usize>().unwrap());
+            assert_eq!(episodes(&a), episodes(&b), "{env}: {w} workers x {m} envs differ from the in-process run");
+            assert_eq!(a["success_rate"], b["success_rate"]);
+            assert_eq!(b["worker_restarts"], 0);
+            assert!(b["execution"].as_str().unwrap().contains("worker processes"));
+        }
+    }
+    assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
+    forget_domain(&d);
+}
+
+#[test]
+fn a_killed_worker_is_replaced_and_every_task_runs_once() {
+    let d = domain("kill");
+    let dir = temp_dir("kill");
+    let out = dir.join("killed.json");
+    let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "16", "--envs-per-worker", "4"];
+    let child = qphil(&d, &args).args(["--workers", "1", "--out", out.to_str().unwrap()]).stderr(Stdio::piped()).spawn().unwrap();
+    let workers = wait_for_children(&child, 1);
+    std::thread::sleep(Duration::from_millis(700));
+    // SAFETY: signalling the worker this test started.
+    unsafe { libc_kill(workers[0] as i32, 9) };
+    let output = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{err}");
+    assert!(err.contains("died") && err.contains("re-queued"), "the death is reported: {err}");
+    let killed = report(&out);
+    assert_eq!(killed["worker_restarts"], 1, "the worker was killed mid-run (and the run outlived it)");
+    let ids: Vec<u64> = episodes(&killed).iter().map(|e| e["task_id"].as_u64().unwrap()).collect();
+    assert_eq!(ids, (0..16).collect::<Vec<u64>>(), "every task exactly once");
+
+    let local = dir.join("local.json");
+    run_ok(&d, &[&args[..], &["--out", local.to_str().unwrap()]].concat());
+    assert_eq!(episodes(&killed), episodes(&report(&local)), "the crash changes no result");
+    assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
+    forget_domain(&d);
+}
+
+#[test]
+fn a_stuck_worker_is_treated_as_dead() {
+    let d = domain("stuck");
+    let out = temp_dir("stuck").join("stuck.json");
+    let child = qphil(&d, &["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "8", "--workers", "1", "--envs-per-worker", "4", "--worker-timeout", "0.5", "--out", out.to_str().unwrap()]).stderr(Stdio::piped()).spawn().unwrap();
+    let workers = wait_for_children(&child, 1);
+    std::thread::sleep(Duration::from_millis(300));
+    // SIGSTOP: alive, but silent.
+    unsafe { libc_kill(workers[0] as i32, 19) };
+    let output = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{err}");
+    assert!(err.contains("did not answer within 0.5s"), "{err}");
+    let r = report(&out);
+    assert_eq!(r["worker_restarts"], 1);
+    assert_eq!(episodes(&r).len(), 8);
+    assert!(!alive(workers[0]), "the stuck worker was killed");
+    assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
+    forget_domain(&d);
+}
+
+#[test]
+fn a_killed_learner_takes_its_workers_down_and_leaves_no_files() {
+    let d = domain("learner");
+    let out = temp_dir("learner").join("never.json");
+    let mut child = qphil(&d, &["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "64", "--workers", "2", "--envs-per-worker", "4", "--out", out.to_str().unwrap()]).stderr(Stdio::null()).spawn().unwrap();
+    let workers = wait_for_children(&child, 2);
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(!domain_files(&d).is_empty(), "the run's files exist while it runs");
+    child.kill().unwrap();
+    let t0 = Instant::now();
+    child.wait().unwrap();
+    while workers.iter().any(|&w| alive(w)) {
+        assert!(t0.elapsed() < Duration::from_secs(1), "workers outlived their learner by a second");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // The workers ran iceoryx2's dead-node cleanup on their way out.
+    let t1 = Instant::now();
+    while !domain_files(&d).is_empty() && t1.elapsed() < Duration::from_secs(2) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
+    assert!(!out.exists());
+    forget_domain(&d);
+}
+
+#[test]
+fn sigint_writes_partial_results_and_resume_finishes_them() {
+    let d = domain("resume");
+    let dir = temp_dir("resume");
+    let out = dir.join("resumed.json");
+    let args = ["eval", "--policy", "expert", "--env", "pointmaze-medium", "--pairs", "4000", "--envs-per-worker", "2"];
+    let child = qphil(&d, &args).args(["--workers", "1", "--out", out.to_str().unwrap()]).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_children(&child, 1);
+    std::thread::sleep(Duration::from_millis(800));
+    unsafe { libc_kill(child.id() as i32, 2) };
+    let output = child.wait_with_output().unwrap();
+    assert_eq!(output.status.code(), Some(130), "{}", String::from_utf8_lossy(&output.stderr));
+    let partial = report(&out);
+    let n = episodes(&partial).len();
+    assert_eq!(partial["complete"], false);
+    assert!(n > 0 && n < 4000, "{n} episodes before the interrupt");
+
+    run_ok(&d, &[&args[..], &["--workers", "1", "--resume", "--out", out.to_str().unwrap()]].concat());
+    let resumed = report(&out);
+    assert_eq!(resumed["complete"], true);
+    let local = dir.join("local.json");
+    run_ok(&d, &[&args[..], &["--out", local.to_str().unwrap()]].concat());
+    assert_eq!(episodes(&resumed), episodes(&report(&local)), "resumed = uninterrupted, task for task");
+
+    // A results file of another run is not resumed.
+    let out2 = qphil(&d, &["eval", "--policy", "expert", "--env", "pointmaze-large", "--pairs", "4000", "--resume", "--out", out.to_str().unwrap()]).output().unwrap();
+    assert!(!out2.status.success());
+    assert!(String::from_utf8_lossy(&out2.stderr).contains("cannot resume"), "{}", String::from_utf8_lossy(&out2.stderr));
+    assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
+    forget_domain(&d);
+}
+
+#[test]
+fn bad_worker_settings_fail_clearly() {
+    let d = domain("bad");
+    let out = temp_dir("bad").join("x.json");
+    let o = qphil(&d, &["eval", "--policy", "expert", "--env", "pointmaze-medium", "--pairs", "3", "--workers", "1", "--envs-per-worker", "0", "--out", out.to_str().unwrap()]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--envs-per-worker must be at least 1"));
+    // A worker started by hand without the runtime's arguments says what is missing.
+    let o = qphil(&d, &["sim-worker", "--env", "pointmaze-medium"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("missing --run"), "{}", String::from_utf8_lossy(&o.stderr));
+    forget_domain(&d);
+}
+
+extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}
