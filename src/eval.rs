@@ -92,17 +92,18 @@ pub enum Execution {
     /// In this process: `jobs` threads of `envs` envs each.
     InProcess { jobs: usize, envs: usize },
     /// Through the runtime: `workers` worker processes of `envs` envs each, started with
-    /// `command`; a worker silent for `reply_timeout` is replaced.
-    Workers { workers: usize, envs: usize, command: runtime::WorkerCommand, reply_timeout: Duration },
+    /// `command`; a worker silent for `reply_timeout` is replaced; both sides poll for an
+    /// answer for `spin` before they block.
+    Workers { workers: usize, envs: usize, command: runtime::WorkerCommand, reply_timeout: Duration, spin: Duration },
 }
 
 impl Execution {
     /// The worker command for `spec`'s env: this program's `sim-worker` subcommand.
-    pub fn workers(workers: usize, envs: usize, env_args: Vec<String>, reply_timeout: Duration) -> anyhow::Result<Execution> {
+    pub fn workers(workers: usize, envs: usize, env_args: Vec<String>, reply_timeout: Duration, spin: Duration) -> anyhow::Result<Execution> {
         let program = std::env::current_exe()?;
         let mut args = vec!["sim-worker".to_string()];
         args.extend(env_args);
-        Ok(Execution::Workers { workers, envs, command: runtime::WorkerCommand { program, args }, reply_timeout })
+        Ok(Execution::Workers { workers, envs, command: runtime::WorkerCommand { program, args }, reply_timeout, spin })
     }
 
     pub fn describe(&self) -> String {
@@ -127,8 +128,8 @@ pub fn evaluate<P: BatchPolicy>(spec: Arc<EnvSpec>, tasks: &[Task], execution: &
             let results = evaluate_in_process(spec, tasks, *jobs, *envs, make_policy, show_progress);
             Ok(EvalRun { complete: results.len() == tasks.len(), results, worker_restarts: 0 })
         }
-        Execution::Workers { workers, envs, command, reply_timeout } => {
-            let config = runtime::RolloutConfig { workers: *workers, envs_per_worker: *envs, obs_dim: spec.obs_dim(), act_dim: spec.act_dim(), reply_timeout: *reply_timeout, max_failures: 3 };
+        Execution::Workers { workers, envs, command, reply_timeout, spin } => {
+            let config = runtime::RolloutConfig { workers: *workers, envs_per_worker: *envs, obs_dim: spec.obs_dim(), act_dim: spec.act_dim(), reply_timeout: *reply_timeout, max_failures: 3, spin: *spin };
             let specs: Vec<TaskSpec> = tasks.iter().map(|&t| TaskSpec::from(t)).collect();
             let mut controller = Slots(make_policy(&spec, workers * envs));
             let line = ProgressLine::new();

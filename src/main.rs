@@ -128,6 +128,10 @@ enum Command {
         /// Seconds a worker may stay silent before it is treated as dead and replaced.
         #[arg(long, default_value_t = 30.0)]
         worker_timeout: f64,
+        /// Microseconds the learner and the workers poll shared memory for an answer before
+        /// blocking on an event (0: block at once).
+        #[arg(long, default_value_t = runtime::rollout::DEFAULT_SPIN.as_micros() as u64)]
+        spin_us: u64,
         /// Finish an interrupted run: keep the episodes already in --out, run the others.
         #[arg(long)]
         resume: bool,
@@ -212,6 +216,9 @@ enum BenchCommand {
         /// Timed round trips per transport and env count.
         #[arg(long, default_value_t = 5000)]
         round_trips: usize,
+        /// The poll-before-block time of the spinning iceoryx2 row, microseconds.
+        #[arg(long, default_value_t = runtime::rollout::DEFAULT_SPIN.as_micros() as u64)]
+        spin_us: u64,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -373,17 +380,18 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Demo { out, seed } => demo(&out, seed),
         Command::IpcEchoWorker { args } => std::process::exit(qphil::bench::ipc::echo_worker(&args)),
-        Command::Bench { command: BenchCommand::Ipc { envs, round_trips, json: as_json } } => {
+        Command::Bench { command: BenchCommand::Ipc { envs, round_trips, spin_us, json: as_json } } => {
             if envs.contains(&0) || round_trips == 0 {
                 bail!("--envs and --round-trips must be at least 1");
             }
             let mut all = Vec::new();
             for m in envs {
-                let r = qphil::bench::ipc::ipc(m, round_trips).map_err(anyhow::Error::msg)?;
+                let r = qphil::bench::ipc::ipc(m, round_trips, Duration::from_micros(spin_us)).map_err(anyhow::Error::msg)?;
                 if !as_json {
-                    for (name, t) in [("iceoryx2", &r.iceoryx2), ("unix socket", &r.unix_socket)] {
+                    let spin_name = format!("iceoryx2, poll {spin_us} us then block");
+                    for (name, t) in [("iceoryx2, blocking", &r.iceoryx2_blocking), (spin_name.as_str(), &r.iceoryx2_spin), ("unix socket, blocking", &r.unix_socket)] {
                         println!(
-                            "{m:>4} envs, {name:<11}: round trip p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, mean {:.1} us = {:.2} us per env step ({} + {} bytes)",
+                            "{m:>4} envs, {name:<32}: round trip p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, mean {:.1} us = {:.2} us per env step ({} + {} bytes)",
                             t.p50_us, t.p99_us, t.p999_us, t.mean_us, t.per_env_step_us, r.action_bytes, r.observation_bytes
                         );
                     }
@@ -396,7 +404,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::SimWorker { args } => std::process::exit(sim_workers::worker::main_with_args(&args)),
-        Command::Eval { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, resume, out } => {
+        Command::Eval { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } => {
             let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
             let set = match (pairs, tasks) {
                 (Some(n), None) => TaskSet::Random { count: n },
@@ -414,7 +422,7 @@ fn run(cli: Cli) -> Result<()> {
                 Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
             } else {
                 let env_args = sim_workers::worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
-                Execution::workers(workers, envs_per_worker, env_args, Duration::from_secs_f64(worker_timeout))?
+                Execution::workers(workers, envs_per_worker, env_args, Duration::from_secs_f64(worker_timeout), Duration::from_micros(spin_us))?
             };
             let previous = if resume {
                 if !out.exists() {
@@ -623,7 +631,8 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<
 
 /// The small default job, on the medium maze: collect a point-mass dataset with the noisy
 /// expert and draw its coverage, then evaluate the noise-free expert over 1,000 random pairs
-/// (point mass) and OGBench's 5 tasks (ant), writing results and pictures.
+/// (point mass) and OGBench's 5 tasks (ant) through two simulator worker processes, writing
+/// results and pictures.
 fn demo(out: &Path, seed: u64) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let t0 = std::time::Instant::now();
@@ -641,7 +650,12 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let mut summary = vec![json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string()})];
     for (env, set) in [("pointmaze-medium", TaskSet::Random { count: 1000 }), ("antmaze-medium", TaskSet::Ogbench { episodes: 2 })] {
         let spec = Arc::new(EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?);
-        let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &Execution::InProcess { jobs: default_jobs(), envs: 16 }, None, false)?;
+        // Through the runtime: two simulator worker processes of 16 envs.
+        let execution = Execution::workers(2, 16, sim_workers::worker::env_args(env, None, None), Duration::from_secs(30), runtime::rollout::DEFAULT_SPIN)?;
+        let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &execution, None, false)?;
+        if !report.complete {
+            bail!("interrupted");
+        }
         let json_path = out.join(format!("{env}-expert.json"));
         report.save(&json_path)?;
         let mut pic = Picture::of_maze(&spec.maze);

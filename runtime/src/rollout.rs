@@ -12,6 +12,9 @@ use std::time::{Duration, Instant};
 
 use ipc_schemas::{command, message, EnvStatus, Observations, TaskSpec};
 
+/// The default of [`RolloutConfig::spin`], measured with `qphil bench ipc` (BENCHMARKS.md).
+pub const DEFAULT_SPIN: Duration = Duration::from_micros(50);
+
 use crate::process::{install_termination_handler, poll_readable, termination_requested, WorkerCommand, WorkerProcess};
 use crate::schedule::Schedule;
 use crate::transport::{node, Ipc, LearnerPort, RunId, Shape};
@@ -38,6 +41,9 @@ pub struct RolloutConfig {
     /// A worker slot that fails this many times in a row without completing a step ends the
     /// run with an error.
     pub max_failures: usize,
+    /// How long the learner and the workers poll for an answer before blocking (0: block at
+    /// once). See `transport`'s `Inbox::wait`.
+    pub spin: Duration,
 }
 
 /// One finished episode.
@@ -111,7 +117,7 @@ pub fn run_episodes(
     let mut progress = RunProgress { total: tasks.len(), ..Default::default() };
     let mut workers = Vec::with_capacity(config.workers);
     for w in 0..config.workers as u32 {
-        workers.push(start_worker(&node, &run, command, w, 1, shape)?);
+        workers.push(start_worker(&node, &run, command, w, 1, shape, config.spin)?);
     }
     let mut last_report = Instant::now();
     let mut fds = Vec::new();
@@ -123,9 +129,21 @@ pub fn run_episodes(
         if termination_requested() {
             break false;
         }
-        // Wait for an answer, a death, or the earliest deadline.
+        // 1. Serve what has arrived (a shared-memory check, no system call); with nothing
+        // there, poll for up to `spin` before blocking.
+        let mut failed: Vec<Option<RuntimeError>> = (0..workers.len()).map(|_| None).collect();
+        let mut served = serve_arrived(&mut workers, &mut failed, shape, &mut schedule, controller, &mut progress);
+        if !served && !config.spin.is_zero() && workers.iter().any(|w| !matches!(w.phase, Phase::Idle { .. })) {
+            let t0 = Instant::now();
+            while !served && t0.elapsed() < config.spin {
+                std::hint::spin_loop();
+                served = serve_arrived(&mut workers, &mut failed, shape, &mut schedule, controller, &mut progress);
+            }
+        }
+        // 2. Deaths, wake-ups and deadlines: a quick look after progress, else block until
+        // an answer, a death, or the earliest deadline.
         fds.clear();
-        let mut wait = Duration::from_millis(200);
+        let mut wait = if served { Duration::ZERO } else { Duration::from_millis(200) };
         for w in &workers {
             fds.push(w.port.wakeup_fd());
             fds.push(w.process.pidfd());
@@ -137,11 +155,15 @@ pub fn run_episodes(
         for k in 0..workers.len() {
             let died = ready.contains(&(2 * k + 1));
             let late = !matches!(workers[k].phase, Phase::Idle { .. }) && workers[k].since.elapsed() >= config.reply_timeout;
-            let result = if died || late {
+            let result = if let Some(e) = failed[k].take() {
+                Err(e)
+            } else if died || late {
                 let why = if died { "died".to_string() } else { format!("did not answer within {:.1}s", config.reply_timeout.as_secs_f64()) };
                 Err(RuntimeError::Worker(why))
+            } else if ready.contains(&(2 * k)) {
+                workers[k].port.drain_wakeups()
             } else {
-                serve_worker(&mut workers[k], shape, &mut schedule, controller, &mut progress)
+                Ok(())
             };
             if let Err(e) = result {
                 let w = &mut workers[k];
@@ -159,7 +181,7 @@ pub fn run_episodes(
                 }
                 node.try_cleanup_dead_nodes();
                 let generation = w.generation + 1;
-                let mut fresh = start_worker(&node, &run, command, k as u32, generation, shape)?;
+                let mut fresh = start_worker(&node, &run, command, k as u32, generation, shape, config.spin)?;
                 fresh.failures_in_a_row = failures;
                 workers[k] = fresh;
                 progress.restarts += 1;
@@ -187,18 +209,35 @@ pub fn run_episodes(
     Ok(RunSummary { complete, outcomes: schedule.into_results(), progress })
 }
 
-fn start_worker(node: &iceoryx2::prelude::Node<Ipc>, run: &RunId, command: &WorkerCommand, index: u32, generation: u64, shape: Shape) -> Result<Worker, RuntimeError> {
+fn start_worker(node: &iceoryx2::prelude::Node<Ipc>, run: &RunId, command: &WorkerCommand, index: u32, generation: u64, shape: Shape, spin: Duration) -> Result<Worker, RuntimeError> {
     // The services and the learner's ports exist before the worker does.
-    let port = LearnerPort::create(node, run, index, generation, shape)?;
-    let args = WorkerArgs { run: run.clone(), worker: index, generation, envs: shape.envs, learner_pid: std::process::id() };
+    let port = LearnerPort::create(node, run, index, generation, shape, spin)?;
+    let args = WorkerArgs { run: run.clone(), worker: index, generation, envs: shape.envs, learner_pid: std::process::id(), spin_us: spin.as_micros() as u64 };
     let process = WorkerProcess::spawn(command, &args.to_args())?;
     Ok(Worker { index, generation, port, process, phase: Phase::Starting, since: Instant::now(), tasks: vec![None; shape.envs], failures_in_a_row: 0 })
 }
 
-/// Handles every message the worker has sent since the last call.
-fn serve_worker(w: &mut Worker, shape: Shape, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller, progress: &mut RunProgress) -> Result<(), RuntimeError> {
-    w.port.drain_wakeups()?;
+/// Serves every worker's messages that have arrived; records a worker's error in `failed`.
+/// True if any message was served.
+fn serve_arrived(workers: &mut [Worker], failed: &mut [Option<RuntimeError>], shape: Shape, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller, progress: &mut RunProgress) -> bool {
+    let mut served = false;
+    for (w, f) in workers.iter_mut().zip(failed.iter_mut()) {
+        if f.is_some() || matches!(w.phase, Phase::Idle { .. }) {
+            continue;
+        }
+        match serve_worker(w, shape, schedule, controller, progress) {
+            Ok(n) => served |= n > 0,
+            Err(e) => *f = Some(e),
+        }
+    }
+    served
+}
+
+/// Handles every message the worker has sent since the last call; returns how many.
+fn serve_worker(w: &mut Worker, shape: Shape, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller, progress: &mut RunProgress) -> Result<usize, RuntimeError> {
+    let mut n = 0;
     while let Some(msg) = w.port.receive()? {
+        n += 1;
         let (kind, seq) = match w.phase {
             Phase::Starting => (message::HELLO, 0),
             Phase::Waiting { seq } => (message::OBSERVATIONS, seq),
@@ -227,8 +266,9 @@ fn serve_worker(w: &mut Worker, shape: Shape, schedule: &mut Schedule<Outcome>, 
         }
         send_actions(w, shape, seq + 1, Some(&view), schedule, controller)?;
     }
-    Ok(())
+    Ok(n)
 }
+
 
 /// Writes and sends action message `seq`: new tasks into free envs, the controller's actions
 /// for running ones. With no task running or left, the worker goes idle instead.

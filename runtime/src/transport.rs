@@ -204,16 +204,31 @@ impl Outbox {
 struct Inbox {
     subscriber: Subscriber<Ipc, Words, StepHeader>,
     listener: Listener<Ipc>,
+    /// How long [`Inbox::wait`] polls shared memory before it blocks on the listener.
+    spin: Duration,
 }
 
 impl Inbox {
     fn receive(&self) -> Result<Option<Message>, RuntimeError> {
         Ok(self.subscriber.receive().map_err(|e| RuntimeError::transport("receive", e))?.map(Message))
     }
-    /// Waits up to `timeout` for a message.
+    /// Waits up to `timeout` for a message: polls for up to `spin`, then blocks on the
+    /// listener (a wake-up across the two vCPUs here costs 30-90 us; an answer that comes
+    /// within the spin costs none). A message caught while polling leaves its wake-up
+    /// pending; the next wait then returns at once and finds nothing, which callers treat
+    /// as "no message yet".
     fn wait(&self, timeout: Duration) -> Result<Option<Message>, RuntimeError> {
         if let Some(m) = self.receive()? {
             return Ok(Some(m));
+        }
+        if !self.spin.is_zero() {
+            let t0 = Instant::now();
+            while t0.elapsed() < self.spin {
+                if let Some(m) = self.receive()? {
+                    return Ok(Some(m));
+                }
+                std::hint::spin_loop();
+            }
         }
         match self.listener.timed_wait(|_| {}, timeout) {
             // A signal woke the wait: the caller checks its termination flag.
@@ -244,14 +259,14 @@ pub struct LearnerPort {
 impl LearnerPort {
     /// Creates the services of `worker`'s `generation` and the learner's ports, before the
     /// worker process is spawned.
-    pub fn create(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape) -> Result<LearnerPort, RuntimeError> {
+    pub fn create(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<LearnerPort, RuntimeError> {
         let s = services(node, run, worker, generation, true)?;
         let aw = action_words(shape.envs, shape.act_dim);
         let publisher = s.actions.publisher_builder().initial_max_slice_len(aw).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
         let notifier = s.actions_ready.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
         let subscriber = s.observations.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
         let listener = s.observations_ready.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
-        Ok(LearnerPort { outbox: Outbox { publisher, notifier, words: aw }, inbox: Inbox { subscriber, listener }, _services: s, worker, generation, shape })
+        Ok(LearnerPort { outbox: Outbox { publisher, notifier, words: aw }, inbox: Inbox { subscriber, listener, spin }, _services: s, worker, generation, shape })
     }
 
     /// An action message with sequence number `seq`, to fill in place.
@@ -295,14 +310,14 @@ pub struct WorkerPort {
 
 impl WorkerPort {
     /// Opens the services the learner created and creates the worker's ports.
-    pub fn open(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape) -> Result<WorkerPort, RuntimeError> {
+    pub fn open(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<WorkerPort, RuntimeError> {
         let s = services(node, run, worker, generation, false)?;
         let ow = observation_words(shape.envs, shape.obs_dim);
         let subscriber = s.actions.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
         let listener = s.actions_ready.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
         let publisher = s.observations.publisher_builder().initial_max_slice_len(ow).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
         let notifier = s.observations_ready.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
-        Ok(WorkerPort { outbox: Outbox { publisher, notifier, words: ow }, inbox: Inbox { subscriber, listener }, _services: s, worker, generation, shape })
+        Ok(WorkerPort { outbox: Outbox { publisher, notifier, words: ow }, inbox: Inbox { subscriber, listener, spin }, _services: s, worker, generation, shape })
     }
 
     /// An observation message (`kind` HELLO or OBSERVATIONS) to fill in place.

@@ -23,6 +23,8 @@ pub struct WorkerArgs {
     pub envs: usize,
     /// The learner's pid; 0 skips the parent check (a worker inside a test process).
     pub learner_pid: u32,
+    /// Microseconds the worker polls for the next action message before blocking.
+    pub spin_us: u64,
 }
 
 impl WorkerArgs {
@@ -38,13 +40,15 @@ impl WorkerArgs {
             self.envs.to_string(),
             "--learner-pid".into(),
             self.learner_pid.to_string(),
+            "--spin-us".into(),
+            self.spin_us.to_string(),
         ]
     }
 
     /// Takes the runtime's arguments out of `args`; returns them and the rest.
     pub fn take(args: &[String]) -> Result<(WorkerArgs, Vec<String>), RuntimeError> {
         let mut rest = Vec::new();
-        let (mut run, mut worker, mut generation, mut envs, mut learner) = (None, None, None, None, None);
+        let (mut run, mut worker, mut generation, mut envs, mut learner, mut spin) = (None, None, None, None, None, None);
         let mut it = args.iter();
         while let Some(a) = it.next() {
             let slot = match a.as_str() {
@@ -53,6 +57,7 @@ impl WorkerArgs {
                 "--generation" => &mut generation,
                 "--envs" => &mut envs,
                 "--learner-pid" => &mut learner,
+                "--spin-us" => &mut spin,
                 _ => {
                     rest.push(a.clone());
                     continue;
@@ -70,6 +75,7 @@ impl WorkerArgs {
             generation: need(generation, "--generation")?,
             envs: need(envs, "--envs")?,
             learner_pid: need(learner, "--learner-pid")?,
+            spin_us: need(spin, "--spin-us")?,
         };
         if args.envs == 0 {
             return Err(RuntimeError::Arguments("--envs must be at least 1".into()));
@@ -106,7 +112,7 @@ pub fn serve(args: &WorkerArgs, shape: Shape, mut step: impl FnMut(Option<&Actio
     }
     let node = node(&args.run, &format!("worker{}", args.worker))?;
     let end = {
-        let port = WorkerPort::open(&node, &args.run, args.worker, args.generation, shape)?;
+        let port = WorkerPort::open(&node, &args.run, args.worker, args.generation, shape, Duration::from_micros(args.spin_us))?;
         let mut hello = port.loan(message::HELLO, 0)?;
         step(None, &mut ObservationsMut::view(hello.words(), shape.envs, shape.obs_dim)?);
         port.send(hello)?;

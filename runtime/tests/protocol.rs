@@ -14,7 +14,7 @@ const WAIT: Duration = Duration::from_secs(5);
 
 /// A worker thread whose step echoes each env's first action into its observation row.
 fn start_worker(run: &RunId) -> std::thread::JoinHandle<Result<runtime::ServeEnd, RuntimeError>> {
-    let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs: SHAPE.envs, learner_pid: 0 };
+    let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs: SHAPE.envs, learner_pid: 0, spin_us: 0 };
     std::thread::spawn(move || {
         serve(&args, SHAPE, |msg, out| {
             for i in 0..SHAPE.envs {
@@ -42,7 +42,7 @@ fn send(port: &LearnerPort, seq: u64, edit: impl FnOnce(&mut ipc_schemas::StepHe
 
 fn learner(run: &RunId) -> (iceoryx2::prelude::Node<runtime::transport::Ipc>, LearnerPort) {
     let node = node(run, "learner").unwrap();
-    let port = LearnerPort::create(&node, run, 0, 1, SHAPE).unwrap();
+    let port = LearnerPort::create(&node, run, 0, 1, SHAPE, Duration::ZERO).unwrap();
     (node, port)
 }
 

@@ -1,8 +1,10 @@
 //! `qphil bench ipc`: learner <-> worker round trips of one worker process with a trivial
 //! env step (every observation value set from the env's first action value, statuses written),
-//! through iceoryx2 (the runtime's transport: loaned shared-memory samples and events) and,
-//! beside it, through a Unix stream socket carrying the same messages (header and payload
-//! words copied into the socket and out), validated the same way.
+//! through iceoryx2 (the runtime's transport: loaned shared-memory samples and events), once
+//! blocking on the event at once and once polling shared memory for `spin` first (the
+//! runtime's default), and, beside them, through a Unix stream socket carrying the same
+//! messages (header and payload words copied into the socket and out), validated the same
+//! way, with blocking reads.
 
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -36,7 +38,10 @@ pub struct IpcBench {
     /// Bytes per action message / per observation message payload.
     pub action_bytes: usize,
     pub observation_bytes: usize,
-    pub iceoryx2: RoundTrips,
+    /// The poll-before-block time of `iceoryx2_spin`, microseconds.
+    pub spin_us: u64,
+    pub iceoryx2_blocking: RoundTrips,
+    pub iceoryx2_spin: RoundTrips,
     pub unix_socket: RoundTrips,
 }
 
@@ -85,12 +90,12 @@ fn echo_command(transport: &str, extra: &[&str]) -> Result<WorkerCommand, String
 }
 
 /// Round trips through iceoryx2 with one echo worker process of `envs` envs.
-pub fn iceoryx2_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTrips, String> {
+pub fn iceoryx2_round_trips(envs: usize, warmup: usize, n: usize, spin: Duration) -> Result<RoundTrips, String> {
     let shape = Shape { envs, obs_dim: OBS_DIM, act_dim: ACT_DIM };
     let run = RunId::new();
     let node = node(&run, "bench").map_err(|e| e.to_string())?;
-    let port = LearnerPort::create(&node, &run, 0, 1, shape).map_err(|e| e.to_string())?;
-    let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs, learner_pid: std::process::id() };
+    let port = LearnerPort::create(&node, &run, 0, 1, shape, spin).map_err(|e| e.to_string())?;
+    let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs, learner_pid: std::process::id(), spin_us: spin.as_micros() as u64 };
     let mut worker = WorkerProcess::spawn(&echo_command("iceoryx2", &[])?, &args.to_args()).map_err(|e| e.to_string())?;
     let timeout = Duration::from_secs(10);
     let hello = port.wait(timeout).map_err(|e| e.to_string())?.ok_or("the echo worker did not say hello")?;
@@ -159,7 +164,7 @@ pub fn unix_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTri
     let path = std::env::temp_dir().join(format!("qphil-bench-ipc-{}-{envs}.sock", std::process::id()));
     let _ = std::fs::remove_file(&path);
     let listener = UnixListener::bind(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let args = WorkerArgs { run: RunId::new(), worker: 0, generation: 1, envs, learner_pid: std::process::id() };
+    let args = WorkerArgs { run: RunId::new(), worker: 0, generation: 1, envs, learner_pid: std::process::id(), spin_us: 0 };
     let socket = path.display().to_string();
     let mut worker = WorkerProcess::spawn(&echo_command("unix", &["--socket", &socket])?, &args.to_args()).map_err(|e| e.to_string())?;
     let (mut stream, _) = listener.accept().map_err(|e| e.to_string())?;
@@ -187,14 +192,16 @@ pub fn unix_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTri
     Ok(stats(us, envs))
 }
 
-/// Both transports at `envs` envs, iceoryx2 first.
-pub fn ipc(envs: usize, round_trips: usize) -> Result<IpcBench, String> {
+/// The three rows at `envs` envs, one after the other.
+pub fn ipc(envs: usize, round_trips: usize, spin: Duration) -> Result<IpcBench, String> {
     let warmup = (round_trips / 10).max(50);
     Ok(IpcBench {
         envs,
         action_bytes: action_words(envs, ACT_DIM) * 8,
         observation_bytes: observation_words(envs, OBS_DIM) * 8,
-        iceoryx2: iceoryx2_round_trips(envs, warmup, round_trips)?,
+        spin_us: spin.as_micros() as u64,
+        iceoryx2_blocking: iceoryx2_round_trips(envs, warmup, round_trips, Duration::ZERO)?,
+        iceoryx2_spin: iceoryx2_round_trips(envs, warmup, round_trips, spin)?,
         unix_socket: unix_round_trips(envs, warmup, round_trips)?,
     })
 }
