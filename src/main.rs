@@ -129,9 +129,10 @@ enum Command {
         #[arg(long, default_value_t = 30.0)]
         worker_timeout: f64,
         /// Microseconds the learner and the workers poll shared memory for an answer before
-        /// blocking on an event (0: block at once).
-        #[arg(long, default_value_t = runtime::rollout::DEFAULT_SPIN.as_micros() as u64)]
-        spin_us: u64,
+        /// blocking on an event (0: block at once). Default: 50 when the learner and the
+        /// workers have a core each, else 0 (polling processes would take turns on a core).
+        #[arg(long)]
+        spin_us: Option<u64>,
         /// Finish an interrupted run: keep the episodes already in --out, run the others.
         #[arg(long)]
         resume: bool,
@@ -422,7 +423,7 @@ fn run(cli: Cli) -> Result<()> {
                 Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
             } else {
                 let env_args = sim_workers::worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
-                Execution::workers(workers, envs_per_worker, env_args, Duration::from_secs_f64(worker_timeout), Duration::from_micros(spin_us))?
+                Execution::workers(workers, envs_per_worker, env_args, Duration::from_secs_f64(worker_timeout), spin_us.map(Duration::from_micros).unwrap_or_else(|| runtime::rollout::default_spin(workers)))?
             };
             let previous = if resume {
                 if !out.exists() {
@@ -651,7 +652,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     for (env, set) in [("pointmaze-medium", TaskSet::Random { count: 1000 }), ("antmaze-medium", TaskSet::Ogbench { episodes: 2 })] {
         let spec = Arc::new(EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?);
         // Through the runtime: two simulator worker processes of 16 envs.
-        let execution = Execution::workers(2, 16, sim_workers::worker::env_args(env, None, None), Duration::from_secs(30), runtime::rollout::DEFAULT_SPIN)?;
+        let execution = Execution::workers(2, 16, sim_workers::worker::env_args(env, None, None), Duration::from_secs(30), runtime::rollout::default_spin(2))?;
         let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &execution, None, false)?;
         if !report.complete {
             bail!("interrupted");

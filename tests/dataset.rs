@@ -182,7 +182,8 @@ fn the_expert_reaches_the_goal_on_a_fixed_medium_task() {
         let spec = Arc::new(EnvSpec::parse(env, None, None).unwrap());
         // OGBench medium task 1: (1,1) -> (6,6), the long diagonal, 3 noisy episodes.
         let tasks: Vec<_> = sample_tasks(&spec.maze, TaskSet::Ogbench { episodes: 3 }, 0).unwrap().into_iter().filter(|t| t.group == 1).collect();
-        let results = qphil::eval::evaluate(spec.clone(), &tasks, 1, 3, |s, n| qphil::eval::ExpertPolicy::new(s, n), false);
+        let execution = qphil::eval::Execution::InProcess { jobs: 1, envs: 3 };
+        let results = qphil::eval::evaluate(spec.clone(), &tasks, &execution, qphil::eval::ExpertPolicy::new, false).unwrap().results;
         assert_eq!(results.len(), 3);
         for r in &results {
             assert!(r.success && r.final_distance <= 0.5 && r.steps < 1000, "{env}: {r:?}");

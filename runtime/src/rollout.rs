@@ -12,8 +12,21 @@ use std::time::{Duration, Instant};
 
 use ipc_schemas::{command, message, EnvStatus, Observations, TaskSpec};
 
-/// The default of [`RolloutConfig::spin`], measured with `qphil bench ipc` (BENCHMARKS.md).
+/// The poll-before-block time when every process has a core, measured with `qphil bench ipc`
+/// and `benches/runtime_throughput.sh` (BENCHMARKS.md).
 pub const DEFAULT_SPIN: Duration = Duration::from_micros(50);
+
+/// [`DEFAULT_SPIN`] when the learner and `workers` workers fit on the machine's cores, else
+/// zero: processes that poll while sharing a core only take turns (measured: 2 workers on
+/// 2 cores ran the point mass 1.6x faster blocking at once than polling).
+pub fn default_spin(workers: usize) -> Duration {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    if workers + 1 <= cores {
+        DEFAULT_SPIN
+    } else {
+        Duration::ZERO
+    }
+}
 
 use crate::process::{install_termination_handler, poll_readable, termination_requested, WorkerCommand, WorkerProcess};
 use crate::schedule::Schedule;

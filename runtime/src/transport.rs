@@ -246,6 +246,21 @@ impl Inbox {
     }
 }
 
+/// One side's ports: the learner sends actions and receives observations, the worker the
+/// other way round. The receiving ports are made first.
+fn ends(s: &Services, learner: bool, shape: Shape, spin: Duration) -> Result<(Outbox, Inbox), RuntimeError> {
+    let (out_data, out_event, in_data, in_event, words) = if learner {
+        (&s.actions, &s.actions_ready, &s.observations, &s.observations_ready, action_words(shape.envs, shape.act_dim))
+    } else {
+        (&s.observations, &s.observations_ready, &s.actions, &s.actions_ready, observation_words(shape.envs, shape.obs_dim))
+    };
+    let subscriber = in_data.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
+    let listener = in_event.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
+    let publisher = out_data.publisher_builder().initial_max_slice_len(words).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
+    let notifier = out_event.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
+    Ok((Outbox { publisher, notifier, words }, Inbox { subscriber, listener, spin }))
+}
+
 /// The learner's end of one worker generation.
 pub struct LearnerPort {
     _services: Services,
@@ -261,12 +276,8 @@ impl LearnerPort {
     /// worker process is spawned.
     pub fn create(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<LearnerPort, RuntimeError> {
         let s = services(node, run, worker, generation, true)?;
-        let aw = action_words(shape.envs, shape.act_dim);
-        let publisher = s.actions.publisher_builder().initial_max_slice_len(aw).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
-        let notifier = s.actions_ready.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
-        let subscriber = s.observations.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
-        let listener = s.observations_ready.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
-        Ok(LearnerPort { outbox: Outbox { publisher, notifier, words: aw }, inbox: Inbox { subscriber, listener, spin }, _services: s, worker, generation, shape })
+        let (outbox, inbox) = ends(&s, true, shape, spin)?;
+        Ok(LearnerPort { outbox, inbox, _services: s, worker, generation, shape })
     }
 
     /// An action message with sequence number `seq`, to fill in place.
@@ -312,12 +323,8 @@ impl WorkerPort {
     /// Opens the services the learner created and creates the worker's ports.
     pub fn open(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<WorkerPort, RuntimeError> {
         let s = services(node, run, worker, generation, false)?;
-        let ow = observation_words(shape.envs, shape.obs_dim);
-        let subscriber = s.actions.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
-        let listener = s.actions_ready.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
-        let publisher = s.observations.publisher_builder().initial_max_slice_len(ow).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
-        let notifier = s.observations_ready.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
-        Ok(WorkerPort { outbox: Outbox { publisher, notifier, words: ow }, inbox: Inbox { subscriber, listener, spin }, _services: s, worker, generation, shape })
+        let (outbox, inbox) = ends(&s, false, shape, spin)?;
+        Ok(WorkerPort { outbox, inbox, _services: s, worker, generation, shape })
     }
 
     /// An observation message (`kind` HELLO or OBSERVATIONS) to fill in place.
