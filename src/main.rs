@@ -419,6 +419,9 @@ fn run(cli: Cli) -> Result<()> {
             if !(worker_timeout > 0.0 && worker_timeout.is_finite()) {
                 bail!("--worker-timeout must be a positive number of seconds");
             }
+            if workers > 0 && jobs.is_some() {
+                bail!("--jobs is the thread count of the in-process path (--workers 0); with --workers the worker count sets the parallelism");
+            }
             let execution = if workers == 0 {
                 Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
             } else {
