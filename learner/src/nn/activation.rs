@@ -16,7 +16,7 @@ const GELU_C: f64 = 0.044_715;
 impl Activation {
     /// y = f(x), element-wise.
     pub fn forward<T: Float>(self, x: &[T], y: &mut [T]) {
-        match self {
+        super::simd::dispatch(#[inline(always)] || match self {
             Activation::Relu => x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = if a > T::zero() { a } else { T::zero() }),
             Activation::Gelu => {
                 let (k, c, half) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5));
@@ -25,12 +25,12 @@ impl Activation {
                     *b = half * a * (T::one() + t);
                 })
             }
-        }
+        })
     }
 
     /// dx = f'(x) dy, element-wise (written, not accumulated).
     pub fn backward<T: Float>(self, x: &[T], dy: &[T], dx: &mut [T]) {
-        match self {
+        super::simd::dispatch(#[inline(always)] || match self {
             Activation::Relu => x.iter().zip(dy).zip(dx.iter_mut()).for_each(|((&a, &g), d)| *d = if a > T::zero() { g } else { T::zero() }),
             Activation::Gelu => {
                 let (k, c, half, three) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5), T::from_f64(3.0));
@@ -40,6 +40,6 @@ impl Activation {
                     *d = g * (half * (T::one() + t) + half * a * dt);
                 })
             }
-        }
+        })
     }
 }

@@ -56,12 +56,15 @@ impl<T: Float> Adam<T> {
         let step = T::from_f64(c.lr / bc1);
         let rbc2 = T::from_f64(1.0 / bc2.sqrt());
         let (eps, decay, scale) = (T::from_f64(c.eps), T::from_f64(1.0 - c.lr * c.weight_decay), T::from_f64(scale));
-        for i in 0..params.len() {
-            let g = params.grads[i] * scale;
-            self.m[i] = b1 * self.m[i] + (T::one() - b1) * g;
-            self.v[i] = b2 * self.v[i] + (T::one() - b2) * g * g;
-            let p = params.values[i] * decay;
-            params.values[i] = p - step * self.m[i] / (self.v[i].sqrt() * rbc2 + eps);
-        }
+        let Params { values, grads } = params;
+        let (m, v) = (&mut self.m, &mut self.v);
+        super::simd::dispatch(#[inline(always)] || {
+            for (((p, &g), m), v) in values.iter_mut().zip(grads.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
+                let g = g * scale;
+                *m = b1 * *m + (T::one() - b1) * g;
+                *v = b2 * *v + (T::one() - b2) * g * g;
+                *p = *p * decay - step * *m / (v.sqrt() * rbc2 + eps);
+            }
+        });
     }
 }

@@ -8,7 +8,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 use sim_workers::rng::Rng;
 
 use super::linear::Linear;
-use super::{mat, mat_mut, Float, Params};
+use super::{mat, mat_mut, simd, Float, Params};
 
 /// The `rows x cols` block at (`row0`, `col0`) of a column-major buffer of `ld` rows.
 fn block<T>(buf: &[T], ld: usize, row0: usize, rows: usize, col0: usize, cols: usize) -> MatRef<'_, T> {
@@ -24,16 +24,18 @@ fn block_mut<T>(buf: &mut [T], ld: usize, row0: usize, rows: usize, col0: usize,
 }
 
 /// Softmax of `v` in place (max-shifted, with the fast exp).
+#[inline(always)]
 fn softmax_in_place<T: Float>(v: &mut [T]) {
-    let max = v.iter().fold(T::neg_infinity(), |m, &x| if x > m { x } else { m });
+    let max = simd::max(v);
     for x in v.iter_mut() {
         *x = (*x - max).exp_fast();
     }
-    let inv = T::one() / v.iter().fold(T::zero(), |a, &x| a + x);
+    let inv = T::one() / simd::sum(v);
     v.iter_mut().for_each(|x| *x *= inv);
 }
 
 /// Softmax of each column t of `st` [len x len] over rows 0..=t; rows past t get 0.
+#[inline(always)]
 fn causal_softmax_columns<T: Float>(st: &mut [T], len: usize) {
     for t in 0..len {
         let col = &mut st[t * len..(t + 1) * len];
@@ -128,7 +130,7 @@ impl CausalSelfAttention {
         self.qkv.forward(params, x, n, &mut cache.qkv);
         let scale = T::from_f64(1.0 / (dh as f64).sqrt());
         let AttentionCache { qkv, probs, mixed, .. } = cache;
-        for b in 0..batch {
+        simd::dispatch(#[inline(always)] || for b in 0..batch {
             for hd in 0..h {
                 // Per sequence and head: St = K^T Q (scores, column t over keys s), a causal
                 // softmax down each column, then O = V St.
@@ -140,7 +142,7 @@ impl CausalSelfAttention {
                 causal_softmax_columns(st, len);
                 matmul(block_mut(mixed, d, hd * dh, dh, b * len, len), Accum::Replace, v, mat(st, len, len), T::one(), Par::Seq);
             }
-        }
+        });
         self.proj.forward(params, &cache.mixed, n, y);
     }
 
@@ -155,7 +157,7 @@ impl CausalSelfAttention {
         let scale = T::from_f64(1.0 / (dh as f64).sqrt());
         let AttentionCache { qkv, probs, d_mixed, d_qkv, d_scores, .. } = cache;
         d_scores.resize(len * len, T::zero());
-        for b in 0..batch {
+        simd::dispatch(#[inline(always)] || for b in 0..batch {
             for hd in 0..h {
                 let q = block(qkv, 3 * d, hd * dh, dh, b * len, len);
                 let k = block(qkv, 3 * d, d + hd * dh, dh, b * len, len);
@@ -168,7 +170,7 @@ impl CausalSelfAttention {
                 // Softmax backward down each column, scaled: dS = P (dP - sum(P dP)) / sqrt(dh).
                 for t in 0..len {
                     let (pc, dc) = (&p[t * len..(t + 1) * len], &mut d_scores[t * len..(t + 1) * len]);
-                    let dot = pc[..=t].iter().zip(dc[..=t].iter()).fold(T::zero(), |a, (&u, &w)| a + u * w);
+                    let dot = simd::dot(&pc[..=t], &dc[..=t]);
                     for s in 0..=t {
                         dc[s] = pc[s] * (dc[s] - dot) * scale;
                     }
@@ -178,7 +180,7 @@ impl CausalSelfAttention {
                 matmul(block_mut(d_qkv, 3 * d, hd * dh, dh, b * len, len), Accum::Replace, k, mat(d_scores, len, len), T::one(), Par::Seq);
                 matmul(block_mut(d_qkv, 3 * d, d + hd * dh, dh, b * len, len), Accum::Replace, q, mat(d_scores, len, len).transpose(), T::one(), Par::Seq);
             }
-        }
+        });
         self.qkv.backward(params, grads, x, &cache.d_qkv, n, Some(dx));
     }
 

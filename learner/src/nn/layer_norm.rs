@@ -1,7 +1,7 @@
 //! LayerNorm over the feature dimension of each sample: y = (x - mean) / sqrt(var + eps) *
 //! gamma + beta, gamma and beta `[features]` in the flat buffer (initialised to 1 and 0).
 
-use super::{Float, Params};
+use super::{simd, Float, Params};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct LayerNorm {
@@ -21,23 +21,25 @@ impl LayerNorm {
         2 * self.features
     }
 
+    #[inline(always)]
     fn stats<T: Float>(&self, col: &[T]) -> (T, T) {
         let n = T::from_f64(self.features as f64);
-        let mean = col.iter().fold(T::zero(), |a, &v| a + v) / n;
-        let var = col.iter().fold(T::zero(), |a, &v| a + (v - mean) * (v - mean)) / n;
+        let mean = simd::sum(col) / n;
+        let var = simd::sum_sq_dev(col, mean) / n;
         (mean, T::one() / (var + T::from_f64(self.eps)).sqrt())
     }
 
     pub fn forward<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
         let f = self.features;
         let (gamma, beta) = params[self.offset..self.offset + 2 * f].split_at(f);
-        for j in 0..batch {
-            let xc = &x[j * f..(j + 1) * f];
-            let (mean, rstd) = self.stats(xc);
-            for i in 0..f {
-                y[j * f + i] = (xc[i] - mean) * rstd * gamma[i] + beta[i];
+        simd::dispatch(#[inline(always)] || {
+            for (xc, yc) in x[..batch * f].chunks_exact(f).zip(y[..batch * f].chunks_exact_mut(f)) {
+                let (mean, rstd) = self.stats(xc);
+                for (((y, &x), &g), &b) in yc.iter_mut().zip(xc).zip(gamma).zip(beta) {
+                    *y = (x - mean) * rstd * g + b;
+                }
             }
-        }
+        })
     }
 
     /// Accumulates dgamma, dbeta; writes dx.
@@ -46,27 +48,35 @@ impl LayerNorm {
         let gamma = &params[self.offset..self.offset + f];
         let (ggamma, gbeta) = grads[self.offset..self.offset + 2 * f].split_at_mut(f);
         let n = T::from_f64(f as f64);
-        for j in 0..batch {
-            let xc = &x[j * f..(j + 1) * f];
-            let dyc = &dy[j * f..(j + 1) * f];
-            let (mean, rstd) = self.stats(xc);
-            // xhat = (x - mean) rstd; dxhat = dy gamma;
-            // dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
-            let (mut s1, mut s2) = (T::zero(), T::zero());
-            for i in 0..f {
-                let xhat = (xc[i] - mean) * rstd;
-                let dxhat = dyc[i] * gamma[i];
-                s1 += dxhat;
-                s2 += dxhat * xhat;
-                ggamma[i] += dyc[i] * xhat;
-                gbeta[i] += dyc[i];
+        simd::dispatch(#[inline(always)] || {
+            for ((xc, dyc), dxc) in x[..batch * f].chunks_exact(f).zip(dy[..batch * f].chunks_exact(f)).zip(dx[..batch * f].chunks_exact_mut(f)) {
+                let (mean, rstd) = self.stats(xc);
+                // xhat = (x - mean) rstd; dxhat = dy gamma;
+                // dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
+                // s1 = sum(dy gamma); s2 = sum(dy gamma (x - mean)) rstd.
+                for (((gg, gb), &x), &d) in ggamma.iter_mut().zip(gbeta.iter_mut()).zip(xc).zip(dyc) {
+                    *gg += d * (x - mean) * rstd;
+                    *gb += d;
+                }
+                let s1 = simd::dot(dyc, gamma);
+                let mut acc = [T::zero(); 16];
+                let mut i = 0;
+                while i + 16 <= f {
+                    for l in 0..16 {
+                        acc[l] += dyc[i + l] * gamma[i + l] * (xc[i + l] - mean);
+                    }
+                    i += 16;
+                }
+                let mut s2 = acc.iter().fold(T::zero(), |a, &v| a + v);
+                for k in i..f {
+                    s2 += dyc[k] * gamma[k] * (xc[k] - mean);
+                }
+                let (m1, m2) = (s1 / n, s2 * rstd / n);
+                for (((d, &x), &dyv), &g) in dxc.iter_mut().zip(xc).zip(dyc).zip(gamma) {
+                    *d = rstd * (dyv * g - m1 - (x - mean) * rstd * m2);
+                }
             }
-            let (m1, m2) = (s1 / n, s2 / n);
-            for i in 0..f {
-                let xhat = (xc[i] - mean) * rstd;
-                dx[j * f + i] = rstd * (dyc[i] * gamma[i] - m1 - xhat * m2);
-            }
-        }
+        })
     }
 }
 

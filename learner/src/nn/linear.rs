@@ -36,12 +36,13 @@ impl Linear {
         let (w, b) = self.split(params);
         let mut ym = mat_mut(y, self.outputs, batch);
         matmul(ym.as_mut(), Accum::Replace, mat(w, self.outputs, self.inputs), mat(x, self.inputs, batch), T::one(), par_for(self.outputs, batch, self.inputs));
-        for j in 0..batch {
-            let col = &mut y[j * self.outputs..(j + 1) * self.outputs];
-            for (v, &bi) in col.iter_mut().zip(b) {
-                *v += bi;
+        super::simd::dispatch(#[inline(always)] || {
+            for col in y[..batch * self.outputs].chunks_exact_mut(self.outputs) {
+                for (v, &bi) in col.iter_mut().zip(b) {
+                    *v += bi;
+                }
             }
-        }
+        });
     }
 
     /// Accumulates dW += dy x^T and db += sum(dy) into `grads`; writes dx = W^T dy when asked.
@@ -49,11 +50,13 @@ impl Linear {
         let wlen = self.inputs * self.outputs;
         let (gw, gb) = grads[self.offset..self.offset + wlen + self.outputs].split_at_mut(wlen);
         matmul(mat_mut(gw, self.outputs, self.inputs), Accum::Add, mat(dy, self.outputs, batch), mat(x, self.inputs, batch).transpose(), T::one(), par_for(self.outputs, self.inputs, batch));
-        for j in 0..batch {
-            for (g, &d) in gb.iter_mut().zip(&dy[j * self.outputs..(j + 1) * self.outputs]) {
-                *g += d;
+        super::simd::dispatch(#[inline(always)] || {
+            for col in dy[..batch * self.outputs].chunks_exact(self.outputs) {
+                for (g, &d) in gb.iter_mut().zip(col) {
+                    *g += d;
+                }
             }
-        }
+        });
         if let Some(dx) = dx {
             let (w, _) = self.split(params);
             matmul(mat_mut(dx, self.inputs, batch), Accum::Replace, mat(w, self.outputs, self.inputs).transpose(), mat(dy, self.outputs, batch), T::one(), par_for(self.inputs, batch, self.outputs));

@@ -22,25 +22,27 @@ pub fn cross_entropy<T: Float>(logits: &[T], classes: usize, targets: &[usize], 
     let batch = targets.len();
     assert_eq!(logits.len(), classes * batch, "logits: expected {classes} x {batch} values");
     let inv_b = T::one() / T::from_f64(batch as f64);
-    let mut loss = T::zero();
-    for (b, &t) in targets.iter().enumerate() {
-        assert!(t < classes, "target class {t} out of range ({classes} classes)");
-        let col = &logits[b * classes..(b + 1) * classes];
-        let g = &mut grad[b * classes..(b + 1) * classes];
-        let max = col.iter().fold(T::neg_infinity(), |m, &v| if v > m { v } else { m });
-        let mut sum = T::zero();
-        for (gi, &v) in g.iter_mut().zip(col) {
-            *gi = (v - max).exp_fast();
-        }
-        for &gi in g.iter() {
-            sum += gi;
-        }
-        loss += sum.ln() + max - col[t];
-        for gi in g.iter_mut() {
-            *gi = *gi / sum * inv_b;
-        }
-        g[t] -= inv_b;
+    if let Some(&t) = targets.iter().find(|&&t| t >= classes) {
+        panic!("target class {t} out of range ({classes} classes)");
     }
+    let mut loss = T::zero();
+    super::simd::dispatch(#[inline(always)] || {
+        for (b, &t) in targets.iter().enumerate() {
+            let col = &logits[b * classes..(b + 1) * classes];
+            let g = &mut grad[b * classes..(b + 1) * classes];
+            let max = super::simd::max(col);
+            for (gi, &v) in g.iter_mut().zip(col) {
+                *gi = (v - max).exp_fast();
+            }
+            let sum = super::simd::sum(g);
+            loss += sum.ln() + max - col[t];
+            let scale = inv_b / sum;
+            for gi in g.iter_mut() {
+                *gi *= scale;
+            }
+            g[t] -= inv_b;
+        }
+    });
     loss * inv_b
 }
 

@@ -18,6 +18,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod loss;
 pub mod mlp;
+pub mod simd;
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
