@@ -54,22 +54,29 @@ impl LayerNorm {
                 // xhat = (x - mean) rstd; dxhat = dy gamma;
                 // dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
                 // s1 = sum(dy gamma); s2 = sum(dy gamma (x - mean)) rstd.
-                for (((gg, gb), &x), &d) in ggamma.iter_mut().zip(gbeta.iter_mut()).zip(xc).zip(dyc) {
-                    *gg += d * (x - mean) * rstd;
-                    *gb += d;
-                }
-                let s1 = simd::dot(dyc, gamma);
-                let mut acc = [T::zero(); 16];
-                let mut i = 0;
-                while i + 16 <= f {
+                // One pass: the parameter gradients and both sums (16 partial sums each).
+                let (mut a1, mut a2) = ([T::zero(); 16], [T::zero(); 16]);
+                let whole = f / 16 * 16;
+                let (gg_main, gg_rest) = ggamma.split_at_mut(whole);
+                let (gb_main, gb_rest) = gbeta.split_at_mut(whole);
+                let lanes = dyc.chunks_exact(16).zip(xc.chunks_exact(16)).zip(gamma.chunks_exact(16)).zip(gg_main.chunks_exact_mut(16)).zip(gb_main.chunks_exact_mut(16));
+                for ((((d, x), g), gg), gb) in lanes {
                     for l in 0..16 {
-                        acc[l] += dyc[i + l] * gamma[i + l] * (xc[i + l] - mean);
+                        let c = x[l] - mean;
+                        let dg = d[l] * g[l];
+                        gg[l] += d[l] * c * rstd;
+                        gb[l] += d[l];
+                        a1[l] += dg;
+                        a2[l] += dg * c;
                     }
-                    i += 16;
                 }
-                let mut s2 = acc.iter().fold(T::zero(), |a, &v| a + v);
-                for k in i..f {
-                    s2 += dyc[k] * gamma[k] * (xc[k] - mean);
+                let (mut s1, mut s2) = (a1.iter().fold(T::zero(), |a, &v| a + v), a2.iter().fold(T::zero(), |a, &v| a + v));
+                for (k, (gg, gb)) in gg_rest.iter_mut().zip(gb_rest.iter_mut()).enumerate() {
+                    let (d, c) = (dyc[whole + k], xc[whole + k] - mean);
+                    *gg += d * c * rstd;
+                    *gb += d;
+                    s1 += d * gamma[whole + k];
+                    s2 += d * gamma[whole + k] * c;
                 }
                 let (m1, m2) = (s1 / n, s2 * rstd / n);
                 for (((d, &x), &dyv), &g) in dxc.iter_mut().zip(xc).zip(dyc).zip(gamma) {
