@@ -303,10 +303,6 @@ impl LearnerPort {
     pub fn wakeup_fd(&self) -> i32 {
         self.inbox.fd()
     }
-    /// Payload words of an observation message of this shape.
-    pub fn observation_words(&self) -> usize {
-        observation_words(self.shape.envs, self.shape.obs_dim)
-    }
 }
 
 /// The worker's end.
