@@ -197,6 +197,22 @@ pub mod nn {
         )
     }
 
+    /// Median us of one forward pass of the bf16 inference copy of the MLP 512x3, batch 1.
+    pub fn mlp_infer_bf16_us() -> f64 {
+        let mut rng = Rng::new(0);
+        let mut params = Params::<f32>::new();
+        let net = mlp(512, &mut rng, &mut params);
+        let mut copy = learner::nn::bf16::MlpBf16::new(&net, &params.values);
+        let x: Vec<f32> = (0..58).map(|_| rng.normal() as f32).collect();
+        1e6 * median_secs(
+            || {
+                std::hint::black_box(copy.forward(std::hint::black_box(&x)));
+            },
+            10,
+            200,
+        )
+    }
+
     /// Median ms of one GPT train step (2 layers, d 128, 4 heads, vocab 64; AdamW).
     pub fn gpt_train_ms(batch: usize, ctx: usize) -> f64 {
         let mut rng = Rng::new(0);

@@ -62,6 +62,15 @@ impl Mlp {
         self.linears.iter().map(Linear::num_params).sum::<usize>() + self.norms.iter().map(LayerNorm::num_params).sum::<usize>()
     }
 
+    /// The layers, in order (for inference copies such as [`super::bf16::MlpBf16`]).
+    pub fn linears(&self) -> &[Linear] {
+        &self.linears
+    }
+    /// The LayerNorms after each hidden layer (empty without LayerNorm).
+    pub fn norms(&self) -> &[LayerNorm] {
+        &self.norms
+    }
+
     fn hidden(&self) -> usize {
         self.linears.len() - 1
     }

@@ -12,6 +12,7 @@
 pub mod activation;
 pub mod adam;
 pub mod attention;
+pub mod bf16;
 pub mod checkpoint;
 pub mod gpt;
 pub mod layer_norm;
