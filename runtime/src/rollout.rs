@@ -12,6 +12,9 @@ use std::time::{Duration, Instant};
 
 use ipc_schemas::{command, message, EnvStatus, Observations, TaskSpec};
 
+/// How long a new worker may take to start and say hello, whatever the reply timeout.
+pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// The poll-before-block time when every process has a core, measured with `qphil bench ipc`
 /// and `benches/runtime_throughput.sh` (BENCHMARKS.md).
 pub const DEFAULT_SPIN: Duration = Duration::from_micros(50);
@@ -49,7 +52,8 @@ pub struct RolloutConfig {
     pub envs_per_worker: usize,
     pub obs_dim: usize,
     pub act_dim: usize,
-    /// A worker that has not answered (hello or step) within this is killed and replaced.
+    /// A worker that has not answered a step within this is killed and replaced (its hello
+    /// gets at least [`STARTUP_TIMEOUT`]).
     pub reply_timeout: Duration,
     /// A worker slot that fails this many times in a row without completing a step ends the
     /// run with an error.
@@ -110,6 +114,17 @@ struct Worker {
     failures_in_a_row: usize,
 }
 
+impl Worker {
+    /// How long the worker may stay silent in its phase (none while idle).
+    fn deadline(&self, reply_timeout: Duration) -> Option<Duration> {
+        match self.phase {
+            Phase::Starting => Some(reply_timeout.max(STARTUP_TIMEOUT)),
+            Phase::Waiting { .. } => Some(reply_timeout),
+            Phase::Idle { .. } => None,
+        }
+    }
+}
+
 /// Runs every task once through `config.workers` worker processes started with `command`.
 /// Returns early (complete = false) on SIGINT/SIGTERM, after stopping the workers.
 pub fn run_episodes(
@@ -156,22 +171,23 @@ pub fn run_episodes(
         // 2. Deaths, wake-ups and deadlines: a quick look after progress, else block until
         // an answer, a death, or the earliest deadline.
         fds.clear();
-        let mut wait = if served { Duration::ZERO } else { Duration::from_millis(200) };
+        let mut wait = if served || failed.iter().any(Option::is_some) { Duration::ZERO } else { Duration::from_millis(200) };
         for w in &workers {
             fds.push(w.port.wakeup_fd());
             fds.push(w.process.pidfd());
-            if !matches!(w.phase, Phase::Idle { .. }) {
-                wait = wait.min(config.reply_timeout.saturating_sub(w.since.elapsed()));
+            if let Some(deadline) = w.deadline(config.reply_timeout) {
+                wait = wait.min(deadline.saturating_sub(w.since.elapsed()));
             }
         }
         poll_readable(&fds, wait, &mut ready)?;
         for k in 0..workers.len() {
             let died = ready.contains(&(2 * k + 1));
-            let late = !matches!(workers[k].phase, Phase::Idle { .. }) && workers[k].since.elapsed() >= config.reply_timeout;
+            let deadline = workers[k].deadline(config.reply_timeout);
+            let late = deadline.is_some_and(|d| workers[k].since.elapsed() >= d);
             let result = if let Some(e) = failed[k].take() {
                 Err(e)
             } else if died || late {
-                let why = if died { "died".to_string() } else { format!("did not answer within {:.1}s", config.reply_timeout.as_secs_f64()) };
+                let why = if died { "died".to_string() } else { format!("did not answer within {:.1}s", deadline.unwrap_or_default().as_secs_f64()) };
                 Err(RuntimeError::Worker(why))
             } else if ready.contains(&(2 * k)) {
                 workers[k].port.drain_wakeups()
