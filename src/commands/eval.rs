@@ -1,0 +1,123 @@
+//! `qphil eval`: a policy over tasks, in process or through the runtime's worker processes,
+//! into results.json.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Result};
+use clap::{Args, ValueEnum};
+use qphil::eval::{Execution, Report};
+use sim_workers::TaskSet;
+
+use super::{default_jobs, env_spec, physics_of, set_name, PhysicsArg};
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PolicyArg {
+    /// The scripted BFS-waypoint expert (trot for the ant, PD for the point mass).
+    Expert,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TasksArg {
+    /// The D4RL start/goal pair.
+    D4rl,
+    /// OGBench's 5 evaluation tasks.
+    Ogbench,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// The policy: `expert` (the scripted expert; QPHIL checkpoints come with the learner).
+    #[arg(long, value_enum)]
+    policy: PolicyArg,
+    /// antmaze-MAZE or pointmaze-MAZE.
+    #[arg(long)]
+    env: String,
+    /// A maze text file, for antmaze-custom / pointmaze-custom.
+    #[arg(long)]
+    maze_file: Option<PathBuf>,
+    /// Ant physics variant (default d4rl).
+    #[arg(long, value_enum)]
+    physics: Option<PhysicsArg>,
+    /// Random start/goal pairs.
+    #[arg(long, conflicts_with = "tasks")]
+    pairs: Option<usize>,
+    /// The benchmark's fixed tasks instead of random pairs.
+    #[arg(long, value_enum)]
+    tasks: Option<TasksArg>,
+    /// Episodes per fixed task (D4RL: of the one pair; OGBench: of each of the 5).
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Threads of the in-process path (`--workers 0`; default: all cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Simulator worker processes (the iceoryx2 runtime); 0 runs in this process.
+    #[arg(long, default_value_t = 0)]
+    workers: usize,
+    /// Envs per worker process (or per thread in process).
+    #[arg(long, alias = "envs-per-job", default_value_t = 16)]
+    envs_per_worker: usize,
+    /// Seconds a worker may stay silent before it is treated as dead and replaced.
+    #[arg(long, default_value_t = 30.0)]
+    worker_timeout: f64,
+    /// Microseconds the learner and the workers poll shared memory for an answer before
+    /// blocking on an event (0: block at once). Default: 50 when the learner and the
+    /// workers have a core each, else 0 (polling processes would take turns on a core).
+    #[arg(long)]
+    spin_us: Option<u64>,
+    /// Finish an interrupted run: keep the episodes already in --out, run the others.
+    #[arg(long)]
+    resume: bool,
+    /// Output JSON file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn run(a: EvalArgs) -> Result<()> {
+    let EvalArgs { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
+
+    let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
+    let set = match (pairs, tasks) {
+        (Some(n), None) => TaskSet::Random { count: n },
+        (None, Some(TasksArg::D4rl)) => TaskSet::D4rl { episodes },
+        (None, Some(TasksArg::Ogbench)) => TaskSet::Ogbench { episodes },
+        _ => bail!("give --pairs N or --tasks d4rl|ogbench"),
+    };
+    if envs_per_worker == 0 {
+        bail!("--envs-per-worker must be at least 1");
+    }
+    if !(worker_timeout > 0.0 && worker_timeout.is_finite()) {
+        bail!("--worker-timeout must be a positive number of seconds");
+    }
+    if workers > 0 && jobs.is_some() {
+        bail!("--jobs is the thread count of the in-process path (--workers 0); with --workers the worker count sets the parallelism");
+    }
+    let execution = if workers == 0 {
+        Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
+    } else {
+        let env_args = sim_workers::worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
+        Execution::workers(workers, envs_per_worker, env_args, Duration::from_secs_f64(worker_timeout), spin_us.map(Duration::from_micros).unwrap_or_else(|| runtime::rollout::default_spin(workers)))?
+    };
+    let previous = if resume {
+        if !out.exists() {
+            bail!("--resume: {} does not exist", out.display());
+        }
+        Some(Report::load(&out)?)
+    } else {
+        None
+    };
+    // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
+    runtime::process::install_termination_handler();
+    eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());
+    let report = qphil::eval::evaluate_expert(spec, set, &set_name(set), seed, &execution, previous, true)?;
+    report.save(&out)?;
+    println!("{}; wrote {}", report.summary(), out.display());
+    if !report.complete {
+        eprintln!("interrupted: {} episodes written; `--resume` runs the rest", report.episodes.len());
+        std::process::exit(130);
+    }
+    Ok(())
+}

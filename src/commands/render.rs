@@ -1,0 +1,54 @@
+//! `qphil render`: a maze top-down as PNG, with trajectories or a dataset's coverage.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Result};
+use clap::Args;
+use qphil::render::{read_trajectories, Picture};
+use sim_workers::dataset::Dataset;
+use sim_workers::EnvSpec;
+
+use super::EnvArgs;
+
+#[derive(Args)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    /// Output PNG file.
+    #[arg(long)]
+    out: PathBuf,
+    /// Trajectory file(s): one `x y` (or `x,y`) per line, a blank line between trajectories.
+    #[arg(long)]
+    trajectory: Vec<PathBuf>,
+    /// A dataset (.npz) whose coverage is drawn as a heat map.
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+}
+
+pub fn run(a: RenderArgs) -> Result<()> {
+    render(&a.env.spec()?, &a.out, &a.trajectory, a.dataset.as_deref())
+}
+
+fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<&Path>) -> Result<()> {
+    let mut pic = Picture::of_maze(&spec.maze);
+    if let Some(f) = dataset {
+        let d = Dataset::read(f)?;
+        if let Some(grid) = d.metadata.get("maze_grid").and_then(|g| g.as_str()) {
+            if grid != spec.maze.to_text() {
+                bail!("{} was collected on another maze than {} (its metadata's maze_grid differs)", f.display(), spec.name);
+            }
+        }
+        pic.heat_map(&spec.maze, d.positions());
+    }
+    let mut k = 0;
+    for f in trajectories {
+        for t in read_trajectories(f)? {
+            pic.trajectory(&t, k);
+            k += 1;
+        }
+    }
+    pic.save(out)?;
+    let (w, h) = pic.size();
+    println!("wrote {} ({w} x {h} px, {k} trajectories{})", out.display(), if dataset.is_some() { ", dataset coverage" } else { "" });
+    Ok(())
+}
