@@ -56,6 +56,17 @@ impl EpisodeResult {
 pub trait BatchPolicy: Send {
     fn start(&mut self, i: usize, task: &Task);
     fn act(&mut self, i: usize, obs: &[f32], action: &mut [f32]);
+    /// The actions of envs `first..first + n` at once (`obs` `[n x obs_dim]`, `actions`
+    /// `[n x act_dim]`); only rows with `running[i]` matter. The default calls
+    /// [`BatchPolicy::act`] per running row; a network policy overrides it with one batched
+    /// forward pass (on the runtime's path, straight on the shared-memory rows).
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        let n = running.len();
+        let (od, ad) = (obs.len() / n.max(1), actions.len() / n.max(1));
+        for (i, _) in running.iter().enumerate().filter(|(_, r)| **r) {
+            self.act(first + i, &obs[i * od..(i + 1) * od], &mut actions[i * ad..(i + 1) * ad]);
+        }
+    }
 }
 
 /// The scripted expert, one per env slot.
@@ -156,6 +167,9 @@ impl<P: BatchPolicy> runtime::Controller for Slots<P> {
     fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
         self.0.act(slot, obs, action);
     }
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        self.0.act_batch(first, running, obs, actions);
+    }
 }
 
 /// Runs every task once on `jobs` threads of `envs` envs each; results in task order. Stops
@@ -209,6 +223,7 @@ fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicU
     let mut actions = vec![0.0f32; n * ad];
     let mut status = vec![EnvStatus::default(); n];
     let mut running: Vec<Option<Task>> = vec![None; n];
+    let mut mask = vec![false; n];
     let mut out = Vec::new();
     loop {
         if termination_requested() {
@@ -227,11 +242,10 @@ fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicU
         if running.iter().all(Option::is_none) {
             return out;
         }
-        for i in 0..n {
-            if running[i].is_some() {
-                policy.act(i, &obs[i * od..(i + 1) * od], &mut actions[i * ad..(i + 1) * ad]);
-            }
+        for (m, r) in mask.iter_mut().zip(&running) {
+            *m = r.is_some();
         }
+        policy.act_batch(0, &mask, &obs, &mut actions);
         batch.step(&actions, &mut obs, &mut status).expect("buffer sizes");
         let active = running.iter().filter(|r| r.is_some()).count();
         progress.env_steps.fetch_add(active, Ordering::Relaxed);

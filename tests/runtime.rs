@@ -252,3 +252,20 @@ extern "C" {
     #[link_name = "kill"]
     fn libc_kill(pid: i32, sig: i32) -> i32;
 }
+
+#[test]
+fn bench_ipc_runs_both_transports_and_checks_the_echo() {
+    let d = domain("bench");
+    let out = qphil(&d, &["bench", "ipc", "--envs", "3", "--round-trips", "60", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = &v.as_array().unwrap()[0];
+    assert_eq!(r["envs"], 3);
+    for row in ["iceoryx2_blocking", "iceoryx2_spin", "unix_socket"] {
+        assert_eq!(r[row]["round_trips"], 60, "{row}");
+        let (p50, p99) = (r[row]["p50_us"].as_f64().unwrap(), r[row]["p99_us"].as_f64().unwrap());
+        assert!(p50 > 0.0 && p99 >= p50, "{row}: p50 {p50}, p99 {p99}");
+    }
+    assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
+    forget_domain(&d);
+}

@@ -43,6 +43,17 @@ pub trait Controller {
     fn start(&mut self, slot: usize, task: &TaskSpec);
     /// Writes the action of `slot` for observation `obs`.
     fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]);
+    /// Writes the actions of one worker's batch in place: slots `first..first + n`, `obs`
+    /// `[n x obs_dim]` and `actions` `[n x act_dim]` straight in shared memory; only rows with
+    /// `running[i]` are read by the worker. The default calls [`Controller::act`] per running
+    /// row; a network policy overrides it with one batched forward pass.
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        let n = running.len();
+        let (od, ad) = (obs.len() / n.max(1), actions.len() / n.max(1));
+        for (i, _) in running.iter().enumerate().filter(|(_, r)| **r) {
+            self.act(first + i, &obs[i * od..(i + 1) * od], &mut actions[i * ad..(i + 1) * ad]);
+        }
+    }
 }
 
 /// Settings of [`run_episodes`].
@@ -111,6 +122,8 @@ struct Worker {
     since: Instant,
     /// The task running in each env.
     tasks: Vec<Option<TaskSpec>>,
+    /// Which envs the message being written steps (reused, so sending allocates nothing).
+    running: Vec<bool>,
     failures_in_a_row: usize,
 }
 
@@ -243,7 +256,7 @@ fn start_worker(node: &iceoryx2::prelude::Node<Ipc>, run: &RunId, command: &Work
     let port = LearnerPort::create(node, run, index, generation, shape, spin)?;
     let args = WorkerArgs { run: run.clone(), worker: index, generation, envs: shape.envs, learner_pid: std::process::id(), spin_us: spin.as_micros() as u64 };
     let process = WorkerProcess::spawn(command, &args.to_args())?;
-    Ok(Worker { index, generation, port, process, phase: Phase::Starting, since: Instant::now(), tasks: vec![None; shape.envs], failures_in_a_row: 0 })
+    Ok(Worker { index, generation, port, process, phase: Phase::Starting, since: Instant::now(), tasks: vec![None; shape.envs], running: vec![false; shape.envs], failures_in_a_row: 0 })
 }
 
 /// Serves every worker's messages that have arrived; records a worker's error in `failed`.
@@ -316,14 +329,13 @@ fn send_actions(w: &mut Worker, shape: Shape, seq: u64, view: Option<&Observatio
     let msg = ipc_schemas::ActionsMut::view(out.words(), shape.envs, shape.act_dim).map_err(|e| RuntimeError::Protocol(e.to_string()))?;
     for i in 0..shape.envs {
         let cmd = &mut msg.commands[i];
-        let action = &mut msg.actions[i * shape.act_dim..(i + 1) * shape.act_dim];
+        w.running[i] = false;
         match w.tasks[i] {
             None => cmd.kind = command::IDLE,
             Some(task) => {
-                let running = view.is_some_and(|v| v.statuses[i].task_id == task.task_id && v.statuses[i].is_active());
-                if running {
+                if view.is_some_and(|v| v.statuses[i].task_id == task.task_id && v.statuses[i].is_active()) {
                     cmd.kind = command::STEP;
-                    controller.act(base + i, &view.unwrap().obs[i * shape.obs_dim..(i + 1) * shape.obs_dim], action);
+                    w.running[i] = true;
                 } else {
                     cmd.kind = command::START;
                     cmd.task = task;
@@ -331,6 +343,9 @@ fn send_actions(w: &mut Worker, shape: Shape, seq: u64, view: Option<&Observatio
                 }
             }
         }
+    }
+    if let (Some(v), true) = (view, w.running.iter().any(|&r| r)) {
+        controller.act_batch(base, &w.running, v.obs, msg.actions);
     }
     w.port.send(out)?;
     w.phase = Phase::Waiting { seq };
