@@ -24,7 +24,9 @@ pub fn from_bf16(h: u16) -> f32 {
 struct Layer {
     inputs: usize,
     outputs: usize,
-    /// `[out x in]` column-major (the flat buffer's layout), bf16.
+    /// bf16 weights in panels: for each block of 64 outputs, its `[in x 64]` slice of W
+    /// contiguous (input-major), then the remaining `out % 64` rows column-major; so the
+    /// kernel reads the weights in one sequential sweep.
     w: Vec<u16>,
     b: Vec<f32>,
 }
@@ -49,7 +51,7 @@ impl MlpBf16 {
             .map(|l| {
                 let w = &params[l.offset..l.offset + l.inputs * l.outputs];
                 let b = &params[l.offset + l.inputs * l.outputs..l.offset + l.num_params()];
-                Layer { inputs: l.inputs, outputs: l.outputs, w: w.iter().map(|&v| to_bf16(v)).collect(), b: b.to_vec() }
+                Layer { inputs: l.inputs, outputs: l.outputs, w: panels(w, l.inputs, l.outputs), b: b.to_vec() }
             })
             .collect();
         let mut norm_params = Vec::new();
@@ -87,28 +89,59 @@ impl MlpBf16 {
     }
 }
 
-/// y = W x + b with W bf16 `[out x in]` column-major: each input adds its column, 64
-/// outputs at a time held in registers, so W streams through once, in order.
+const BLOCK: usize = 64;
+
+/// The panel layout of [`Layer::w`] from a column-major f32 `[out x in]` W.
+fn panels(w: &[f32], inputs: usize, outputs: usize) -> Vec<u16> {
+    let whole = outputs / BLOCK * BLOCK;
+    let mut p = Vec::with_capacity(inputs * outputs);
+    for r0 in (0..whole).step_by(BLOCK) {
+        for j in 0..inputs {
+            p.extend(w[j * outputs + r0..j * outputs + r0 + BLOCK].iter().map(|&v| to_bf16(v)));
+        }
+    }
+    for j in 0..inputs {
+        p.extend(w[j * outputs + whole..(j + 1) * outputs].iter().map(|&v| to_bf16(v)));
+    }
+    p
+}
+
+/// y = W x + b with W in panels: for each block of 64 outputs (four AVX-512 registers of
+/// sums) every input adds its 64 weights, read in one sequential sweep.
 fn matvec(w: &[u16], bias: &[f32], x: &[f32], y: &mut [f32]) {
-    let out = y.len();
+    let (out, n) = (y.len(), x.len());
     simd::dispatch(#[inline(always)] || {
-        const BLOCK: usize = 64;
         let whole = out / BLOCK * BLOCK;
-        for r0 in (0..whole).step_by(BLOCK) {
-            let b: &[f32; BLOCK] = bias[r0..r0 + BLOCK].try_into().unwrap();
-            let mut acc = *b;
-            for (j, &xj) in x.iter().enumerate() {
-                let col: &[u16; BLOCK] = w[j * out + r0..j * out + r0 + BLOCK].try_into().unwrap();
-                for l in 0..BLOCK {
-                    acc[l] = xj.mul_add(from_bf16(col[l]), acc[l]);
+        for (r0, panel) in (0..whole).step_by(BLOCK).zip(w.chunks_exact(BLOCK * n)) {
+            // Four inputs at a time into four sets of sums: four independent chains of
+            // fused multiply-adds (one chain would wait on each FMA's latency).
+            let mut acc = [[0.0f32; BLOCK]; 4];
+            let quads = n / 4;
+            for (xs, cols) in x.chunks_exact(4).zip(panel.chunks_exact(4 * BLOCK)).take(quads) {
+                for (k, a) in acc.iter_mut().enumerate() {
+                    let col: &[u16; BLOCK] = cols[k * BLOCK..(k + 1) * BLOCK].try_into().unwrap();
+                    for l in 0..BLOCK {
+                        a[l] = xs[k].mul_add(from_bf16(col[l]), a[l]);
+                    }
                 }
             }
-            y[r0..r0 + BLOCK].copy_from_slice(&acc);
+            for (&xj, col) in x[quads * 4..].iter().zip(panel[quads * 4 * BLOCK..].chunks_exact(BLOCK)) {
+                for l in 0..BLOCK {
+                    acc[0][l] = xj.mul_add(from_bf16(col[l]), acc[0][l]);
+                }
+            }
+            let b: &[f32; BLOCK] = bias[r0..r0 + BLOCK].try_into().unwrap();
+            for l in 0..BLOCK {
+                y[r0 + l] = b[l] + ((acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]));
+            }
         }
+        let rest = out - whole;
         y[whole..].copy_from_slice(&bias[whole..]);
-        for (j, &xj) in x.iter().enumerate() {
-            for (yi, &wi) in y[whole..].iter_mut().zip(&w[j * out + whole..(j + 1) * out]) {
-                *yi += xj * from_bf16(wi);
+        if rest > 0 {
+            for (&xj, col) in x.iter().zip(w[whole * n..].chunks_exact(rest)) {
+                for (yi, &wi) in y[whole..].iter_mut().zip(col) {
+                    *yi += xj * from_bf16(wi);
+                }
             }
         }
     })
