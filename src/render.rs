@@ -163,6 +163,19 @@ impl Picture {
         }
     }
 
+    /// Per episode of a results file: the start (blue), the goal (black) and where it ended
+    /// (green on success, red on failure).
+    pub fn episodes(&mut self, episodes: &[crate::eval::EpisodeResult]) {
+        for e in episodes {
+            self.dot(e.start, 2.0, [31, 119, 180]);
+            self.dot(e.goal, 2.0, [0, 0, 0]);
+        }
+        for e in episodes {
+            let end = [e.final_position[0] as f64, e.final_position[1] as f64];
+            self.dot(end, 3.0, if e.success { [44, 160, 44] } else { [214, 39, 40] });
+        }
+    }
+
     pub fn size(&self) -> (usize, usize) {
         (self.width, self.height)
     }

@@ -80,6 +80,28 @@ fn render_writes_a_png_with_trajectories() {
 }
 
 #[test]
+fn render_draws_a_results_file_and_refuses_another_maze() {
+    let d = temp_dir("render-results");
+    let results = d.join("results.json");
+    let (ok, _, err) = qphil(&["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--pairs", "20", "--out", results.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let png = d.join("results.png");
+    let (ok, out, err) = qphil(&["render", "pointmaze-umaze", "--results", results.to_str().unwrap(), "--out", png.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("20 episodes (20 successes)"), "{out}");
+    // Green end dots: the pixel colour of a success is in the picture.
+    let decoder = png::Decoder::new(std::io::Cursor::new(std::fs::read(&png).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    let px = info.color_type.samples();
+    assert!(buf[..info.buffer_size()].chunks(px).any(|c| c[..3] == [44, 160, 44]), "no success dot drawn");
+    let (ok, _, err) = qphil(&["render", "pointmaze-medium", "--results", results.to_str().unwrap(), "--out", png.to_str().unwrap()]);
+    assert!(!ok && err.contains("holds episodes of pointmaze-umaze, not pointmaze-medium"), "{err}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
 fn bench_sim_reports_a_rate() {
     let (ok, out, err) = qphil(&["bench", "sim", "antmaze-umaze", "--envs", "2", "--steps", "20", "--json"]);
     assert!(ok, "{err}");

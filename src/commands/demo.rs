@@ -58,14 +58,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
         let json_path = out.join(format!("{env}-expert.json"));
         report.save(&json_path)?;
         let mut pic = Picture::of_maze(&spec.maze);
-        // Per episode: the start (blue), the goal (black) and where it ended (green on
-        // success, red on failure).
-        for e in &report.episodes {
-            pic.dot(e.start, 2.0, [31, 119, 180]);
-            pic.dot(e.goal, 2.0, [0, 0, 0]);
-            let end = [e.final_position[0] as f64, e.final_position[1] as f64];
-            pic.dot(end, 3.0, if e.success { [44, 160, 44] } else { [214, 39, 40] });
-        }
+        pic.episodes(&report.episodes);
         let png = out.join(format!("{env}-expert.png"));
         pic.save(&png)?;
         println!("{}; {} and {}", report.summary(), json_path.display(), png.display());

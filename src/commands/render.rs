@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use clap::Args;
+use qphil::eval::Report;
 use qphil::render::{read_trajectories, Picture};
 use sim_workers::dataset::Dataset;
 use sim_workers::EnvSpec;
@@ -23,13 +24,17 @@ pub struct RenderArgs {
     /// A dataset (.npz) whose coverage is drawn as a heat map.
     #[arg(long)]
     dataset: Option<PathBuf>,
+    /// A results.json of `qphil eval`: each episode's start (blue), goal (black) and end
+    /// (green on success, red on failure).
+    #[arg(long)]
+    results: Option<PathBuf>,
 }
 
 pub fn run(a: RenderArgs) -> Result<()> {
-    render(&a.env.spec()?, &a.out, &a.trajectory, a.dataset.as_deref())
+    render(&a.env.spec()?, &a.out, &a.trajectory, a.dataset.as_deref(), a.results.as_deref())
 }
 
-fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<&Path>) -> Result<()> {
+fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<&Path>, results: Option<&Path>) -> Result<()> {
     let mut pic = Picture::of_maze(&spec.maze);
     if let Some(f) = dataset {
         let d = Dataset::read(f)?;
@@ -47,8 +52,18 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<
             k += 1;
         }
     }
+    let mut episodes = String::new();
+    if let Some(f) = results {
+        let report = Report::load(f)?;
+        if report.env != spec.name {
+            bail!("{} holds episodes of {}, not {}", f.display(), report.env, spec.name);
+        }
+        pic.episodes(&report.episodes);
+        let successes = report.episodes.iter().filter(|e| e.success).count();
+        episodes = format!(", {} episodes ({successes} successes)", report.episodes.len());
+    }
     pic.save(out)?;
     let (w, h) = pic.size();
-    println!("wrote {} ({w} x {h} px, {k} trajectories{})", out.display(), if dataset.is_some() { ", dataset coverage" } else { "" });
+    println!("wrote {} ({w} x {h} px, {k} trajectories{}{episodes})", out.display(), if dataset.is_some() { ", dataset coverage" } else { "" });
     Ok(())
 }
