@@ -4,4 +4,5 @@
 //! The tokenizer, planner and IQL policies build on them with the learner issue.
 
 pub mod nn;
+pub mod quantizer;
 pub mod sequences;
