@@ -51,23 +51,9 @@ impl EpisodeResult {
     }
 }
 
-/// A policy acting for every env of a batch: fills `actions` ([n x act_dim]) from `obs`.
-/// `start` is called when env `i` begins `task`.
-pub trait BatchPolicy: Send {
-    fn start(&mut self, i: usize, task: &Task);
-    fn act(&mut self, i: usize, obs: &[f32], action: &mut [f32]);
-    /// The actions of envs `first..first + n` at once (`obs` `[n x obs_dim]`, `actions`
-    /// `[n x act_dim]`); only rows with `running[i]` matter. The default calls
-    /// [`BatchPolicy::act`] per running row; a network policy overrides it with one batched
-    /// forward pass (on the runtime's path, straight on the shared-memory rows).
-    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
-        let n = running.len();
-        let (od, ad) = (obs.len() / n.max(1), actions.len() / n.max(1));
-        for (i, _) in running.iter().enumerate().filter(|(_, r)| **r) {
-            self.act(first + i, &obs[i * od..(i + 1) * od], &mut actions[i * ad..(i + 1) * ad]);
-        }
-    }
-}
+/// The policy side of both paths is the runtime's [`Controller`]: told when env slot `i`
+/// starts a task, asked for the actions of a batch of slots.
+pub use runtime::Controller;
 
 /// The scripted expert, one per env slot.
 pub struct ExpertPolicy {
@@ -80,8 +66,8 @@ impl ExpertPolicy {
     }
 }
 
-impl BatchPolicy for ExpertPolicy {
-    fn start(&mut self, i: usize, task: &Task) {
+impl Controller for ExpertPolicy {
+    fn start(&mut self, i: usize, task: &TaskSpec) {
         self.experts[i].reset(task.goal);
     }
     fn act(&mut self, i: usize, obs: &[f32], action: &mut [f32]) {
@@ -133,7 +119,7 @@ pub struct EvalRun {
 }
 
 /// Runs every task once as `execution` says.
-pub fn evaluate<P: BatchPolicy>(spec: Arc<EnvSpec>, tasks: &[Task], execution: &Execution, make_policy: impl Fn(&EnvSpec, usize) -> P + Sync, show_progress: bool) -> anyhow::Result<EvalRun> {
+pub fn evaluate<P: Controller + Send>(spec: Arc<EnvSpec>, tasks: &[Task], execution: &Execution, make_policy: impl Fn(&EnvSpec, usize) -> P + Sync, show_progress: bool) -> anyhow::Result<EvalRun> {
     match execution {
         Execution::InProcess { jobs, envs } => {
             let results = evaluate_in_process(spec, tasks, *jobs, *envs, make_policy, show_progress);
@@ -142,7 +128,7 @@ pub fn evaluate<P: BatchPolicy>(spec: Arc<EnvSpec>, tasks: &[Task], execution: &
         Execution::Workers { workers, envs, command, reply_timeout, spin } => {
             let config = runtime::RolloutConfig { workers: *workers, envs_per_worker: *envs, obs_dim: spec.obs_dim(), act_dim: spec.act_dim(), reply_timeout: *reply_timeout, max_failures: 3, spin: *spin };
             let specs: Vec<TaskSpec> = tasks.iter().map(|&t| TaskSpec::from(t)).collect();
-            let mut controller = Slots(make_policy(&spec, workers * envs));
+            let mut controller = make_policy(&spec, workers * envs);
             let line = ProgressLine::new();
             let summary = runtime::run_episodes(&config, command, &specs, &mut controller, |p| {
                 if show_progress {
@@ -157,24 +143,9 @@ pub fn evaluate<P: BatchPolicy>(spec: Arc<EnvSpec>, tasks: &[Task], execution: &
     }
 }
 
-/// A [`BatchPolicy`] over every slot of the runtime's workers.
-struct Slots<P>(P);
-
-impl<P: BatchPolicy> runtime::Controller for Slots<P> {
-    fn start(&mut self, slot: usize, task: &TaskSpec) {
-        self.0.start(slot, &Task::from(*task));
-    }
-    fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
-        self.0.act(slot, obs, action);
-    }
-    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
-        self.0.act_batch(first, running, obs, actions);
-    }
-}
-
 /// Runs every task once on `jobs` threads of `envs` envs each; results in task order. Stops
 /// early (fewer results) on SIGINT/SIGTERM once a handler is installed.
-fn evaluate_in_process<P: BatchPolicy>(
+fn evaluate_in_process<P: Controller + Send>(
     spec: Arc<EnvSpec>,
     tasks: &[Task],
     jobs: usize,
@@ -216,7 +187,7 @@ fn evaluate_in_process<P: BatchPolicy>(
     results
 }
 
-fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicUsize, n: usize, mut policy: P, progress: &Progress) -> Vec<EpisodeResult> {
+fn run_batch<P: Controller>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicUsize, n: usize, mut policy: P, progress: &Progress) -> Vec<EpisodeResult> {
     let (od, ad) = (spec.obs_dim(), spec.act_dim());
     let mut batch = EnvBatch::new(spec.clone(), n);
     let mut obs = vec![0.0f32; n * od];
@@ -234,7 +205,7 @@ fn run_batch<P: BatchPolicy>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicU
                 let k = next.fetch_add(1, Ordering::Relaxed);
                 if k < tasks.len() {
                     batch.reset(i, tasks[k], &mut obs).expect("buffer sizes");
-                    policy.start(i, &tasks[k]);
+                    policy.start(i, &TaskSpec::from(tasks[k]));
                     running[i] = Some(tasks[k]);
                 }
             }

@@ -102,22 +102,26 @@ impl Drop for WorkerProcess {
     }
 }
 
-/// Waits until one of `fds` is readable or `timeout` passes; returns which are readable.
-/// An interrupting signal returns early with none ready.
-pub fn poll_readable(fds: &[i32], timeout: Duration, ready: &mut Vec<usize>) -> Result<(), RuntimeError> {
-    ready.clear();
-    let mut pfds: Vec<libc::pollfd> = fds.iter().map(|&fd| libc::pollfd { fd, events: libc::POLLIN, revents: 0 }).collect();
+/// A `ppoll` entry that watches `fd` for readability.
+pub fn watch(fd: i32) -> libc::pollfd {
+    libc::pollfd { fd, events: libc::POLLIN, revents: 0 }
+}
+
+/// Waits until one of `fds` is readable or `timeout` passes; each entry's `revents` then says
+/// whether its descriptor is ready. An interrupting signal returns early with none ready.
+pub fn poll_readable(fds: &mut [libc::pollfd], timeout: Duration) -> Result<(), RuntimeError> {
+    fds.iter_mut().for_each(|p| p.revents = 0);
     let ts = libc::timespec { tv_sec: timeout.as_secs() as libc::time_t, tv_nsec: timeout.subsec_nanos() as libc::c_long };
-    // SAFETY: pfds is a valid array of pfds.len() entries.
-    let n = unsafe { libc::ppoll(pfds.as_mut_ptr(), pfds.len() as libc::nfds_t, &ts, std::ptr::null()) };
+    // SAFETY: fds is a valid array of fds.len() entries.
+    let n = unsafe { libc::ppoll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, &ts, std::ptr::null()) };
     if n < 0 {
         let err = std::io::Error::last_os_error();
         if err.kind() == std::io::ErrorKind::Interrupted {
+            fds.iter_mut().for_each(|p| p.revents = 0);
             return Ok(());
         }
         return Err(RuntimeError::Transport(format!("ppoll: {err}")));
     }
-    ready.extend(pfds.iter().enumerate().filter(|(_, p)| p.revents != 0).map(|(i, _)| i));
     Ok(())
 }
 

@@ -31,9 +31,9 @@ pub fn default_spin(workers: usize) -> Duration {
     }
 }
 
-use crate::process::{install_termination_handler, poll_readable, termination_requested, WorkerCommand, WorkerProcess};
+use crate::process::{install_termination_handler, poll_readable, termination_requested, watch, WorkerCommand, WorkerProcess};
 use crate::schedule::Schedule;
-use crate::transport::{node, Ipc, LearnerPort, RunId, Shape};
+use crate::transport::{node, Ipc, Port, RunId, Shape};
 use crate::worker::WorkerArgs;
 use crate::RuntimeError;
 
@@ -116,7 +116,7 @@ enum Phase {
 struct Worker {
     index: u32,
     generation: u64,
-    port: LearnerPort,
+    port: Port,
     process: WorkerProcess,
     phase: Phase,
     since: Instant,
@@ -161,8 +161,10 @@ pub fn run_episodes(
         workers.push(start_worker(&node, &run, command, w, 1, shape, config.spin)?);
     }
     let mut last_report = Instant::now();
-    let mut fds = Vec::new();
-    let mut ready = Vec::new();
+    // Per worker: its observation listener, then its pidfd (entries 2k and 2k + 1).
+    let mut fds: Vec<libc::pollfd> = Vec::with_capacity(2 * workers.len());
+    // Per worker: an error met while serving it, handled after the poll.
+    let mut failed: Vec<Option<RuntimeError>> = (0..workers.len()).map(|_| None).collect();
     let complete = loop {
         if schedule.is_complete() {
             break true;
@@ -172,7 +174,6 @@ pub fn run_episodes(
         }
         // 1. Serve what has arrived (a shared-memory check, no system call); with nothing
         // there, poll for up to `spin` before blocking.
-        let mut failed: Vec<Option<RuntimeError>> = (0..workers.len()).map(|_| None).collect();
         let mut served = serve_arrived(&mut workers, &mut failed, shape, &mut schedule, controller, &mut progress);
         if !served && !config.spin.is_zero() && workers.iter().any(|w| !matches!(w.phase, Phase::Idle { .. })) {
             let t0 = Instant::now();
@@ -186,15 +187,15 @@ pub fn run_episodes(
         fds.clear();
         let mut wait = if served || failed.iter().any(Option::is_some) { Duration::ZERO } else { Duration::from_millis(200) };
         for w in &workers {
-            fds.push(w.port.wakeup_fd());
-            fds.push(w.process.pidfd());
+            fds.push(watch(w.port.wakeup_fd()));
+            fds.push(watch(w.process.pidfd()));
             if let Some(deadline) = w.deadline(config.reply_timeout) {
                 wait = wait.min(deadline.saturating_sub(w.since.elapsed()));
             }
         }
-        poll_readable(&fds, wait, &mut ready)?;
+        poll_readable(&mut fds, wait)?;
         for k in 0..workers.len() {
-            let died = ready.contains(&(2 * k + 1));
+            let died = fds[2 * k + 1].revents != 0;
             let deadline = workers[k].deadline(config.reply_timeout);
             let late = deadline.is_some_and(|d| workers[k].since.elapsed() >= d);
             let result = if let Some(e) = failed[k].take() {
@@ -202,7 +203,7 @@ pub fn run_episodes(
             } else if died || late {
                 let why = if died { "died".to_string() } else { format!("did not answer within {:.1}s", deadline.unwrap_or_default().as_secs_f64()) };
                 Err(RuntimeError::Worker(why))
-            } else if ready.contains(&(2 * k)) {
+            } else if fds[2 * k].revents != 0 {
                 workers[k].port.drain_wakeups()
             } else {
                 Ok(())
@@ -253,7 +254,7 @@ pub fn run_episodes(
 
 fn start_worker(node: &iceoryx2::prelude::Node<Ipc>, run: &RunId, command: &WorkerCommand, index: u32, generation: u64, shape: Shape, spin: Duration) -> Result<Worker, RuntimeError> {
     // The services and the learner's ports exist before the worker does.
-    let port = LearnerPort::create(node, run, index, generation, shape, spin)?;
+    let port = Port::learner(node, run, index, generation, shape, spin)?;
     let args = WorkerArgs { run: run.clone(), worker: index, generation, envs: shape.envs, learner_pid: std::process::id(), spin_us: spin.as_micros() as u64 };
     let process = WorkerProcess::spawn(command, &args.to_args())?;
     Ok(Worker { index, generation, port, process, phase: Phase::Starting, since: Instant::now(), tasks: vec![None; shape.envs], running: vec![false; shape.envs], failures_in_a_row: 0 })
@@ -325,7 +326,7 @@ fn send_actions(w: &mut Worker, shape: Shape, seq: u64, view: Option<&Observatio
         w.phase = Phase::Idle { next_seq: seq };
         return Ok(());
     }
-    let mut out = w.port.loan_actions(seq)?;
+    let mut out = w.port.loan(message::ACTIONS, seq)?;
     let msg = ipc_schemas::ActionsMut::view(out.words(), shape.envs, shape.act_dim).map_err(|e| RuntimeError::Protocol(e.to_string()))?;
     for i in 0..shape.envs {
         let cmd = &mut msg.commands[i];

@@ -23,7 +23,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
-use ipc_schemas::{action_words, message, observation_words, StepHeader};
+use ipc_schemas::{action_words, observation_words, StepHeader};
 
 use crate::RuntimeError;
 
@@ -246,23 +246,10 @@ impl Inbox {
     }
 }
 
-/// One side's ports: the learner sends actions and receives observations, the worker the
-/// other way round. The receiving ports are made first.
-fn ends(s: &Services, learner: bool, shape: Shape, spin: Duration) -> Result<(Outbox, Inbox), RuntimeError> {
-    let (out_data, out_event, in_data, in_event, words) = if learner {
-        (&s.actions, &s.actions_ready, &s.observations, &s.observations_ready, action_words(shape.envs, shape.act_dim))
-    } else {
-        (&s.observations, &s.observations_ready, &s.actions, &s.actions_ready, observation_words(shape.envs, shape.obs_dim))
-    };
-    let subscriber = in_data.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
-    let listener = in_event.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
-    let publisher = out_data.publisher_builder().initial_max_slice_len(words).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
-    let notifier = out_event.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
-    Ok((Outbox { publisher, notifier, words }, Inbox { subscriber, listener, spin }))
-}
-
-/// The learner's end of one worker generation.
-pub struct LearnerPort {
+/// One end of the channel between the learner and one worker generation: the learner's end
+/// sends action messages and receives observation messages, the worker's end the other way
+/// round.
+pub struct Port {
     _services: Services,
     outbox: Outbox,
     inbox: Inbox,
@@ -271,67 +258,55 @@ pub struct LearnerPort {
     pub shape: Shape,
 }
 
-impl LearnerPort {
-    /// Creates the services of `worker`'s `generation` and the learner's ports, before the
-    /// worker process is spawned.
-    pub fn create(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<LearnerPort, RuntimeError> {
-        let s = services(node, run, worker, generation, true)?;
-        let (outbox, inbox) = ends(&s, true, shape, spin)?;
-        Ok(LearnerPort { outbox, inbox, _services: s, worker, generation, shape })
+impl Port {
+    /// The learner's end: creates the services of `worker`'s `generation` and the learner's
+    /// ports, before the worker process is spawned.
+    pub fn learner(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<Port, RuntimeError> {
+        Port::new(node, run, worker, generation, shape, spin, true)
     }
 
-    /// An action message with sequence number `seq`, to fill in place.
-    pub fn loan_actions(&self, seq: u64) -> Result<Outgoing, RuntimeError> {
-        self.outbox.loan(self.shape.header(message::ACTIONS, self.worker, self.generation, seq))
-    }
-    pub fn send(&self, out: Outgoing) -> Result<(), RuntimeError> {
-        self.outbox.send(out)
-    }
-    /// The next observation message, if one has arrived (does not block).
-    pub fn receive(&self) -> Result<Option<Message>, RuntimeError> {
-        self.inbox.receive()
-    }
-    /// Waits up to `timeout` for the next observation message.
-    pub fn wait(&self, timeout: Duration) -> Result<Option<Message>, RuntimeError> {
-        self.inbox.wait(timeout)
-    }
-    /// Clears the wake-ups of the observation listener (after its descriptor polled ready).
-    pub fn drain_wakeups(&self) -> Result<(), RuntimeError> {
-        self.inbox.drain_wakeups()
-    }
-    /// The descriptor that becomes readable when the worker notifies.
-    pub fn wakeup_fd(&self) -> i32 {
-        self.inbox.fd()
-    }
-}
-
-/// The worker's end.
-pub struct WorkerPort {
-    _services: Services,
-    outbox: Outbox,
-    inbox: Inbox,
-    pub worker: u32,
-    pub generation: u64,
-    pub shape: Shape,
-}
-
-impl WorkerPort {
-    /// Opens the services the learner created and creates the worker's ports.
-    pub fn open(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<WorkerPort, RuntimeError> {
-        let s = services(node, run, worker, generation, false)?;
-        let (outbox, inbox) = ends(&s, false, shape, spin)?;
-        Ok(WorkerPort { outbox, inbox, _services: s, worker, generation, shape })
+    /// The worker's end: opens the services the learner created and creates its ports.
+    pub fn worker(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<Port, RuntimeError> {
+        Port::new(node, run, worker, generation, shape, spin, false)
     }
 
-    /// An observation message (`kind` HELLO or OBSERVATIONS) to fill in place.
+    /// The receiving ports are made before the sending ones.
+    fn new(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration, learner: bool) -> Result<Port, RuntimeError> {
+        let s = services(node, run, worker, generation, learner)?;
+        let (out_data, out_event, in_data, in_event, words) = if learner {
+            (&s.actions, &s.actions_ready, &s.observations, &s.observations_ready, action_words(shape.envs, shape.act_dim))
+        } else {
+            (&s.observations, &s.observations_ready, &s.actions, &s.actions_ready, observation_words(shape.envs, shape.obs_dim))
+        };
+        let subscriber = in_data.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
+        let listener = in_event.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
+        let publisher = out_data.publisher_builder().initial_max_slice_len(words).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
+        let notifier = out_event.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
+        Ok(Port { outbox: Outbox { publisher, notifier, words }, inbox: Inbox { subscriber, listener, spin }, _services: s, worker, generation, shape })
+    }
+
+    /// A message of `kind` with sequence number `seq`, to fill in place (the learner sends
+    /// ACTIONS; the worker HELLO, then OBSERVATIONS).
     pub fn loan(&self, kind: u32, seq: u64) -> Result<Outgoing, RuntimeError> {
         self.outbox.loan(self.shape.header(kind, self.worker, self.generation, seq))
     }
     pub fn send(&self, out: Outgoing) -> Result<(), RuntimeError> {
         self.outbox.send(out)
     }
-    /// Waits up to `timeout` for the next action message.
+    /// The next message from the other end, if one has arrived (does not block).
+    pub fn receive(&self) -> Result<Option<Message>, RuntimeError> {
+        self.inbox.receive()
+    }
+    /// Waits up to `timeout` for the next message from the other end.
     pub fn wait(&self, timeout: Duration) -> Result<Option<Message>, RuntimeError> {
         self.inbox.wait(timeout)
+    }
+    /// Clears the wake-ups of the listener (after its descriptor polled ready).
+    pub fn drain_wakeups(&self) -> Result<(), RuntimeError> {
+        self.inbox.drain_wakeups()
+    }
+    /// The descriptor that becomes readable when the other end notifies.
+    pub fn wakeup_fd(&self) -> i32 {
+        self.inbox.fd()
     }
 }

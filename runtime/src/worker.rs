@@ -11,7 +11,7 @@ use std::time::Duration;
 use ipc_schemas::{message, Actions, ObservationsMut};
 
 use crate::process::{install_termination_handler, parent_pid, termination_requested};
-use crate::transport::{node, RunId, Shape, WorkerPort};
+use crate::transport::{node, Port, RunId, Shape};
 use crate::RuntimeError;
 
 /// The arguments the runtime appends to a worker's command line.
@@ -112,7 +112,7 @@ pub fn serve(args: &WorkerArgs, shape: Shape, mut step: impl FnMut(Option<&Actio
     }
     let node = node(&args.run, &format!("worker{}", args.worker))?;
     let end = {
-        let port = WorkerPort::open(&node, &args.run, args.worker, args.generation, shape, Duration::from_micros(args.spin_us))?;
+        let port = Port::worker(&node, &args.run, args.worker, args.generation, shape, Duration::from_micros(args.spin_us))?;
         let mut hello = port.loan(message::HELLO, 0)?;
         step(None, &mut ObservationsMut::view(hello.words(), shape.envs, shape.obs_dim)?);
         port.send(hello)?;

@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use ipc_schemas::{command, message, ActionsMut, EnvStatus, Observations};
-use runtime::transport::{node, LearnerPort};
+use runtime::transport::{node, Port};
 use runtime::{serve, RunId, RuntimeError, Shape, WorkerArgs};
 
 const SHAPE: Shape = Shape { envs: 2, obs_dim: 3, act_dim: 2 };
@@ -26,8 +26,8 @@ fn start_worker(run: &RunId) -> std::thread::JoinHandle<Result<runtime::ServeEnd
     })
 }
 
-fn send(port: &LearnerPort, seq: u64, edit: impl FnOnce(&mut ipc_schemas::StepHeader, &mut ActionsMut)) {
-    let mut out = port.loan_actions(seq).unwrap();
+fn send(port: &Port, seq: u64, edit: impl FnOnce(&mut ipc_schemas::StepHeader, &mut ActionsMut)) {
+    let mut out = port.loan(message::ACTIONS, seq).unwrap();
     let mut header = SHAPE.header(message::ACTIONS, 0, 1, seq);
     {
         let mut v = ActionsMut::view(out.words(), SHAPE.envs, SHAPE.act_dim).unwrap();
@@ -40,9 +40,9 @@ fn send(port: &LearnerPort, seq: u64, edit: impl FnOnce(&mut ipc_schemas::StepHe
     port.send(out).unwrap();
 }
 
-fn learner(run: &RunId) -> (iceoryx2::prelude::Node<runtime::transport::Ipc>, LearnerPort) {
+fn learner(run: &RunId) -> (iceoryx2::prelude::Node<runtime::transport::Ipc>, Port) {
     let node = node(run, "learner").unwrap();
-    let port = LearnerPort::create(&node, run, 0, 1, SHAPE, Duration::ZERO).unwrap();
+    let port = Port::learner(&node, run, 0, 1, SHAPE, Duration::ZERO).unwrap();
     (node, port)
 }
 

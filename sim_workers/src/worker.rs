@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use ipc_schemas::{command, status, Actions, EnvStatus, ObservationsMut, TaskSpec};
+use ipc_schemas::{command, Actions, EnvCommand, EnvStatus, ObservationsMut, TaskSpec};
 use runtime::{serve, ServeEnd, Shape, WorkerArgs};
 
 use crate::ant::Physics;
@@ -63,9 +63,9 @@ fn parse_env(rest: &[String]) -> Result<EnvSpec, String> {
 fn apply(envs: &mut [Env], msg: Option<&Actions>, out: &mut ObservationsMut, obs_dim: usize, act_dim: usize) {
     for (i, env) in envs.iter_mut().enumerate() {
         let obs = &mut out.obs[i * obs_dim..(i + 1) * obs_dim];
-        let cmd = msg.map(|m| m.commands[i]).unwrap_or_default();
-        let kind = if msg.is_none() { command::IDLE } else { cmd.kind };
-        out.statuses[i] = match kind {
+        // The hello (no message) leaves every env idle.
+        let cmd = msg.map(|m| m.commands[i]).unwrap_or(EnvCommand { kind: command::IDLE, ..Default::default() });
+        out.statuses[i] = match cmd.kind {
             command::START => {
                 env.reset(Task::from(cmd.task), obs);
                 env.status()
@@ -73,7 +73,7 @@ fn apply(envs: &mut [Env], msg: Option<&Actions>, out: &mut ObservationsMut, obs
             command::STEP => env.step(&msg.unwrap().actions[i * act_dim..(i + 1) * act_dim], obs),
             _ => {
                 env.observe(obs);
-                EnvStatus { flags: env.status().flags & !(status::ACTIVE | status::DONE), ..env.status() }
+                EnvStatus { flags: 0, ..env.status() }
             }
         };
     }

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use ipc_schemas::{action_words, command, message, observation_words, status, Actions, ActionsMut, EnvStatus, Observations, ObservationsMut, StepHeader};
 use runtime::process::WorkerProcess;
-use runtime::transport::{node, LearnerPort};
+use runtime::transport::{node, Port};
 use runtime::{RunId, Shape, WorkerArgs, WorkerCommand};
 use serde::Serialize;
 
@@ -94,7 +94,7 @@ pub fn iceoryx2_round_trips(envs: usize, warmup: usize, n: usize, spin: Duration
     let shape = Shape { envs, obs_dim: OBS_DIM, act_dim: ACT_DIM };
     let run = RunId::new();
     let node = node(&run, "bench").map_err(|e| e.to_string())?;
-    let port = LearnerPort::create(&node, &run, 0, 1, shape, spin).map_err(|e| e.to_string())?;
+    let port = Port::learner(&node, &run, 0, 1, shape, spin).map_err(|e| e.to_string())?;
     let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs, learner_pid: std::process::id(), spin_us: spin.as_micros() as u64 };
     let mut worker = WorkerProcess::spawn(&echo_command("iceoryx2", &[])?, &args.to_args()).map_err(|e| e.to_string())?;
     let timeout = Duration::from_secs(10);
@@ -105,7 +105,7 @@ pub fn iceoryx2_round_trips(envs: usize, warmup: usize, n: usize, spin: Duration
     for k in 0..warmup + n {
         let seq = k as u64 + 1;
         let t0 = Instant::now();
-        let mut out = port.loan_actions(seq).map_err(|e| e.to_string())?;
+        let mut out = port.loan(message::ACTIONS, seq).map_err(|e| e.to_string())?;
         fill_actions(&mut ActionsMut::view(out.words(), envs, ACT_DIM).map_err(|e| e.to_string())?, k);
         port.send(out).map_err(|e| e.to_string())?;
         let msg = loop {
