@@ -22,7 +22,6 @@ pub struct WorkerCommand {
 pub struct WorkerProcess {
     child: Child,
     pidfd: i32,
-    pub started: Instant,
 }
 
 impl WorkerProcess {
@@ -51,7 +50,7 @@ impl WorkerProcess {
             let _ = child.wait();
             return Err(RuntimeError::Worker(format!("pidfd_open failed ({err}); qphil needs Linux 5.3 or newer")));
         }
-        Ok(WorkerProcess { child, pidfd, started: Instant::now() })
+        Ok(WorkerProcess { child, pidfd })
     }
 
     pub fn pid(&self) -> u32 {

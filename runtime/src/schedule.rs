@@ -59,12 +59,6 @@ impl<R> Schedule<R> {
         }
     }
 
-    pub fn done(&self) -> usize {
-        self.results.len()
-    }
-    pub fn total(&self) -> usize {
-        self.total
-    }
     pub fn is_complete(&self) -> bool {
         self.results.len() == self.total
     }

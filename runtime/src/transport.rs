@@ -171,9 +171,6 @@ impl Outgoing {
     pub fn words(&mut self) -> &mut [u64] {
         self.0.payload_mut()
     }
-    pub fn header(&self) -> &StepHeader {
-        self.0.user_header()
-    }
     /// Replaces the header the port wrote (tests use it to forge bad messages).
     pub fn set_header(&mut self, header: StepHeader) {
         *self.0.user_header_mut() = header;
