@@ -31,6 +31,24 @@ pub struct EpisodeResult {
     /// The episode ended on a physics blow-up (its result is void).
     pub physics_error: bool,
     pub final_position: [f32; 2],
+    /// A planning agent's plan and how far along it the episode got (absent for the expert).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plan: Option<EpisodePlan>,
+}
+
+/// One episode's plan: its landmarks, whether consecutive landmarks are neighbours in the
+/// dataset's landmark graph, whether it reaches the goal's landmark, and the plan landmarks
+/// the agent reached.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct EpisodePlan {
+    pub landmarks: Vec<u32>,
+    pub valid: bool,
+    pub reaches_goal: bool,
+    /// Plan landmarks reached after the start's, the goal's landmark included.
+    pub landmarks_reached: usize,
+    pub replans: u32,
+    /// The episode ended inside the goal's landmark.
+    pub ended_in_goal_landmark: bool,
 }
 
 impl EpisodeResult {
@@ -47,6 +65,7 @@ impl EpisodeResult {
             final_distance: s.goal_distance,
             physics_error: s.physics_error(),
             final_position: [obs[0], obs[1]],
+            plan: None,
         }
     }
 }
@@ -236,22 +255,42 @@ fn run_batch<P: Controller>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicUs
 /// `qphil eval --policy expert` (and of the demo). `tasks_name` describes `set` in the report.
 /// With `resume`, the tasks that report already holds are kept and only the others run.
 pub fn evaluate_expert(spec: Arc<EnvSpec>, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
+    evaluate_tasks(spec, set, tasks_name, seed, execution, resume, show_progress, "expert", ExpertPolicy::new, |_| {})
+}
+
+/// Draws the tasks of `set` and runs `make_policy`'s policy over them into a report under
+/// the name `policy`; `finish` may add to each new episode's result (a plan) before the
+/// report is made. With `resume`, the tasks the earlier report holds are kept.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_tasks<P: Controller + Send>(
+    spec: Arc<EnvSpec>,
+    set: TaskSet,
+    tasks_name: &str,
+    seed: u64,
+    execution: &Execution,
+    resume: Option<Report>,
+    show_progress: bool,
+    policy: &str,
+    make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
+    finish: impl FnOnce(&mut [EpisodeResult]),
+) -> anyhow::Result<Report> {
     let mut tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
     let mut earlier = Vec::new();
     let mut wall = 0.0;
     if let Some(prev) = resume {
-        prev.check_same_run(&spec, "expert", tasks_name, seed)?;
+        prev.check_same_run(&spec, policy, tasks_name, seed)?;
         let done: HashSet<u64> = prev.episodes.iter().map(|e| e.task_id).collect();
         tasks.retain(|t| !done.contains(&t.id));
         earlier = prev.episodes;
         wall = prev.wall_seconds;
     }
     let t0 = std::time::Instant::now();
-    let run = evaluate(spec.clone(), &tasks, execution, ExpertPolicy::new, show_progress)?;
+    let mut run = evaluate(spec.clone(), &tasks, execution, make_policy, show_progress)?;
+    finish(&mut run.results);
     let mut episodes = earlier;
     episodes.extend(run.results);
     episodes.sort_by_key(|e| e.task_id);
-    let mut report = Report::new(&spec, "expert", tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
+    let mut report = Report::new(&spec, policy, tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
     report.complete = run.complete;
     report.execution = execution.describe();
     report.worker_restarts = run.worker_restarts;
@@ -294,7 +333,54 @@ pub struct Report {
     pub execution: String,
     /// Worker processes that died or stopped answering and were replaced.
     pub worker_restarts: usize,
+    /// Where a planning agent's episodes succeed and fail (absent for the expert).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diagnostics: Option<Diagnostics>,
     pub episodes: Vec<EpisodeResult>,
+}
+
+/// Plan and landmark diagnostics over the episodes that have a plan.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Diagnostics {
+    /// Share of plans whose consecutive landmarks are neighbours in the dataset's graph.
+    pub plan_validity: f64,
+    /// Share of plans that reach the goal's landmark.
+    pub plans_reaching_goal: f64,
+    /// Mean over episodes of the share of plan landmarks (after the start's) reached.
+    pub landmark_reaching: f64,
+    /// Mean plan length, landmarks.
+    pub mean_plan_length: f64,
+    pub failures: usize,
+    /// Failed episodes that ended inside the goal's landmark (the final approach failed).
+    pub failures_in_goal_landmark: usize,
+    /// Failed episodes whose plan was not valid or did not reach the goal (planning failed).
+    pub failures_with_a_bad_plan: usize,
+    /// The rest: a good plan, and the agent stopped on the way (landmark reaching failed).
+    pub failures_on_the_way: usize,
+}
+
+impl Diagnostics {
+    pub fn of(episodes: &[EpisodeResult]) -> Option<Diagnostics> {
+        let planned: Vec<(&EpisodeResult, &EpisodePlan)> = episodes.iter().filter_map(|e| e.plan.as_ref().map(|p| (e, p))).collect();
+        if planned.is_empty() {
+            return None;
+        }
+        let n = planned.len() as f64;
+        let share = |f: &dyn Fn(&EpisodePlan) -> bool| planned.iter().filter(|(_, p)| f(p)).count() as f64 / n;
+        let failed: Vec<&(&EpisodeResult, &EpisodePlan)> = planned.iter().filter(|(e, _)| !e.success).collect();
+        let in_goal = failed.iter().filter(|(_, p)| p.ended_in_goal_landmark).count();
+        let bad_plan = failed.iter().filter(|(_, p)| !p.ended_in_goal_landmark && !(p.valid && p.reaches_goal)).count();
+        Some(Diagnostics {
+            plan_validity: share(&|p| p.valid),
+            plans_reaching_goal: share(&|p| p.reaches_goal),
+            landmark_reaching: planned.iter().map(|(_, p)| if p.landmarks.len() > 1 { (p.landmarks_reached as f64 / (p.landmarks.len() - 1) as f64).min(1.0) } else { 1.0 }).sum::<f64>() / n,
+            mean_plan_length: planned.iter().map(|(_, p)| p.landmarks.len() as f64).sum::<f64>() / n,
+            failures: failed.len(),
+            failures_in_goal_landmark: in_goal,
+            failures_with_a_bad_plan: bad_plan,
+            failures_on_the_way: failed.len() - in_goal - bad_plan,
+        })
+    }
 }
 
 impl Report {
@@ -319,6 +405,7 @@ impl Report {
             env_steps: episodes.iter().map(|e| e.steps as u64).sum(),
             execution: String::new(),
             worker_restarts: 0,
+            diagnostics: Diagnostics::of(&episodes),
             episodes,
         }
     }

@@ -1,5 +1,6 @@
 //! The `qphil` command-line program's pieces: rendering, benchmarks and file helpers.
 
+pub mod agent;
 pub mod bench;
 pub mod eval;
 pub mod progress;

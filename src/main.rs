@@ -6,7 +6,7 @@ mod commands;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
-use commands::{bench, collect, demo, eval, info, render};
+use commands::{bench, collect, demo, eval, info, render, train};
 
 #[derive(Parser)]
 #[command(name = "qphil", version, about = "Offline goal-conditioned RL for long-range navigation (QPHIL) on a rapier AntMaze")]
@@ -36,6 +36,11 @@ enum Command {
     Dataset {
         #[command(subcommand)]
         command: info::DatasetCommand,
+    },
+    /// Train an agent on an offline dataset.
+    Train {
+        #[command(subcommand)]
+        command: train::TrainCommand,
     },
     /// Evaluate a policy over tasks and write results.json (success rate with a 95% interval,
     /// one entry per episode).
@@ -74,6 +79,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render::run(a),
         Command::Collect(a) => collect::run(a),
         Command::Dataset { command } => info::dataset_command(command),
+        Command::Train { command } => train::run(command),
         Command::Eval(a) => eval::run(a),
         Command::Bench { command } => bench::run(command),
         Command::IpcEchoWorker { args } => std::process::exit(qphil::bench::ipc::echo_worker(&args)),

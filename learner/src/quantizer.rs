@@ -1,15 +1,46 @@
-//! Tokenizers: maps from a planar position (x, y) to a landmark token. Today the uniform-grid
-//! tokenizer of the paper's ablation (a grid of cells over the dataset's extent); the VQ-VAE
-//! tokenizer with its time-contrastive loss comes with the learner issue behind the same
-//! [`Tokenizer`] trait.
+//! Tokenizers: maps from a planar position (x, y) to a landmark token. [`VqTokenizer`] is
+//! QPHIL's: a VQ-VAE over the position with a time-contrastive term, so that landmarks
+//! follow the walls. [`GridTokenizer`] is the uniform grid of the paper's ablation. Both sit
+//! behind [`Tokenizer`]; [`LandmarkMap`] holds what the policies and the diagnostics need to
+//! know about a tokenizer's landmarks on a dataset (centroids, which landmarks the data walks
+//! between).
+//!
+//! The VQ-VAE's loss, per batch of B anchor states a, B positives p (same trajectory,
+//! 1 <= |dt| <= delta) and B negatives n (another trajectory, or the same one more than
+//! delta steps away), with z = enc(x) the encoder output and e(z) its nearest code:
+//!
+//!   L = mse(dec(e(z)), x)                                   reconstruction (over a, p, n)
+//!     + |sg(z) - e(z)|^2 + commitment |z - sg(e(z))|^2       codebook and commitment
+//!     + contrastive * ( |z_a - z_p|^2 + max(0, margin - |z_a - z_n|)^2 )   time contrast
+//!
+//! with the decoder's gradient passed straight through the quantisation to z. Positions are
+//! scaled to [-1, 1] over the dataset's extent. Codes unused for `reseed_every` steps are
+//! re-seeded at random encoder outputs of the current batch; how many were is reported.
 
+use std::collections::BTreeSet;
+
+use serde::{Deserialize, Serialize};
 use sim_workers::dataset::Dataset;
+use sim_workers::rng::Rng;
+
+use crate::nn::activation::Activation;
+use crate::nn::adam::{Adam, AdamConfig};
+use crate::nn::checkpoint::{self, CheckpointError, Tensor};
+use crate::nn::loss::mse;
+use crate::nn::mlp::{Mlp, MlpCache, MlpConfig};
+use crate::nn::{Float, Params};
 
 /// Position -> landmark token.
 pub trait Tokenizer {
     /// Tokens are `0..self.tokens()`.
     fn tokens(&self) -> usize;
-    fn token(&self, xy: [f64; 2]) -> u32;
+    fn token(&self, xy: [f64; 2]) -> u32 {
+        let mut out = [0];
+        self.tokens_of(&[xy], &mut out);
+        out[0]
+    }
+    /// The tokens of many positions at once.
+    fn tokens_of(&self, xy: &[[f64; 2]], out: &mut [u32]);
 }
 
 /// A uniform grid of `nx x ny` cells over a rectangle; positions outside are clamped to the
@@ -50,28 +81,496 @@ impl Tokenizer for GridTokenizer {
     fn tokens(&self) -> usize {
         self.nx * self.ny
     }
-    fn token(&self, xy: [f64; 2]) -> u32 {
+    fn tokens_of(&self, xy: &[[f64; 2]], out: &mut [u32]) {
         let cell = |v: f64, k: usize, n: usize| -> usize {
             let u = (v - self.min[k]) / (self.max[k] - self.min[k]).max(1e-12);
             ((u * n as f64).floor().max(0.0) as usize).min(n - 1)
         };
-        (cell(xy[1], 1, self.ny) * self.nx + cell(xy[0], 0, self.nx)) as u32
+        for (p, o) in xy.iter().zip(out.iter_mut()) {
+            *o = (cell(p[1], 1, self.ny) * self.nx + cell(p[0], 0, self.nx)) as u32;
+        }
     }
+}
+
+/// The token of every row of `dataset` (its position: the first two observation entries).
+pub fn dataset_tokens(dataset: &Dataset, tokenizer: &dyn Tokenizer) -> Vec<u32> {
+    let xy: Vec<[f64; 2]> = dataset.positions().collect();
+    let mut out = vec![0; xy.len()];
+    for (c, o) in xy.chunks(4096).zip(out.chunks_mut(4096)) {
+        tokenizer.tokens_of(c, o);
+    }
+    out
 }
 
 /// Each episode of `dataset` as its collapsed landmark sequence.
 pub fn dataset_sequences(dataset: &Dataset, tokenizer: &dyn Tokenizer) -> Vec<Vec<u32>> {
-    dataset
-        .episodes()
-        .into_iter()
-        .map(|range| {
-            let tokens: Vec<u32> = range.map(|r| {
-                let o = dataset.observation(r);
-                tokenizer.token([o[0] as f64, o[1] as f64])
-            }).collect();
-            crate::sequences::collapse(&tokens)
-        })
-        .collect()
+    let tokens = dataset_tokens(dataset, tokenizer);
+    dataset.episodes().into_iter().map(|range| crate::sequences::collapse(&tokens[range])).collect()
+}
+
+/// What a tokenizer's landmarks look like on a dataset: each token's centroid (the mean
+/// position of the rows in it; how a landmark is fed to the landmark policy) and row count,
+/// and the landmark graph (an edge a -> b where a trajectory steps from a to b).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LandmarkMap {
+    pub centroids: Vec<[f64; 2]>,
+    pub counts: Vec<usize>,
+    pub edges: BTreeSet<(u32, u32)>,
+}
+
+impl LandmarkMap {
+    pub fn new(dataset: &Dataset, tokens: &[u32], vocab: usize) -> LandmarkMap {
+        let mut sums = vec![[0.0f64; 2]; vocab];
+        let mut counts = vec![0usize; vocab];
+        for (p, &t) in dataset.positions().zip(tokens) {
+            sums[t as usize][0] += p[0];
+            sums[t as usize][1] += p[1];
+            counts[t as usize] += 1;
+        }
+        let centroids = sums.iter().zip(&counts).map(|(s, &c)| if c > 0 { [s[0] / c as f64, s[1] / c as f64] } else { [f64::NAN; 2] }).collect();
+        let mut edges = BTreeSet::new();
+        for range in dataset.episodes() {
+            for w in tokens[range].windows(2) {
+                if w[0] != w[1] {
+                    edges.insert((w[0], w[1]));
+                }
+            }
+        }
+        LandmarkMap { centroids, counts, edges }
+    }
+
+    /// Tokens with at least one dataset row.
+    pub fn used(&self) -> usize {
+        self.counts.iter().filter(|&&c| c > 0).count()
+    }
+
+    /// Whether the data steps directly between landmarks a and b (either way).
+    pub fn adjacent(&self, a: u32, b: u32) -> bool {
+        self.edges.contains(&(a, b)) || self.edges.contains(&(b, a))
+    }
+
+    /// A plan is valid when each consecutive pair of its landmarks is adjacent.
+    pub fn plan_is_valid(&self, plan: &[u32]) -> bool {
+        plan.windows(2).all(|w| self.adjacent(w[0], w[1]))
+    }
+}
+
+/// For each token, how many connected pieces of free space it covers: the maze's free space
+/// sampled on a square lattice of `spacing` metres, lattice points joined to their four
+/// neighbours when both are free and share a token. A landmark that is one walkable zone
+/// counts 1; 0 means the token covers no free point.
+pub fn token_pieces(maze: &sim_workers::maze::Maze, tokenizer: &dyn Tokenizer, spacing: f64) -> Vec<usize> {
+    let (lo, hi) = maze.world_bounds();
+    let nx = ((hi[0] - lo[0]) / spacing).floor() as usize;
+    let ny = ((hi[1] - lo[1]) / spacing).floor() as usize;
+    let point = |i: usize, j: usize| [lo[0] + (i as f64 + 0.5) * spacing, lo[1] + (j as f64 + 0.5) * spacing];
+    let free: Vec<bool> = (0..ny).flat_map(|j| (0..nx).map(move |i| (i, j))).map(|(i, j)| maze.cell_of(point(i, j)).is_some_and(|c| maze.is_free(c))).collect();
+    let xy: Vec<[f64; 2]> = (0..ny).flat_map(|j| (0..nx).map(move |i| point(i, j))).collect();
+    let mut tok = vec![0u32; xy.len()];
+    tokenizer.tokens_of(&xy, &mut tok);
+    let mut seen = vec![false; xy.len()];
+    let mut pieces = vec![0usize; tokenizer.tokens()];
+    for start in 0..xy.len() {
+        if !free[start] || seen[start] {
+            continue;
+        }
+        pieces[tok[start] as usize] += 1;
+        let mut stack = vec![start];
+        seen[start] = true;
+        while let Some(k) = stack.pop() {
+            let (i, j) = (k % nx, k / nx);
+            let mut near = Vec::with_capacity(4);
+            if i > 0 { near.push(k - 1); }
+            if i + 1 < nx { near.push(k + 1); }
+            if j > 0 { near.push(k - nx); }
+            if j + 1 < ny { near.push(k + nx); }
+            for n in near {
+                if free[n] && !seen[n] && tok[n] == tok[start] {
+                    seen[n] = true;
+                    stack.push(n);
+                }
+            }
+        }
+    }
+    pieces
+}
+
+/// Settings of the VQ-VAE tokenizer (see the module comment for the loss).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VqConfig {
+    /// Codebook size K (the most landmarks there can be).
+    pub codes: usize,
+    pub latent: usize,
+    /// Hidden widths of the encoder (the decoder mirrors them).
+    pub hidden: Vec<usize>,
+    pub commitment: f64,
+    /// Weight of the time-contrastive term.
+    pub contrastive: f64,
+    /// Positives are at most this many steps apart on one trajectory; negatives farther.
+    pub delta: usize,
+    /// Negatives closer than this in latent space are pushed apart.
+    pub margin: f64,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub reseed_every: usize,
+}
+
+impl Default for VqConfig {
+    fn default() -> Self {
+        VqConfig { codes: 48, latent: 8, hidden: vec![128, 128], commitment: 0.25, contrastive: 10.0, delta: 15, margin: 1.0, steps: 3000, batch: 256, lr: 1e-3, reseed_every: 250 }
+    }
+}
+
+/// A trained (or training) VQ-VAE tokenizer.
+#[derive(Clone, Debug)]
+pub struct VqTokenizer {
+    pub config: VqConfig,
+    /// The dataset extent the positions are scaled over.
+    pub min: [f64; 2],
+    pub max: [f64; 2],
+    pub encoder: Mlp,
+    pub decoder: Mlp,
+    /// Offset of the codebook `[latent x codes]` (column k is code k) in `params`.
+    pub codebook: usize,
+    pub params: Params<f32>,
+}
+
+/// The terms of the loss of one batch (means).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VqLosses {
+    pub reconstruction: f64,
+    pub codebook: f64,
+    pub pull: f64,
+    pub push: f64,
+    pub total: f64,
+}
+
+/// One training batch: scaled positions `[2 x 3B]`, anchors then positives then negatives.
+pub struct VqBatch<T> {
+    pub x: Vec<T>,
+    pub pairs: usize,
+}
+
+/// Index of the code nearest to `z` in `codebook` `[latent x codes]`.
+fn nearest<T: Float>(codebook: &[T], latent: usize, z: &[T]) -> usize {
+    let mut best = (0, T::infinity());
+    for (k, e) in codebook.chunks_exact(latent).enumerate() {
+        let d = e.iter().zip(z).fold(T::zero(), |a, (&u, &v)| a + (u - v) * (u - v));
+        if d < best.1 {
+            best = (k, d);
+        }
+    }
+    best.0
+}
+
+/// The VQ-VAE network: encoder, decoder, codebook in one parameter buffer.
+#[derive(Clone, Debug)]
+pub struct VqNet {
+    pub encoder: Mlp,
+    pub decoder: Mlp,
+    pub codebook: usize,
+    pub latent: usize,
+    pub codes: usize,
+}
+
+/// Reusable buffers of [`VqNet::loss_and_grad`].
+#[derive(Default)]
+pub struct VqScratch<T> {
+    enc: MlpCache<T>,
+    dec: MlpCache<T>,
+    z: Vec<T>,
+    zq: Vec<T>,
+    dz: Vec<T>,
+    dzq: Vec<T>,
+    dxhat: Vec<T>,
+    pub assigned: Vec<usize>,
+}
+
+impl VqNet {
+    pub fn new<T: Float>(params: &mut Params<T>, config: &VqConfig, rng: &mut Rng) -> VqNet {
+        let mut widths = vec![2];
+        widths.extend(&config.hidden);
+        widths.push(config.latent);
+        let encoder = Mlp::new(params, MlpConfig { widths: widths.clone(), activation: Activation::Gelu, layer_norm: true }, rng);
+        widths.reverse();
+        let decoder = Mlp::new(params, MlpConfig { widths, activation: Activation::Gelu, layer_norm: true }, rng);
+        let codebook = params.alloc(config.latent * config.codes);
+        for v in &mut params.values[codebook..codebook + config.latent * config.codes] {
+            *v = T::from_f64(rng.normal());
+        }
+        VqNet { encoder, decoder, codebook, latent: config.latent, codes: config.codes }
+    }
+
+    /// The loss of `batch` and its gradient, accumulated into `params.grads`. The code each
+    /// column was assigned is left in `scratch.assigned`.
+    pub fn loss_and_grad<T: Float>(&self, params: &mut Params<T>, batch: &VqBatch<T>, config: &VqConfig, s: &mut VqScratch<T>) -> VqLosses {
+        let (l, k) = (self.latent, self.codes);
+        let n = batch.x.len() / 2;
+        let b = batch.pairs;
+        assert_eq!(n, 3 * b, "a VQ batch holds anchors, positives and negatives");
+        let Params { values, grads } = params;
+        s.z.clear();
+        s.z.extend_from_slice(self.encoder.forward(values, &batch.x, n, &mut s.enc));
+        let cb = &values[self.codebook..self.codebook + l * k];
+        s.zq.resize(l * n, T::zero());
+        s.assigned.resize(n, 0);
+        for c in 0..n {
+            let j = nearest(cb, l, &s.z[c * l..(c + 1) * l]);
+            s.assigned[c] = j;
+            s.zq[c * l..(c + 1) * l].copy_from_slice(&cb[j * l..(j + 1) * l]);
+        }
+        let xhat = self.decoder.forward(values, &s.zq, n, &mut s.dec);
+        s.dxhat.resize(2 * n, T::zero());
+        let recon = mse(xhat, &batch.x, &mut s.dxhat);
+        s.dzq.resize(l * n, T::zero());
+        self.decoder.backward(values, grads, &s.zq, n, &mut s.dec, &s.dxhat, Some(&mut s.dzq));
+        // Straight through: the decoder's input gradient goes to z.
+        s.dz.clear();
+        s.dz.extend_from_slice(&s.dzq);
+        let inv_n = T::from_f64(1.0 / n as f64);
+        let (two, beta) = (T::from_f64(2.0), T::from_f64(config.commitment));
+        let mut codebook_loss = T::zero();
+        for c in 0..n {
+            let j = s.assigned[c];
+            for d in 0..l {
+                let diff = s.z[c * l + d] - s.zq[c * l + d];
+                codebook_loss += diff * diff * inv_n;
+                // |sg(z) - e|^2 moves the code; commitment |z - sg(e)|^2 moves z.
+                grads[self.codebook + j * l + d] -= two * diff * inv_n;
+                s.dz[c * l + d] += beta * two * diff * inv_n;
+            }
+        }
+        let (w, margin, inv_b) = (T::from_f64(config.contrastive), T::from_f64(config.margin), T::from_f64(1.0 / b as f64));
+        let (mut pull, mut push) = (T::zero(), T::zero());
+        for i in 0..b {
+            let (a, p, q) = (i, b + i, 2 * b + i);
+            for d in 0..l {
+                let diff = s.z[a * l + d] - s.z[p * l + d];
+                pull += diff * diff * inv_b;
+                s.dz[a * l + d] += w * two * diff * inv_b;
+                s.dz[p * l + d] -= w * two * diff * inv_b;
+            }
+            let dist = (0..l).fold(T::zero(), |acc, d| acc + (s.z[a * l + d] - s.z[q * l + d]).powi(2)).sqrt();
+            if dist < margin {
+                let gap = margin - dist;
+                push += gap * gap * inv_b;
+                let scale = -w * two * gap * inv_b / dist.max(T::from_f64(1e-12));
+                for d in 0..l {
+                    let g = scale * (s.z[a * l + d] - s.z[q * l + d]);
+                    s.dz[a * l + d] += g;
+                    s.dz[q * l + d] -= g;
+                }
+            }
+        }
+        self.encoder.backward(values, grads, &batch.x, n, &mut s.enc, &s.dz, None);
+        let total = recon + codebook_loss * (T::one() + beta) + w * (pull + push);
+        VqLosses { reconstruction: recon.to_f64(), codebook: codebook_loss.to_f64(), pull: pull.to_f64(), push: push.to_f64(), total: total.to_f64() }
+    }
+}
+
+/// Rows of a dataset grouped by episode, for sampling pairs in time.
+struct Episodes {
+    of_row: Vec<usize>,
+    ranges: Vec<std::ops::Range<usize>>,
+}
+
+impl Episodes {
+    fn new(dataset: &Dataset) -> Episodes {
+        let ranges = dataset.episodes();
+        let mut of_row = vec![0; dataset.len()];
+        for (e, r) in ranges.iter().enumerate() {
+            of_row[r.clone()].iter_mut().for_each(|v| *v = e);
+        }
+        Episodes { of_row, ranges }
+    }
+}
+
+/// Progress of [`VqTokenizer::train`], every `report_every` steps and at the end.
+#[derive(Clone, Copy, Debug)]
+pub struct VqProgress {
+    pub step: usize,
+    pub losses: VqLosses,
+    /// Codes assigned in the steps since the last report.
+    pub codes_used: usize,
+    /// Codes re-seeded so far.
+    pub reseeded: usize,
+}
+
+impl VqTokenizer {
+    /// Trains a VQ-VAE tokenizer on `dataset`'s positions. Deterministic by `seed`.
+    pub fn train(dataset: &Dataset, config: &VqConfig, seed: u64, report_every: usize, mut progress: impl FnMut(&VqProgress)) -> Result<VqTokenizer, String> {
+        if config.codes == 0 || config.latent == 0 || config.batch == 0 {
+            return Err("tokenizer: codes, latent and batch must be positive".into());
+        }
+        let episodes = Episodes::new(dataset);
+        if episodes.ranges.is_empty() || dataset.len() < 2 {
+            return Err("tokenizer: the dataset has no episodes".into());
+        }
+        let grid = GridTokenizer::for_dataset(dataset, 1)?;
+        let (min, max) = (grid.min, grid.max);
+        let mut rng = Rng::new(seed);
+        let mut params = Params::<f32>::new();
+        let net = VqNet::new(&mut params, config, &mut rng);
+        let mut opt = Adam::new(AdamConfig { lr: config.lr, ..Default::default() }, &params);
+        let scale = |row: usize| -> [f32; 2] {
+            let o = dataset.observation(row);
+            [(2.0 * (o[0] as f64 - min[0]) / (max[0] - min[0]).max(1e-9) - 1.0) as f32, (2.0 * (o[1] as f64 - min[1]) / (max[1] - min[1]).max(1e-9) - 1.0) as f32]
+        };
+        let delta = config.delta.max(1) as i64;
+        let b = config.batch;
+        let mut batch = VqBatch { x: vec![0.0f32; 6 * b], pairs: b };
+        let mut scratch = VqScratch::default();
+        let mut used = vec![0usize; config.codes];
+        let mut window = vec![0usize; config.codes];
+        let mut reseeded = 0;
+        for step in 0..config.steps {
+            for i in 0..b {
+                let a = rng.below(dataset.len());
+                let range = &episodes.ranges[episodes.of_row[a]];
+                let mut p = a;
+                for _ in 0..8 {
+                    let off = rng.below(2 * delta as usize + 1) as i64 - delta;
+                    let cand = a as i64 + off;
+                    if off != 0 && cand >= range.start as i64 && cand < range.end as i64 {
+                        p = cand as usize;
+                        break;
+                    }
+                }
+                let mut q = rng.below(dataset.len());
+                for _ in 0..8 {
+                    if episodes.of_row[q] != episodes.of_row[a] || (q as i64 - a as i64).abs() > delta {
+                        break;
+                    }
+                    q = rng.below(dataset.len());
+                }
+                for (slot, row) in [(i, a), (b + i, p), (2 * b + i, q)] {
+                    batch.x[2 * slot..2 * slot + 2].copy_from_slice(&scale(row));
+                }
+            }
+            if step == 0 {
+                // Codes start at encoder outputs of random states.
+                let mut cache = MlpCache::default();
+                let z = net.encoder.forward(&params.values, &batch.x, 3 * b, &mut cache).to_vec();
+                let l = config.latent;
+                for k in 0..config.codes {
+                    let c = rng.below(3 * b);
+                    params.values[net.codebook + k * l..net.codebook + (k + 1) * l].copy_from_slice(&z[c * l..(c + 1) * l]);
+                }
+            }
+            params.zero_grad();
+            let losses = net.loss_and_grad(&mut params, &batch, config, &mut scratch);
+            opt.step(&mut params);
+            for &k in &scratch.assigned {
+                used[k] += 1;
+                window[k] += 1;
+            }
+            if config.reseed_every > 0 && (step + 1) % config.reseed_every == 0 && step + 1 < config.steps {
+                let l = config.latent;
+                let zs = scratch_z(&net, &params, &batch, 3 * b);
+                for k in 0..config.codes {
+                    if window[k] == 0 {
+                        let c = rng.below(3 * b);
+                        let z = &zs[c * l..(c + 1) * l];
+                        let e = &mut params.values[net.codebook + k * l..net.codebook + (k + 1) * l];
+                        for (v, &zv) in e.iter_mut().zip(z) {
+                            *v = zv + 0.01 * rng.normal() as f32;
+                        }
+                        reseeded += 1;
+                    }
+                }
+                window.iter_mut().for_each(|w| *w = 0);
+            }
+            if report_every > 0 && ((step + 1) % report_every == 0 || step + 1 == config.steps) {
+                progress(&VqProgress { step: step + 1, losses, codes_used: used.iter().filter(|&&u| u > 0).count(), reseeded });
+                used.iter_mut().for_each(|u| *u = 0);
+            }
+        }
+        Ok(VqTokenizer { config: config.clone(), min, max, encoder: net.encoder, decoder: net.decoder, codebook: net.codebook, params })
+    }
+
+    /// Positions scaled to [-1, 1] over the training extent, `[2 x n]`.
+    fn scaled(&self, xy: &[[f64; 2]]) -> Vec<f32> {
+        xy.iter()
+            .flat_map(|p| (0..2).map(move |k| (2.0 * (p[k] - self.min[k]) / (self.max[k] - self.min[k]).max(1e-9) - 1.0) as f32))
+            .collect()
+    }
+
+    /// The checkpoint: encoder, decoder and codebook tensors, config and extent in metadata.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        checkpoint::to_bytes(&self.tensors(), &self.meta())
+    }
+
+    /// The named tensors of [`VqTokenizer::to_bytes`].
+    pub fn tensors(&self) -> Vec<Tensor> {
+        let mut t = self.encoder.tensors(&self.params.values, "tokenizer.encoder");
+        t.extend(self.decoder.tensors(&self.params.values, "tokenizer.decoder"));
+        t.push(Tensor { name: "tokenizer.codebook".into(), shape: vec![self.config.codes, self.config.latent], data: self.params.values[self.codebook..self.codebook + self.config.codes * self.config.latent].to_vec() });
+        t
+    }
+
+    /// The metadata of [`VqTokenizer::to_bytes`].
+    pub fn meta(&self) -> serde_json::Value {
+        serde_json::json!({"kind": "vq", "vq": serde_json::to_value(&self.config).unwrap(), "min": self.min, "max": self.max})
+    }
+
+    /// Reads a checkpoint of [`VqTokenizer::to_bytes`], checking every tensor.
+    pub fn from_bytes(bytes: &[u8]) -> Result<VqTokenizer, CheckpointError> {
+        let (tensors, meta) = checkpoint::from_bytes(bytes)?;
+        VqTokenizer::from_parts(tensors, &meta)
+    }
+
+    /// From tensors and metadata of [`VqTokenizer::tensors`] and [`VqTokenizer::meta`].
+    pub fn from_parts(tensors: Vec<Tensor>, meta: &serde_json::Value) -> Result<VqTokenizer, CheckpointError> {
+        let bad = |m: &str| CheckpointError::Config(m.to_string());
+        if meta.get("kind").and_then(|k| k.as_str()) != Some("vq") {
+            return Err(bad("not a VQ tokenizer checkpoint (metadata kind is not \"vq\")"));
+        }
+        let config: VqConfig = serde_json::from_value(meta["vq"].clone()).map_err(|e| bad(&format!("tokenizer settings: {e}")))?;
+        let pair = |k: &str| -> Result<[f64; 2], CheckpointError> { serde_json::from_value(meta[k].clone()).map_err(|e| bad(&format!("{k}: {e}"))) };
+        let (min, max) = (pair("min")?, pair("max")?);
+        let mut params = Params::<f32>::new();
+        let net = VqNet::new(&mut params, &config, &mut Rng::new(0));
+        let mut shapes = net.encoder.tensor_shapes("tokenizer.encoder");
+        shapes.extend(net.decoder.tensor_shapes("tokenizer.decoder"));
+        shapes.push(("tokenizer.codebook".into(), vec![config.codes, config.latent]));
+        let map = checkpoint::expect_tensors(tensors, &shapes)?;
+        net.encoder.load_tensors(&mut params.values, &map, "tokenizer.encoder");
+        net.decoder.load_tensors(&mut params.values, &map, "tokenizer.decoder");
+        params.values[net.codebook..net.codebook + config.codes * config.latent].copy_from_slice(&map["tokenizer.codebook"].data);
+        Ok(VqTokenizer { config, min, max, encoder: net.encoder, decoder: net.decoder, codebook: net.codebook, params })
+    }
+
+    /// The decoder's position of each code (where the code "is" on the map).
+    pub fn code_positions(&self) -> Vec<[f64; 2]> {
+        let (l, k) = (self.config.latent, self.config.codes);
+        let mut cache = MlpCache::default();
+        let out = self.decoder.forward(&self.params.values, &self.params.values[self.codebook..self.codebook + l * k], k, &mut cache);
+        out.chunks_exact(2).map(|u| [(u[0] as f64 + 1.0) / 2.0 * (self.max[0] - self.min[0]) + self.min[0], (u[1] as f64 + 1.0) / 2.0 * (self.max[1] - self.min[1]) + self.min[1]]).collect()
+    }
+}
+
+/// The encoder output of the batch (for re-seeding codes).
+fn scratch_z(net: &VqNet, params: &Params<f32>, batch: &VqBatch<f32>, n: usize) -> Vec<f32> {
+    let mut cache = MlpCache::default();
+    net.encoder.forward(&params.values, &batch.x, n, &mut cache).to_vec()
+}
+
+impl Tokenizer for VqTokenizer {
+    fn tokens(&self) -> usize {
+        self.config.codes
+    }
+    fn tokens_of(&self, xy: &[[f64; 2]], out: &mut [u32]) {
+        let x = self.scaled(xy);
+        let mut cache = MlpCache::default();
+        let z = self.encoder.forward(&self.params.values, &x, xy.len(), &mut cache);
+        let l = self.config.latent;
+        let cb = &self.params.values[self.codebook..self.codebook + l * self.config.codes];
+        for (c, o) in out.iter_mut().enumerate().take(xy.len()) {
+            *o = nearest(cb, l, &z[c * l..(c + 1) * l]) as u32;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -88,5 +587,109 @@ mod tests {
         assert_eq!(g.token([7.9, 3.9]), 7);
         assert_eq!(g.token([-5.0, 99.0]), 4, "outside: the nearest border cell");
         assert_eq!(g.token([8.0, 4.0]), 7, "the far edge belongs to the last cell");
+    }
+}
+
+/// The tokenizer a QPHIL agent was trained with.
+#[derive(Clone, Debug)]
+pub enum TrainedTokenizer {
+    Vq(VqTokenizer),
+    Grid(GridTokenizer),
+}
+
+impl Tokenizer for TrainedTokenizer {
+    fn tokens(&self) -> usize {
+        match self {
+            TrainedTokenizer::Vq(t) => t.tokens(),
+            TrainedTokenizer::Grid(t) => t.tokens(),
+        }
+    }
+    fn tokens_of(&self, xy: &[[f64; 2]], out: &mut [u32]) {
+        match self {
+            TrainedTokenizer::Vq(t) => t.tokens_of(xy, out),
+            TrainedTokenizer::Grid(t) => t.tokens_of(xy, out),
+        }
+    }
+}
+
+/// A tokenizer with its landmark map: the contents of `tokenizer.safetensors`.
+#[derive(Clone, Debug)]
+pub struct Landmarks {
+    pub tokenizer: TrainedTokenizer,
+    pub map: LandmarkMap,
+}
+
+impl Landmarks {
+    /// The centroid of landmark `t` (the position fed to the landmark policy); a token no
+    /// dataset row fell in has none.
+    pub fn centroid(&self, t: u32) -> Option<[f64; 2]> {
+        self.map.centroids.get(t as usize).copied().filter(|c| c[0].is_finite())
+    }
+
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let k = self.map.centroids.len();
+        let (mut tensors, tok_meta) = match &self.tokenizer {
+            TrainedTokenizer::Vq(v) => (v.tensors(), v.meta()),
+            TrainedTokenizer::Grid(g) => (Vec::new(), serde_json::json!({"kind": "grid", "min": g.min, "max": g.max, "nx": g.nx, "ny": g.ny})),
+        };
+        tensors.push(Tensor { name: "landmarks.centroids".into(), shape: vec![k, 2], data: self.map.centroids.iter().flat_map(|c| [c[0] as f32, c[1] as f32]).collect() });
+        tensors.push(Tensor { name: "landmarks.counts".into(), shape: vec![k], data: self.map.counts.iter().map(|&c| c as f32).collect() });
+        let edges: Vec<[u32; 2]> = self.map.edges.iter().map(|&(a, b)| [a, b]).collect();
+        checkpoint::to_bytes(&tensors, &serde_json::json!({"kind": "landmarks", "tokenizer": tok_meta, "edges": edges}))
+    }
+
+    /// Reads `tokenizer.safetensors`, checking every tensor.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Landmarks, CheckpointError> {
+        let (mut tensors, meta) = checkpoint::from_bytes(bytes)?;
+        let bad = |m: String| CheckpointError::Config(m);
+        if meta.get("kind").and_then(|k| k.as_str()) != Some("landmarks") {
+            return Err(bad("not a tokenizer checkpoint (metadata kind is not \"landmarks\")".into()));
+        }
+        let tm = &meta["tokenizer"];
+        let take = |tensors: &mut Vec<Tensor>, name: &str, shape: Vec<usize>| -> Result<Tensor, CheckpointError> {
+            let i = tensors.iter().position(|t| t.name == name).ok_or_else(|| CheckpointError::Tensor { name: name.into(), message: "missing".into() })?;
+            let t = tensors.remove(i);
+            if t.shape != shape {
+                return Err(CheckpointError::Tensor { name: name.into(), message: format!("shape {:?}, expected {shape:?}", t.shape) });
+            }
+            Ok(t)
+        };
+        let tokenizer = match tm.get("kind").and_then(|k| k.as_str()) {
+            Some("vq") => {
+                let codes = tm["vq"]["codes"].as_u64().ok_or_else(|| bad("tokenizer settings: no codes".into()))? as usize;
+                let c = take(&mut tensors, "landmarks.centroids", vec![codes, 2])?;
+                let n = take(&mut tensors, "landmarks.counts", vec![codes])?;
+                tensors.push(c);
+                tensors.push(n);
+                let rest: Vec<Tensor> = tensors.iter().filter(|t| t.name.starts_with("tokenizer.")).cloned().collect();
+                tensors.retain(|t| !t.name.starts_with("tokenizer."));
+                TrainedTokenizer::Vq(VqTokenizer::from_parts(rest, tm)?)
+            }
+            Some("grid") => {
+                let g: Result<GridTokenizer, String> = (|| {
+                    let pair = |k: &str| serde_json::from_value::<[f64; 2]>(tm[k].clone()).map_err(|e| format!("{k}: {e}"));
+                    let n = |k: &str| tm[k].as_u64().filter(|&v| v > 0).map(|v| v as usize).ok_or(format!("{k}: not a positive count"));
+                    Ok(GridTokenizer { min: pair("min")?, max: pair("max")?, nx: n("nx")?, ny: n("ny")? })
+                })();
+                TrainedTokenizer::Grid(g.map_err(|e| bad(format!("grid tokenizer: {e}")))?)
+            }
+            other => return Err(bad(format!("unknown tokenizer kind {other:?}"))),
+        };
+        let k = tokenizer.tokens();
+        let c = take(&mut tensors, "landmarks.centroids", vec![k, 2])?;
+        let n = take(&mut tensors, "landmarks.counts", vec![k])?;
+        if let Some(t) = tensors.first() {
+            return Err(CheckpointError::Tensor { name: t.name.clone(), message: "not expected in a tokenizer checkpoint".into() });
+        }
+        let edges: Vec<[u32; 2]> = serde_json::from_value(meta["edges"].clone()).map_err(|e| bad(format!("edges: {e}")))?;
+        if let Some(e) = edges.iter().find(|e| e[0] as usize >= k || e[1] as usize >= k) {
+            return Err(bad(format!("edge {e:?} names a token beyond {k}")));
+        }
+        let map = LandmarkMap {
+            centroids: c.data.chunks_exact(2).map(|p| [p[0] as f64, p[1] as f64]).collect(),
+            counts: n.data.iter().map(|&v| v as usize).collect(),
+            edges: edges.iter().map(|e| (e[0], e[1])).collect(),
+        };
+        Ok(Landmarks { tokenizer, map })
     }
 }

@@ -28,9 +28,12 @@ enum TasksArg {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// The policy: `expert` (the scripted expert; QPHIL checkpoints come with the learner).
-    #[arg(long, value_enum)]
-    policy: PolicyArg,
+    /// The scripted expert (`--policy expert`), the reference point of every table.
+    #[arg(long, value_enum, required_unless_present = "checkpoint", conflicts_with = "checkpoint")]
+    policy: Option<PolicyArg>,
+    /// A `qphil train qphil` output folder: evaluate that QPHIL agent.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
     /// antmaze-MAZE or pointmaze-MAZE.
     #[arg(long)]
     env: String,
@@ -77,7 +80,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
-    let EvalArgs { policy: PolicyArg::Expert, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
+    let EvalArgs { policy, checkpoint, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
 
     let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
     let set = match (pairs, tasks) {
@@ -111,8 +114,17 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
     runtime::process::install_termination_handler();
-    eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());
-    let report = qphil::eval::evaluate_expert(spec, set, &set_name(set), seed, &execution, previous, true)?;
+    let report = match (policy, checkpoint) {
+        (_, Some(dir)) => {
+            eprintln!("{}: {}, QPHIL agent of {}, {}", spec.name, set_name(set), dir.display(), execution.describe());
+            qphil::agent::evaluate_checkpoint(spec, &dir, set, &set_name(set), seed, &execution, previous, true)?
+        }
+        (Some(PolicyArg::Expert), None) => {
+            eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());
+            qphil::eval::evaluate_expert(spec, set, &set_name(set), seed, &execution, previous, true)?
+        }
+        (None, None) => bail!("give --policy expert or --checkpoint DIR"),
+    };
     report.save(&out)?;
     println!("{}; wrote {}", report.summary(), out.display());
     if !report.complete {

@@ -7,6 +7,7 @@ pub mod demo;
 pub mod eval;
 pub mod info;
 pub mod render;
+pub mod train;
 
 use std::path::{Path, PathBuf};
 

@@ -1,0 +1,204 @@
+//! The QPHIL agent at run time: tokenize the start and the goal, plan the landmarks once,
+//! follow them with the landmark policy, and inside the goal's landmark hand over to the
+//! goal policy.
+//!
+//! Following a plan: the agent's current landmark is the token of its position. When that
+//! token appears further along the plan, the agent has reached that landmark and targets
+//! the one after it (landmarks skipped on the way count as passed). The landmark policy is
+//! given the target landmark's centroid as its goal. A plan that stopped short of the goal
+//! is followed to its end, then the goal landmark is the target. With replanning on, an
+//! agent whose landmark is in none of its plan's landmarks plans again from where it is:
+//! greedily (`1`) or as the shortest of 10 plans sampled at temperature 1 (`10`).
+
+use serde::{Deserialize, Serialize};
+use sim_workers::rng::Rng;
+
+use crate::iql::GoalPolicy;
+use crate::nn::mlp::MlpCache;
+use crate::planner::{Plan, Planner};
+use crate::quantizer::{Landmarks, Tokenizer};
+
+/// When to plan again.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Replan {
+    /// Plan once, at the start (the paper's default).
+    #[default]
+    #[serde(rename = "off")]
+    Off,
+    /// Off the plan: one greedy plan from the current landmark.
+    #[serde(rename = "1")]
+    One,
+    /// Off the plan: the shortest of 10 sampled plans that reach the goal.
+    #[serde(rename = "10")]
+    ShortestOf10,
+}
+
+impl std::str::FromStr for Replan {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Replan, String> {
+        match s {
+            "off" => Ok(Replan::Off),
+            "1" => Ok(Replan::One),
+            "10" => Ok(Replan::ShortestOf10),
+            _ => Err(format!("replanning `{s}`: expected off, 1 or 10")),
+        }
+    }
+}
+
+/// Settings of the agent at run time.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct AgentConfig {
+    pub replan: Replan,
+}
+
+/// A trained QPHIL agent.
+pub struct Agent {
+    pub landmarks: Landmarks,
+    pub planner: Planner,
+    pub landmark_policy: GoalPolicy,
+    pub goal_policy: GoalPolicy,
+    pub config: AgentConfig,
+}
+
+/// One episode's progress along its plan.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    pub goal: [f32; 2],
+    pub goal_token: u32,
+    /// None until the first step plans.
+    pub plan: Option<Plan>,
+    /// Index in the plan of the last landmark reached.
+    pub at: usize,
+    /// Distinct plan landmarks reached after the start's (the goal's included).
+    pub reached: usize,
+    pub replans: u32,
+    /// Whether the agent has been inside the goal's landmark.
+    pub in_goal_landmark: bool,
+}
+
+/// Buffers of [`Agent::act`], reused between calls.
+#[derive(Default)]
+pub struct ActScratch {
+    xy: Vec<[f64; 2]>,
+    tokens: Vec<u32>,
+    rows: Vec<usize>,
+    obs: Vec<f32>,
+    goals: Vec<f32>,
+    out: Vec<f32>,
+    input: Vec<f32>,
+    cache: MlpCache<f32>,
+}
+
+impl Agent {
+    /// A new episode toward `goal`.
+    pub fn begin(&self, goal: [f64; 2]) -> Episode {
+        Episode { goal: [goal[0] as f32, goal[1] as f32], goal_token: self.landmarks.tokenizer.token(goal), plan: None, at: 0, reached: 0, replans: 0, in_goal_landmark: false }
+    }
+
+    fn plan(&self, starts: &[u32], goals: &[u32], replan: bool, rng: &mut Rng) -> Vec<Plan> {
+        if !replan || self.config.replan != Replan::ShortestOf10 {
+            return self.planner.plan_batch(starts, goals, rng);
+        }
+        let mut best: Vec<Option<Plan>> = vec![None; starts.len()];
+        let mut sampler = self.planner.clone();
+        sampler.config.temperature = sampler.config.temperature.max(1.0);
+        for _ in 0..10 {
+            for (b, p) in sampler.plan_batch(starts, goals, rng).into_iter().enumerate() {
+                let better = match &best[b] {
+                    None => true,
+                    Some(q) => (p.reaches_goal, std::cmp::Reverse(p.landmarks.len())) > (q.reaches_goal, std::cmp::Reverse(q.landmarks.len())),
+                };
+                if better {
+                    best[b] = Some(p);
+                }
+            }
+        }
+        best.into_iter().map(|p| p.unwrap()).collect()
+    }
+
+    /// Actions `[act_dim x n]` for the running rows of `obs` `[obs_dim x n]`, one
+    /// [`Episode`] per row. Plans (in one batch) for rows that have none yet.
+    pub fn act(&self, episodes: &mut [Episode], running: &[bool], obs: &[f32], actions: &mut [f32], rng: &mut Rng, s: &mut ActScratch) {
+        let n = running.len();
+        let (od, ad) = (self.goal_policy.obs_dim, self.goal_policy.act_dim);
+        assert_eq!(obs.len(), n * od, "observations: expected {n} x {od}");
+        s.xy.clear();
+        s.xy.extend((0..n).map(|i| [obs[i * od] as f64, obs[i * od + 1] as f64]));
+        s.tokens.resize(n, 0);
+        self.landmarks.tokenizer.tokens_of(&s.xy, &mut s.tokens);
+        // Plan where there is no plan yet, or (with replanning) where the agent is off it.
+        for pass in [false, true] {
+            let need: Vec<usize> = (0..n)
+                .filter(|&i| running[i])
+                .filter(|&i| {
+                    let e = &episodes[i];
+                    match &e.plan {
+                        None => !pass,
+                        Some(p) => pass && self.config.replan != Replan::Off && s.tokens[i] != e.goal_token && !p.landmarks.contains(&s.tokens[i]),
+                    }
+                })
+                .collect();
+            if need.is_empty() {
+                continue;
+            }
+            let starts: Vec<u32> = need.iter().map(|&i| s.tokens[i]).collect();
+            let goals: Vec<u32> = need.iter().map(|&i| episodes[i].goal_token).collect();
+            for (&i, p) in need.iter().zip(self.plan(&starts, &goals, pass, rng)) {
+                let e = &mut episodes[i];
+                e.replans += pass as u32;
+                e.plan = Some(p);
+                e.at = 0;
+            }
+        }
+        // Advance along the plans; pick each row's policy and goal.
+        let mut landmark_rows = Vec::new();
+        let mut goal_rows = Vec::new();
+        let mut targets = Vec::new();
+        for i in (0..n).filter(|&i| running[i]) {
+            let e = &mut episodes[i];
+            let tok = s.tokens[i];
+            if tok == e.goal_token {
+                if !e.in_goal_landmark {
+                    e.in_goal_landmark = true;
+                    e.reached += 1;
+                }
+                goal_rows.push(i);
+                continue;
+            }
+            let plan = e.plan.as_ref().unwrap();
+            if let Some(p) = plan.landmarks[e.at + 1..].iter().position(|&t| t == tok) {
+                e.at += 1 + p;
+                e.reached += 1;
+            }
+            let target = plan.landmarks.get(e.at + 1).copied().unwrap_or(e.goal_token);
+            match self.landmarks.centroid(target) {
+                Some(c) => {
+                    landmark_rows.push(i);
+                    targets.push(c);
+                }
+                // A landmark no data fell in has no centroid: aim at the goal itself.
+                None => goal_rows.push(i),
+            }
+        }
+        for (rows, policy, landmark) in [(&landmark_rows, &self.landmark_policy, true), (&goal_rows, &self.goal_policy, false)] {
+            if rows.is_empty() {
+                continue;
+            }
+            s.rows.clear();
+            s.rows.extend_from_slice(rows);
+            s.obs.clear();
+            s.goals.clear();
+            for (k, &i) in s.rows.iter().enumerate() {
+                s.obs.extend_from_slice(&obs[i * od..(i + 1) * od]);
+                let g = if landmark { [targets[k][0] as f32, targets[k][1] as f32] } else { episodes[i].goal };
+                s.goals.extend_from_slice(&g);
+            }
+            s.out.resize(s.rows.len() * ad, 0.0);
+            policy.act(&s.obs, &s.goals, &mut s.input, &mut s.cache, &mut s.out);
+            for (k, &i) in s.rows.iter().enumerate() {
+                actions[i * ad..(i + 1) * ad].copy_from_slice(&s.out[k * ad..(k + 1) * ad]);
+            }
+        }
+    }
+}

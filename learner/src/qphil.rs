@@ -1,0 +1,510 @@
+//! Training QPHIL: its four stages in order, each saved as a safetensors checkpoint in the
+//! output folder, with its metrics appended to `metrics.csv`.
+//!
+//! 1. `tokenizer`: the VQ-VAE (or the uniform grid) over the dataset's positions, and its
+//!    landmark map (`tokenizer.safetensors`).
+//! 2. `planner`: the dataset's episodes as collapsed landmark sequences, plus stitched ones
+//!    when augmentation is on, teach the GPT planner (`planner.safetensors`).
+//! 3. `landmark_policy`: IQL on (s_t, a_t, s_t+1) with the goal the centroid of the first
+//!    later landmark that differs from s_t's; reward -1 per step, the episode of that goal
+//!    ending when s_t+1 is inside it (`landmark_policy.safetensors`).
+//! 4. `goal_policy`: IQL toward positions, HIQL's way: value goals are the state itself
+//!    (20%, reward 0 and the end), a state of the same trajectory a geometric number of
+//!    steps later (50%) or a random dataset state (30%); actor goals are the state 1 to
+//!    `actor_goal_horizon` steps later on the trajectory (`goal_policy.safetensors`).
+//!
+//! Every stage is deterministic given the seed (each stage draws from its own stream).
+//! `--resume` keeps the stages whose checkpoint exists and was trained with the same
+//! settings; a stage can also be rerun alone (the ones before it must exist).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sim_workers::dataset::Dataset;
+use sim_workers::rng::Rng;
+
+use crate::agent::{Agent, AgentConfig};
+use crate::iql::{GoalPolicy, IqlBatch, IqlConfig, Standardizer};
+use crate::planner::{Planner, PlannerConfig};
+use crate::quantizer::{dataset_tokens, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer};
+use crate::sequences::{collapse, landmark_targets, stitch, StitchConfig};
+
+/// Which tokenizer, and its settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TokenizerConfig {
+    /// `vq` (QPHIL's) or `grid` (the ablation).
+    pub kind: String,
+    /// Cells of the grid tokenizer.
+    pub grid_tokens: usize,
+    pub vq: VqConfig,
+}
+
+impl Default for TokenizerConfig {
+    fn default() -> Self {
+        TokenizerConfig { kind: "vq".into(), grid_tokens: 48, vq: VqConfig::default() }
+    }
+}
+
+/// Stitching augmentation of the planner's sequences.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AugmentConfig {
+    pub enabled: bool,
+    /// New sequences, as a multiple of the dataset's episode count.
+    pub factor: f64,
+    pub tries: usize,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        AugmentConfig { enabled: true, factor: 4.0, tries: 20 }
+    }
+}
+
+/// The goal policy's relabelling beyond IQL's settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GoalPolicyConfig {
+    pub iql: IqlConfig,
+    pub actor_goal_horizon: usize,
+}
+
+impl Default for GoalPolicyConfig {
+    fn default() -> Self {
+        GoalPolicyConfig { iql: IqlConfig::default(), actor_goal_horizon: 50 }
+    }
+}
+
+/// Every setting of a QPHIL training run (`--config FILE.toml`; missing keys keep these
+/// defaults, unknown keys are refused).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct QphilConfig {
+    pub tokenizer: TokenizerConfig,
+    pub augmentation: AugmentConfig,
+    pub planner: PlannerConfig,
+    pub landmark_policy: IqlConfig,
+    pub goal_policy: GoalPolicyConfig,
+    pub agent: AgentConfig,
+}
+
+impl QphilConfig {
+    pub fn from_toml(text: &str) -> Result<QphilConfig, String> {
+        toml::from_str(text).map_err(|e| format!("config: {e}"))
+    }
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("settings serialise")
+    }
+}
+
+/// The stages, in order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Stage {
+    Tokenizer,
+    Planner,
+    LandmarkPolicy,
+    GoalPolicy,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 4] = [Stage::Tokenizer, Stage::Planner, Stage::LandmarkPolicy, Stage::GoalPolicy];
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Tokenizer => "tokenizer",
+            Stage::Planner => "planner",
+            Stage::LandmarkPolicy => "landmark_policy",
+            Stage::GoalPolicy => "goal_policy",
+        }
+    }
+    pub fn parse(s: &str) -> Result<Stage, String> {
+        Stage::ALL.into_iter().find(|st| st.name() == s).ok_or_else(|| format!("stage `{s}`: expected tokenizer, planner, landmark_policy or goal_policy"))
+    }
+    pub fn file(self) -> String {
+        format!("{}.safetensors", self.name())
+    }
+    fn settings(self, c: &QphilConfig) -> serde_json::Value {
+        match self {
+            Stage::Tokenizer => serde_json::to_value(&c.tokenizer).unwrap(),
+            Stage::Planner => serde_json::json!({"planner": c.planner, "augmentation": c.augmentation}),
+            Stage::LandmarkPolicy => serde_json::to_value(&c.landmark_policy).unwrap(),
+            Stage::GoalPolicy => serde_json::to_value(&c.goal_policy).unwrap(),
+        }
+    }
+}
+
+/// What the caller sees of a run: progress per stage and notes (counts, skips).
+pub trait TrainObserver {
+    fn progress(&mut self, stage: Stage, step: usize, total: usize, status: &str);
+    fn note(&mut self, stage: Stage, line: &str);
+}
+
+/// How to run [`train`].
+pub struct TrainOptions {
+    pub out: PathBuf,
+    pub seed: u64,
+    pub resume: bool,
+    /// Rerun this stage alone.
+    pub only: Option<Stage>,
+}
+
+/// Writes `bytes` to `path` through a temporary name and a rename.
+pub fn save_atomically(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| format!("writing {}: {e}", path.display()))
+}
+
+struct Metrics {
+    file: std::fs::File,
+}
+
+impl Metrics {
+    fn open(dir: &Path) -> Result<Metrics, String> {
+        let path = dir.join("metrics.csv");
+        let fresh = !path.exists();
+        let mut file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        if fresh {
+            writeln!(file, "stage,step,metric,value").map_err(|e| e.to_string())?;
+        }
+        Ok(Metrics { file })
+    }
+    fn row(&mut self, stage: Stage, step: usize, metric: &str, value: f64) -> Result<(), String> {
+        writeln!(self.file, "{},{step},{metric},{value}", stage.name()).map_err(|e| format!("metrics.csv: {e}"))
+    }
+}
+
+/// A stage's checkpoint, if it exists and was trained with these settings and seed.
+fn existing(dir: &Path, stage: Stage, config: &QphilConfig, seed: u64) -> Result<Option<Vec<u8>>, String> {
+    let path = dir.join(stage.file());
+    let Ok(bytes) = std::fs::read(&path) else { return Ok(None) };
+    let stamp = dir.join(format!("{}.settings.json", stage.name()));
+    let want = serde_json::json!({"seed": seed, "settings": stage.settings(config)});
+    let have: Option<serde_json::Value> = std::fs::read(&stamp).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    Ok(if have.as_ref() == Some(&want) { Some(bytes) } else { None })
+}
+
+fn save_stage(dir: &Path, stage: Stage, config: &QphilConfig, seed: u64, bytes: &[u8]) -> Result<(), String> {
+    save_atomically(&dir.join(stage.file()), bytes)?;
+    let want = serde_json::json!({"seed": seed, "settings": stage.settings(config)});
+    save_atomically(&dir.join(format!("{}.settings.json", stage.name())), want.to_string().as_bytes())
+}
+
+/// The per-stage seed: one stream per stage from the run's seed.
+fn stage_seed(seed: u64, stage: Stage) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (stage as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03)
+}
+
+/// Runs the stages (see the module comment). Returns the trained agent.
+pub fn train(dataset: &Dataset, config: &QphilConfig, opts: &TrainOptions, obs: &mut dyn TrainObserver) -> Result<Agent, String> {
+    if dataset.obs_dim < 2 || dataset.is_empty() {
+        return Err("dataset: needs observations with a position (x, y) first".into());
+    }
+    let dir = &opts.out;
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    if !opts.resume && opts.only.is_none() && Stage::ALL.iter().any(|s| dir.join(s.file()).exists()) {
+        return Err(format!("{} already holds checkpoints: pass --resume to keep them, --stage to rerun one, or choose another --out", dir.display()));
+    }
+    save_atomically(&dir.join("config.toml"), config.to_toml().as_bytes())?;
+    let mut metrics = Metrics::open(dir)?;
+    let reuse = |stage: Stage| -> Result<Option<Vec<u8>>, String> {
+        if opts.only == Some(stage) {
+            return Ok(None);
+        }
+        if opts.only.is_some() || opts.resume {
+            let found = existing(dir, stage, config, opts.seed)?;
+            if found.is_none() && opts.only.is_some() {
+                return Err(format!("stage {} has no checkpoint trained with these settings in {}: train it first", stage.name(), dir.display()));
+            }
+            return Ok(found);
+        }
+        Ok(None)
+    };
+
+    // 1. Tokenizer.
+    let landmarks = match reuse(Stage::Tokenizer)? {
+        Some(bytes) => {
+            obs.note(Stage::Tokenizer, "kept from an earlier run");
+            Landmarks::from_bytes(&bytes).map_err(|e| format!("{}: {e}", Stage::Tokenizer.file()))?
+        }
+        None => {
+            let tc = &config.tokenizer;
+            let tokenizer = match tc.kind.as_str() {
+                "vq" => {
+                    let total = tc.vq.steps;
+                    let mut err = Ok(());
+                    let t = VqTokenizer::train(dataset, &tc.vq, stage_seed(opts.seed, Stage::Tokenizer), (total / 50).max(1), |p| {
+                        obs.progress(Stage::Tokenizer, p.step, total, &format!("loss {:.4}  codes used {}", p.losses.total, p.codes_used));
+                        for (name, v) in [("loss", p.losses.total), ("reconstruction", p.losses.reconstruction), ("codebook", p.losses.codebook), ("pull", p.losses.pull), ("push", p.losses.push), ("codes_used", p.codes_used as f64), ("codes_reseeded", p.reseeded as f64)] {
+                            if err.is_ok() {
+                                err = metrics.row(Stage::Tokenizer, p.step, name, v);
+                            }
+                        }
+                    })?;
+                    err?;
+                    TrainedTokenizer::Vq(t)
+                }
+                "grid" => TrainedTokenizer::Grid(GridTokenizer::for_dataset(dataset, tc.grid_tokens)?),
+                other => return Err(format!("tokenizer kind `{other}`: expected vq or grid")),
+            };
+            let tokens = dataset_tokens(dataset, &tokenizer);
+            let k = crate::quantizer::Tokenizer::tokens(&tokenizer);
+            let map = LandmarkMap::new(dataset, &tokens, k);
+            metrics.row(Stage::Tokenizer, tc.vq.steps, "landmarks_used", map.used() as f64)?;
+            obs.note(Stage::Tokenizer, &format!("{} of {k} tokens used by the dataset, {} landmark edges", map.used(), map.edges.len()));
+            let l = Landmarks { tokenizer, map };
+            save_stage(dir, Stage::Tokenizer, config, opts.seed, &l.to_bytes())?;
+            l
+        }
+    };
+    let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
+    let tokens = dataset_tokens(dataset, &landmarks.tokenizer);
+    let episodes = dataset.episodes();
+
+    // 2. Planner.
+    let planner = match reuse(Stage::Planner)? {
+        Some(bytes) => {
+            obs.note(Stage::Planner, "kept from an earlier run");
+            Planner::from_bytes(&bytes).map_err(|e| format!("{}: {e}", Stage::Planner.file()))?
+        }
+        None => {
+            let mut seqs: Vec<Vec<u32>> = episodes.iter().map(|r| collapse(&tokens[r.clone()])).collect();
+            let before = seqs.len();
+            if config.augmentation.enabled {
+                let count = (config.augmentation.factor * before as f64).round() as usize;
+                let (more, report) = stitch(&seqs, &StitchConfig { count, tries: config.augmentation.tries, seed: stage_seed(opts.seed, Stage::Planner) ^ 1 });
+                seqs.extend(more);
+                obs.note(Stage::Planner, &format!("stitching: {} sequences before, {} made, {} failed, {} after", report.before, report.made, report.failed, seqs.len()));
+                metrics.row(Stage::Planner, 0, "sequences_before", report.before as f64)?;
+                metrics.row(Stage::Planner, 0, "sequences_after", seqs.len() as f64)?;
+            } else {
+                obs.note(Stage::Planner, &format!("{before} sequences (no augmentation)"));
+            }
+            let mut p = Planner::new(&config.planner, k, stage_seed(opts.seed, Stage::Planner))?;
+            let total = config.planner.steps;
+            let mut err = Ok(());
+            p.train(&seqs, stage_seed(opts.seed, Stage::Planner) ^ 2, (total / 50).max(1), |r| {
+                obs.progress(Stage::Planner, r.step, total, &format!("loss {:.3}  next-token accuracy {:.3}", r.loss, r.accuracy));
+                for (name, v) in [("loss", r.loss), ("next_token_accuracy", r.accuracy)] {
+                    if err.is_ok() {
+                        err = metrics.row(Stage::Planner, r.step, name, v);
+                    }
+                }
+            })?;
+            err?;
+            save_stage(dir, Stage::Planner, config, opts.seed, &p.to_bytes())?;
+            p
+        }
+    };
+
+    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
+    // 3. Landmark policy.
+    let landmark_policy = match reuse(Stage::LandmarkPolicy)? {
+        Some(bytes) => {
+            obs.note(Stage::LandmarkPolicy, "kept from an earlier run");
+            GoalPolicy::from_bytes(&bytes, Stage::LandmarkPolicy.name()).map_err(|e| format!("{}: {e}", Stage::LandmarkPolicy.file()))?
+        }
+        None => {
+            let sampler = LandmarkSampler::new(dataset, &tokens, &landmarks);
+            if sampler.rows.is_empty() {
+                return Err("landmark policy: no dataset step has a later landmark (one landmark only?)".into());
+            }
+            obs.note(Stage::LandmarkPolicy, &format!("{} steps with a next landmark", sampler.rows.len()));
+            let c = &config.landmark_policy;
+            let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), stage_seed(opts.seed, Stage::LandmarkPolicy));
+            let mut trainer = p.trainer();
+            let mut rng = Rng::new(stage_seed(opts.seed, Stage::LandmarkPolicy) ^ 3);
+            let mut batch = IqlBatch::default();
+            let every = (c.steps / 50).max(1);
+            for step in 0..c.steps {
+                sampler.fill(dataset, c.batch, &mut rng, &mut batch);
+                let l = p.update(&batch, &batch, &mut trainer);
+                if (step + 1) % every == 0 || step + 1 == c.steps {
+                    obs.progress(Stage::LandmarkPolicy, step + 1, c.steps, &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value));
+                    for (name, v) in [("value_loss", l.value), ("actor_loss", l.actor), ("mean_value", l.mean_value), ("mean_advantage", l.mean_advantage)] {
+                        metrics.row(Stage::LandmarkPolicy, step + 1, name, v)?;
+                    }
+                }
+            }
+            save_stage(dir, Stage::LandmarkPolicy, config, opts.seed, &p.to_bytes(Stage::LandmarkPolicy.name()))?;
+            p
+        }
+    };
+
+    // 4. Goal policy.
+    let goal_policy = match reuse(Stage::GoalPolicy)? {
+        Some(bytes) => {
+            obs.note(Stage::GoalPolicy, "kept from an earlier run");
+            GoalPolicy::from_bytes(&bytes, Stage::GoalPolicy.name()).map_err(|e| format!("{}: {e}", Stage::GoalPolicy.file()))?
+        }
+        None => {
+            let gc = &config.goal_policy;
+            let c = &gc.iql;
+            let sampler = GoalSampler::new(dataset);
+            let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm, stage_seed(opts.seed, Stage::GoalPolicy));
+            let mut trainer = p.trainer();
+            let mut rng = Rng::new(stage_seed(opts.seed, Stage::GoalPolicy) ^ 4);
+            let (mut vb, mut ab) = (IqlBatch::default(), IqlBatch::default());
+            let every = (c.steps / 50).max(1);
+            for step in 0..c.steps {
+                sampler.fill_value(dataset, c.batch, c.discount, &mut rng, &mut vb);
+                sampler.fill_actor(dataset, c.batch, gc.actor_goal_horizon, &mut rng, &mut ab);
+                let l = p.update(&vb, &ab, &mut trainer);
+                if (step + 1) % every == 0 || step + 1 == c.steps {
+                    obs.progress(Stage::GoalPolicy, step + 1, c.steps, &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value));
+                    for (name, v) in [("value_loss", l.value), ("actor_loss", l.actor), ("mean_value", l.mean_value), ("mean_advantage", l.mean_advantage)] {
+                        metrics.row(Stage::GoalPolicy, step + 1, name, v)?;
+                    }
+                }
+            }
+            save_stage(dir, Stage::GoalPolicy, config, opts.seed, &p.to_bytes(Stage::GoalPolicy.name()))?;
+            p
+        }
+    };
+    Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config: config.agent.clone() })
+}
+
+/// Loads a trained agent from the checkpoints in `dir` (its `config.toml` gives the agent's
+/// run-time settings).
+pub fn load_agent(dir: &Path) -> Result<Agent, String> {
+    let read = |stage: Stage| -> Result<Vec<u8>, String> {
+        let path = dir.join(stage.file());
+        std::fs::read(&path).map_err(|e| format!("{}: {e} (is {} a `qphil train qphil` output folder?)", path.display(), dir.display()))
+    };
+    let ctx = |stage: Stage, e: crate::nn::checkpoint::CheckpointError| format!("{}: {e}", dir.join(stage.file()).display());
+    let landmarks = Landmarks::from_bytes(&read(Stage::Tokenizer)?).map_err(|e| ctx(Stage::Tokenizer, e))?;
+    let planner = Planner::from_bytes(&read(Stage::Planner)?).map_err(|e| ctx(Stage::Planner, e))?;
+    let landmark_policy = GoalPolicy::from_bytes(&read(Stage::LandmarkPolicy)?, Stage::LandmarkPolicy.name()).map_err(|e| ctx(Stage::LandmarkPolicy, e))?;
+    let goal_policy = GoalPolicy::from_bytes(&read(Stage::GoalPolicy)?, Stage::GoalPolicy.name()).map_err(|e| ctx(Stage::GoalPolicy, e))?;
+    let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
+    if planner.landmarks != k {
+        return Err(format!("{}: the planner knows {} landmarks, the tokenizer {k}", dir.display(), planner.landmarks));
+    }
+    if landmark_policy.obs_dim != goal_policy.obs_dim || landmark_policy.act_dim != goal_policy.act_dim {
+        return Err(format!("{}: the landmark and goal policies were trained on different state or action sizes", dir.display()));
+    }
+    let config = match std::fs::read_to_string(dir.join("config.toml")) {
+        Ok(text) => QphilConfig::from_toml(&text)?.agent,
+        Err(_) => AgentConfig::default(),
+    };
+    Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config })
+}
+
+/// Rows of a dataset with their episode, for relabelling.
+struct Rows {
+    /// For each row, its episode's end (exclusive).
+    end: Vec<usize>,
+}
+
+impl Rows {
+    fn new(dataset: &Dataset) -> Rows {
+        let mut end = vec![0; dataset.len()];
+        for r in dataset.episodes() {
+            end[r.clone()].iter_mut().for_each(|e| *e = r.end);
+        }
+        Rows { end }
+    }
+}
+
+fn push_transition(dataset: &Dataset, t: usize, b: &mut IqlBatch) {
+    b.obs.extend_from_slice(dataset.observation(t));
+    b.next_obs.extend_from_slice(dataset.observation(t + 1));
+    b.actions.extend_from_slice(&dataset.actions[t * dataset.act_dim..(t + 1) * dataset.act_dim]);
+}
+
+fn clear(b: &mut IqlBatch) {
+    for v in [&mut b.obs, &mut b.next_obs, &mut b.goals, &mut b.actions, &mut b.rewards, &mut b.masks] {
+        v.clear();
+    }
+}
+
+/// The landmark policy's relabelling (see the module comment).
+struct LandmarkSampler {
+    rows: Vec<usize>,
+    targets: Vec<u32>,
+    reached: Vec<bool>,
+    centroids: Vec<[f32; 2]>,
+}
+
+impl LandmarkSampler {
+    fn new(dataset: &Dataset, tokens: &[u32], landmarks: &Landmarks) -> LandmarkSampler {
+        let (mut rows, mut targets, mut reached) = (Vec::new(), Vec::new(), Vec::new());
+        for r in dataset.episodes() {
+            let tg = landmark_targets(&tokens[r.clone()]);
+            for (k, t) in r.clone().enumerate() {
+                if let (Some(w), true) = (tg[k], t + 1 < r.end) {
+                    rows.push(t);
+                    targets.push(w);
+                    reached.push(tokens[t + 1] == w);
+                }
+            }
+        }
+        let centroids = landmarks.map.centroids.iter().map(|c| [c[0] as f32, c[1] as f32]).collect();
+        LandmarkSampler { rows, targets, reached, centroids }
+    }
+
+    fn fill(&self, dataset: &Dataset, n: usize, rng: &mut Rng, b: &mut IqlBatch) {
+        clear(b);
+        for _ in 0..n {
+            let i = rng.below(self.rows.len());
+            push_transition(dataset, self.rows[i], b);
+            b.goals.extend_from_slice(&self.centroids[self.targets[i] as usize]);
+            b.rewards.push(-1.0);
+            b.masks.push(if self.reached[i] { 0.0 } else { 1.0 });
+        }
+    }
+}
+
+/// The goal policy's relabelling (see the module comment).
+struct GoalSampler {
+    rows: Rows,
+    /// Rows with a next row in their episode.
+    starts: Vec<usize>,
+}
+
+impl GoalSampler {
+    fn new(dataset: &Dataset) -> GoalSampler {
+        let rows = Rows::new(dataset);
+        let starts = (0..dataset.len()).filter(|&t| t + 1 < rows.end[t]).collect();
+        GoalSampler { rows, starts }
+    }
+
+    fn xy(dataset: &Dataset, row: usize) -> [f32; 2] {
+        let o = dataset.observation(row);
+        [o[0], o[1]]
+    }
+
+    fn fill_value(&self, dataset: &Dataset, n: usize, discount: f64, rng: &mut Rng, b: &mut IqlBatch) {
+        clear(b);
+        for _ in 0..n {
+            let t = self.starts[rng.below(self.starts.len())];
+            let u = rng.next_f64();
+            let g = if u < 0.2 {
+                t
+            } else if u < 0.7 {
+                // Geometric offset with success probability 1 - discount, at least 1.
+                let k = 1 + ((1.0 - rng.next_f64()).ln() / discount.ln()).floor() as usize;
+                (t + k).min(self.rows.end[t] - 1)
+            } else {
+                rng.below(dataset.len())
+            };
+            push_transition(dataset, t, b);
+            b.goals.extend_from_slice(&Self::xy(dataset, g));
+            let success = g == t;
+            b.rewards.push(if success { 0.0 } else { -1.0 });
+            b.masks.push(if success { 0.0 } else { 1.0 });
+        }
+    }
+
+    fn fill_actor(&self, dataset: &Dataset, n: usize, horizon: usize, rng: &mut Rng, b: &mut IqlBatch) {
+        clear(b);
+        for _ in 0..n {
+            let t = self.starts[rng.below(self.starts.len())];
+            let g = (t + 1 + rng.below(horizon.max(1))).min(self.rows.end[t] - 1);
+            push_transition(dataset, t, b);
+            b.goals.extend_from_slice(&Self::xy(dataset, g));
+            b.rewards.push(-1.0);
+            b.masks.push(1.0);
+        }
+    }
+}
