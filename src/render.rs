@@ -176,6 +176,48 @@ impl Picture {
         }
     }
 
+    /// The free space coloured by landmark token (a colour per token, darker at the
+    /// borders between landmarks), each used landmark's number at its centroid as a dot: the
+    /// paper's Figure 4. Walls keep their colour.
+    pub fn tokens(&mut self, maze: &Maze, landmarks: &learner::quantizer::Landmarks) {
+        use learner::quantizer::Tokenizer;
+        let mut xy = Vec::with_capacity(self.width * self.height);
+        let mut at = Vec::with_capacity(self.width * self.height);
+        for py in 0..self.height {
+            for px in 0..self.width {
+                let p = [self.origin[0] + (px as f64 + 0.5) / SCALE, self.origin[1] + (self.height as f64 - py as f64 - 0.5) / SCALE];
+                if maze.cell_of(p).is_some_and(|c| maze.is_free(c)) {
+                    xy.push(p);
+                    at.push(py * self.width + px);
+                }
+            }
+        }
+        let mut tok = vec![0u32; xy.len()];
+        landmarks.tokenizer.tokens_of(&xy, &mut tok);
+        let mut grid = vec![u32::MAX; self.width * self.height];
+        for (&k, &t) in at.iter().zip(&tok) {
+            grid[k] = t;
+        }
+        for (&k, &t) in at.iter().zip(&tok) {
+            let (px, py) = (k % self.width, k / self.width);
+            let border = (px + 1 < self.width && grid[k + 1] != t && grid[k + 1] != u32::MAX) || (py + 1 < self.height && grid[k + self.width] != t && grid[k + self.width] != u32::MAX);
+            let c = token_colour(t);
+            let c = if border { c.map(|v| (v as f64 * 0.55) as u8) } else { c };
+            self.rgb[3 * k..3 * k + 3].copy_from_slice(&c);
+        }
+        for t in 0..landmarks.map.centroids.len() as u32 {
+            if let Some(c) = landmarks.centroid(t) {
+                self.dot(c, 2.5, [20, 20, 20]);
+            }
+        }
+    }
+
+    /// A plan drawn as a polyline through its landmarks' centroids.
+    pub fn plan(&mut self, landmarks: &learner::quantizer::Landmarks, plan: &[u32], index: usize) {
+        let points: Vec<[f64; 2]> = plan.iter().filter_map(|&t| landmarks.centroid(t)).collect();
+        self.trajectory(&points, index);
+    }
+
     pub fn size(&self) -> (usize, usize) {
         (self.width, self.height)
     }
@@ -192,6 +234,23 @@ impl Picture {
             Ok(())
         })
     }
+}
+
+/// A distinct, light colour per token (golden-ratio hues).
+fn token_colour(t: u32) -> [u8; 3] {
+    let h = (t as f64 * 0.618_033_988_75).fract() * 6.0;
+    let (s, v) = (0.45 + 0.2 * ((t * 7 % 3) as f64 / 2.0), 0.95 - 0.12 * ((t * 5 % 2) as f64));
+    let f = h.fract();
+    let (p, q, u) = (v * (1.0 - s), v * (1.0 - s * f), v * (1.0 - s * (1.0 - f)));
+    let (r, g, b) = match h as u32 {
+        0 => (v, u, p),
+        1 => (q, v, p),
+        2 => (p, v, u),
+        3 => (p, q, v),
+        4 => (u, p, v),
+        _ => (v, p, q),
+    };
+    [r, g, b].map(|c| (c * 255.0).round() as u8)
 }
 
 /// Reads a trajectory file (see the module doc) into trajectories of (x, y) points.

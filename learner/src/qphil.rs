@@ -73,7 +73,7 @@ pub struct GoalPolicyConfig {
 
 impl Default for GoalPolicyConfig {
     fn default() -> Self {
-        GoalPolicyConfig { iql: IqlConfig::default(), actor_goal_horizon: 50 }
+        GoalPolicyConfig { iql: IqlConfig::default(), actor_goal_horizon: 25 }
     }
 }
 
@@ -169,8 +169,11 @@ impl Metrics {
         }
         Ok(Metrics { file })
     }
-    fn row(&mut self, stage: Stage, step: usize, metric: &str, value: f64) -> Result<(), String> {
-        writeln!(self.file, "{},{step},{metric},{value}", stage.name()).map_err(|e| format!("metrics.csv: {e}"))
+    fn write(&mut self, stage: Stage, rows: &Rows) -> Result<(), String> {
+        for (step, metric, value) in &rows.0 {
+            writeln!(self.file, "{},{step},{metric},{value}", stage.name()).map_err(|e| format!("metrics.csv: {e}"))?;
+        }
+        self.file.flush().map_err(|e| format!("metrics.csv: {e}"))
     }
 }
 
@@ -195,8 +198,63 @@ fn stage_seed(seed: u64, stage: Stage) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (stage as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03)
 }
 
-/// Runs the stages (see the module comment). Returns the trained agent.
-pub fn train(dataset: &Dataset, config: &QphilConfig, opts: &TrainOptions, obs: &mut dyn TrainObserver) -> Result<Agent, String> {
+/// One stage's metric rows, written to `metrics.csv` in stage order once the stages are done.
+#[derive(Default)]
+struct Rows(Vec<(usize, &'static str, f64)>);
+
+impl Rows {
+    fn add(&mut self, step: usize, name: &'static str, value: f64) {
+        self.0.push((step, name, value));
+    }
+}
+
+/// What every stage needs: the inputs, the options and the (shared) observer.
+struct Run<'a> {
+    dataset: &'a Dataset,
+    config: &'a QphilConfig,
+    opts: &'a TrainOptions,
+    observer: std::sync::Mutex<&'a mut (dyn TrainObserver + Send)>,
+}
+
+impl Run<'_> {
+    fn note(&self, stage: Stage, line: &str) {
+        self.observer.lock().unwrap().note(stage, line);
+    }
+    fn progress(&self, stage: Stage, step: usize, total: usize, status: &str) {
+        self.observer.lock().unwrap().progress(stage, step, total, status);
+    }
+    fn seed(&self, stage: Stage) -> u64 {
+        stage_seed(self.opts.seed, stage)
+    }
+
+    /// The stage's earlier checkpoint, when it is to be kept.
+    fn reuse(&self, stage: Stage) -> Result<Option<Vec<u8>>, String> {
+        let (dir, only) = (&self.opts.out, self.opts.only);
+        if only == Some(stage) {
+            return Ok(None);
+        }
+        if only.is_some() || self.opts.resume {
+            let found = existing(dir, stage, self.config, self.opts.seed)?;
+            if found.is_none() && only.is_some_and(|o| o > stage) {
+                return Err(format!("stage {} has no checkpoint trained with these settings in {}: train it first", stage.name(), dir.display()));
+            }
+            if found.is_some() {
+                self.note(stage, "kept from an earlier run");
+            }
+            return Ok(found);
+        }
+        Ok(None)
+    }
+
+    fn save(&self, stage: Stage, bytes: &[u8]) -> Result<(), String> {
+        save_stage(&self.opts.out, stage, self.config, self.opts.seed, bytes)
+    }
+}
+
+/// Runs the stages (see the module comment): the tokenizer first, then the planner and the
+/// two policies side by side on their own threads (they depend only on the tokenizer).
+/// Returns the trained agent.
+pub fn train(dataset: &Dataset, config: &QphilConfig, opts: &TrainOptions, observer: &mut (dyn TrainObserver + Send)) -> Result<Agent, String> {
     if dataset.obs_dim < 2 || dataset.is_empty() {
         return Err("dataset: needs observations with a position (x, y) first".into());
     }
@@ -207,161 +265,149 @@ pub fn train(dataset: &Dataset, config: &QphilConfig, opts: &TrainOptions, obs: 
     }
     save_atomically(&dir.join("config.toml"), config.to_toml().as_bytes())?;
     let mut metrics = Metrics::open(dir)?;
-    let reuse = |stage: Stage| -> Result<Option<Vec<u8>>, String> {
-        if opts.only == Some(stage) {
-            return Ok(None);
-        }
-        if opts.only.is_some() || opts.resume {
-            let found = existing(dir, stage, config, opts.seed)?;
-            if found.is_none() && opts.only.is_some() {
-                return Err(format!("stage {} has no checkpoint trained with these settings in {}: train it first", stage.name(), dir.display()));
-            }
-            return Ok(found);
-        }
-        Ok(None)
-    };
-
-    // 1. Tokenizer.
-    let landmarks = match reuse(Stage::Tokenizer)? {
-        Some(bytes) => {
-            obs.note(Stage::Tokenizer, "kept from an earlier run");
-            Landmarks::from_bytes(&bytes).map_err(|e| format!("{}: {e}", Stage::Tokenizer.file()))?
-        }
-        None => {
-            let tc = &config.tokenizer;
-            let tokenizer = match tc.kind.as_str() {
-                "vq" => {
-                    let total = tc.vq.steps;
-                    let mut err = Ok(());
-                    let t = VqTokenizer::train(dataset, &tc.vq, stage_seed(opts.seed, Stage::Tokenizer), (total / 50).max(1), |p| {
-                        obs.progress(Stage::Tokenizer, p.step, total, &format!("loss {:.4}  codes used {}", p.losses.total, p.codes_used));
-                        for (name, v) in [("loss", p.losses.total), ("reconstruction", p.losses.reconstruction), ("codebook", p.losses.codebook), ("pull", p.losses.pull), ("push", p.losses.push), ("codes_used", p.codes_used as f64), ("codes_reseeded", p.reseeded as f64)] {
-                            if err.is_ok() {
-                                err = metrics.row(Stage::Tokenizer, p.step, name, v);
-                            }
-                        }
-                    })?;
-                    err?;
-                    TrainedTokenizer::Vq(t)
-                }
-                "grid" => TrainedTokenizer::Grid(GridTokenizer::for_dataset(dataset, tc.grid_tokens)?),
-                other => return Err(format!("tokenizer kind `{other}`: expected vq or grid")),
-            };
-            let tokens = dataset_tokens(dataset, &tokenizer);
-            let k = crate::quantizer::Tokenizer::tokens(&tokenizer);
-            let map = LandmarkMap::new(dataset, &tokens, k);
-            metrics.row(Stage::Tokenizer, tc.vq.steps, "landmarks_used", map.used() as f64)?;
-            obs.note(Stage::Tokenizer, &format!("{} of {k} tokens used by the dataset, {} landmark edges", map.used(), map.edges.len()));
-            let l = Landmarks { tokenizer, map };
-            save_stage(dir, Stage::Tokenizer, config, opts.seed, &l.to_bytes())?;
-            l
-        }
-    };
-    let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
+    let run = Run { dataset, config, opts, observer: std::sync::Mutex::new(observer) };
+    let mut rows = Rows::default();
+    let landmarks = tokenizer_stage(&run, &mut rows)?;
+    metrics.write(Stage::Tokenizer, &rows)?;
     let tokens = dataset_tokens(dataset, &landmarks.tokenizer);
-    let episodes = dataset.episodes();
+    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
+    let mut r = [Rows::default(), Rows::default(), Rows::default()];
+    let [r1, r2, r3] = &mut r;
+    let (planner, landmark_policy, goal_policy) = std::thread::scope(|scope| {
+        let p = scope.spawn(|| planner_stage(&run, &tokens, &landmarks, r1));
+        let l = scope.spawn(|| landmark_stage(&run, &tokens, &landmarks, &norm, r2));
+        let g = goal_stage(&run, &norm, r3);
+        (p.join().expect("planner thread"), l.join().expect("landmark policy thread"), g)
+    });
+    for (stage, rows) in [Stage::Planner, Stage::LandmarkPolicy, Stage::GoalPolicy].into_iter().zip(&r) {
+        metrics.write(stage, rows)?;
+    }
+    Ok(Agent { landmarks, planner: planner?, landmark_policy: landmark_policy?, goal_policy: goal_policy?, config: config.agent.clone() })
+}
 
-    // 2. Planner.
-    let planner = match reuse(Stage::Planner)? {
-        Some(bytes) => {
-            obs.note(Stage::Planner, "kept from an earlier run");
-            Planner::from_bytes(&bytes).map_err(|e| format!("{}: {e}", Stage::Planner.file()))?
-        }
-        None => {
-            let mut seqs: Vec<Vec<u32>> = episodes.iter().map(|r| collapse(&tokens[r.clone()])).collect();
-            let before = seqs.len();
-            if config.augmentation.enabled {
-                let count = (config.augmentation.factor * before as f64).round() as usize;
-                let (more, report) = stitch(&seqs, &StitchConfig { count, tries: config.augmentation.tries, seed: stage_seed(opts.seed, Stage::Planner) ^ 1 });
-                seqs.extend(more);
-                obs.note(Stage::Planner, &format!("stitching: {} sequences before, {} made, {} failed, {} after", report.before, report.made, report.failed, seqs.len()));
-                metrics.row(Stage::Planner, 0, "sequences_before", report.before as f64)?;
-                metrics.row(Stage::Planner, 0, "sequences_after", seqs.len() as f64)?;
-            } else {
-                obs.note(Stage::Planner, &format!("{before} sequences (no augmentation)"));
-            }
-            let mut p = Planner::new(&config.planner, k, stage_seed(opts.seed, Stage::Planner))?;
-            let total = config.planner.steps;
-            let mut err = Ok(());
-            p.train(&seqs, stage_seed(opts.seed, Stage::Planner) ^ 2, (total / 50).max(1), |r| {
-                obs.progress(Stage::Planner, r.step, total, &format!("loss {:.3}  next-token accuracy {:.3}", r.loss, r.accuracy));
-                for (name, v) in [("loss", r.loss), ("next_token_accuracy", r.accuracy)] {
-                    if err.is_ok() {
-                        err = metrics.row(Stage::Planner, r.step, name, v);
-                    }
+fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<Landmarks, String> {
+    let stage = Stage::Tokenizer;
+    if let Some(bytes) = run.reuse(stage)? {
+        return Landmarks::from_bytes(&bytes).map_err(|e| format!("{}: {e}", stage.file()));
+    }
+    let (dataset, tc) = (run.dataset, &run.config.tokenizer);
+    let tokenizer = match tc.kind.as_str() {
+        "vq" => {
+            let total = tc.vq.steps;
+            let t = VqTokenizer::train(dataset, &tc.vq, run.seed(stage), (total / 50).max(1), |p| {
+                run.progress(stage, p.step, total, &format!("loss {:.4}  codes used {}", p.losses.total, p.codes_used));
+                for (name, v) in [("loss", p.losses.total), ("reconstruction", p.losses.reconstruction), ("codebook", p.losses.codebook), ("pull", p.losses.pull), ("push", p.losses.push), ("codes_used", p.codes_used as f64), ("codes_reseeded", p.reseeded as f64)] {
+                    rows.add(p.step, name, v);
                 }
             })?;
-            err?;
-            save_stage(dir, Stage::Planner, config, opts.seed, &p.to_bytes())?;
-            p
+            TrainedTokenizer::Vq(t)
         }
+        "grid" => TrainedTokenizer::Grid(GridTokenizer::for_dataset(dataset, tc.grid_tokens)?),
+        other => return Err(format!("tokenizer kind `{other}`: expected vq or grid")),
     };
+    let tokens = dataset_tokens(dataset, &tokenizer);
+    let k = crate::quantizer::Tokenizer::tokens(&tokenizer);
+    let map = LandmarkMap::new(dataset, &tokens, k);
+    rows.add(tc.vq.steps, "landmarks_used", map.used() as f64);
+    run.note(stage, &format!("{} of {k} tokens used by the dataset, {} landmark edges", map.used(), map.edges.len()));
+    let l = Landmarks { tokenizer, map };
+    run.save(stage, &l.to_bytes())?;
+    Ok(l)
+}
 
-    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
-    // 3. Landmark policy.
-    let landmark_policy = match reuse(Stage::LandmarkPolicy)? {
-        Some(bytes) => {
-            obs.note(Stage::LandmarkPolicy, "kept from an earlier run");
-            GoalPolicy::from_bytes(&bytes, Stage::LandmarkPolicy.name()).map_err(|e| format!("{}: {e}", Stage::LandmarkPolicy.file()))?
-        }
-        None => {
-            let sampler = LandmarkSampler::new(dataset, &tokens, &landmarks);
-            if sampler.rows.is_empty() {
-                return Err("landmark policy: no dataset step has a later landmark (one landmark only?)".into());
-            }
-            obs.note(Stage::LandmarkPolicy, &format!("{} steps with a next landmark", sampler.rows.len()));
-            let c = &config.landmark_policy;
-            let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), stage_seed(opts.seed, Stage::LandmarkPolicy));
-            let mut trainer = p.trainer();
-            let mut rng = Rng::new(stage_seed(opts.seed, Stage::LandmarkPolicy) ^ 3);
-            let mut batch = IqlBatch::default();
-            let every = (c.steps / 50).max(1);
-            for step in 0..c.steps {
-                sampler.fill(dataset, c.batch, &mut rng, &mut batch);
-                let l = p.update(&batch, &batch, &mut trainer);
-                if (step + 1) % every == 0 || step + 1 == c.steps {
-                    obs.progress(Stage::LandmarkPolicy, step + 1, c.steps, &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value));
-                    for (name, v) in [("value_loss", l.value), ("actor_loss", l.actor), ("mean_value", l.mean_value), ("mean_advantage", l.mean_advantage)] {
-                        metrics.row(Stage::LandmarkPolicy, step + 1, name, v)?;
-                    }
-                }
-            }
-            save_stage(dir, Stage::LandmarkPolicy, config, opts.seed, &p.to_bytes(Stage::LandmarkPolicy.name()))?;
-            p
-        }
-    };
+fn planner_stage(run: &Run, tokens: &[u32], landmarks: &Landmarks, rows: &mut Rows) -> Result<Planner, String> {
+    let stage = Stage::Planner;
+    if let Some(bytes) = run.reuse(stage)? {
+        return Planner::from_bytes(&bytes).map_err(|e| format!("{}: {e}", stage.file()));
+    }
+    let config = run.config;
+    let mut seqs: Vec<Vec<u32>> = run.dataset.episodes().into_iter().map(|r| collapse(&tokens[r])).collect();
+    let before = seqs.len();
+    if config.augmentation.enabled {
+        let count = (config.augmentation.factor * before as f64).round() as usize;
+        let (more, report) = stitch(&seqs, &StitchConfig { count, tries: config.augmentation.tries, seed: run.seed(stage) ^ 1 });
+        seqs.extend(more);
+        run.note(stage, &format!("stitching: {} sequences before, {} made, {} failed, {} after", report.before, report.made, report.failed, seqs.len()));
+        rows.add(0, "sequences_before", report.before as f64);
+        rows.add(0, "sequences_after", seqs.len() as f64);
+    } else {
+        run.note(stage, &format!("{before} sequences (no augmentation)"));
+    }
+    let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
+    let mut p = Planner::new(&config.planner, k, run.seed(stage))?;
+    let total = config.planner.steps;
+    p.train(&seqs, run.seed(stage) ^ 2, (total / 50).max(1), |r| {
+        run.progress(stage, r.step, total, &format!("loss {:.3}  next-token accuracy {:.3}", r.loss, r.accuracy));
+        rows.add(r.step, "loss", r.loss);
+        rows.add(r.step, "next_token_accuracy", r.accuracy);
+    })?;
+    run.save(stage, &p.to_bytes())?;
+    Ok(p)
+}
 
-    // 4. Goal policy.
-    let goal_policy = match reuse(Stage::GoalPolicy)? {
-        Some(bytes) => {
-            obs.note(Stage::GoalPolicy, "kept from an earlier run");
-            GoalPolicy::from_bytes(&bytes, Stage::GoalPolicy.name()).map_err(|e| format!("{}: {e}", Stage::GoalPolicy.file()))?
+fn landmark_stage(run: &Run, tokens: &[u32], landmarks: &Landmarks, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPolicy, String> {
+    let stage = Stage::LandmarkPolicy;
+    if let Some(bytes) = run.reuse(stage)? {
+        return GoalPolicy::from_bytes(&bytes, stage.name()).map_err(|e| format!("{}: {e}", stage.file()));
+    }
+    let dataset = run.dataset;
+    let sampler = LandmarkSampler::new(dataset, tokens, landmarks);
+    if sampler.rows.is_empty() {
+        return Err("landmark policy: no dataset step has a later landmark (one landmark only?)".into());
+    }
+    run.note(stage, &format!("{} steps with a next landmark", sampler.rows.len()));
+    let c = &run.config.landmark_policy;
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), run.seed(stage));
+    let mut trainer = p.trainer();
+    let mut rng = Rng::new(run.seed(stage) ^ 3);
+    let mut batch = IqlBatch::default();
+    let every = (c.steps / 50).max(1);
+    for step in 0..c.steps {
+        sampler.fill(dataset, c.batch, &mut rng, &mut batch);
+        let l = p.update(&batch, &batch, &mut trainer);
+        if (step + 1) % every == 0 || step + 1 == c.steps {
+            report_iql(run, stage, step + 1, c.steps, &l, rows);
         }
-        None => {
-            let gc = &config.goal_policy;
-            let c = &gc.iql;
-            let sampler = GoalSampler::new(dataset);
-            let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm, stage_seed(opts.seed, Stage::GoalPolicy));
-            let mut trainer = p.trainer();
-            let mut rng = Rng::new(stage_seed(opts.seed, Stage::GoalPolicy) ^ 4);
-            let (mut vb, mut ab) = (IqlBatch::default(), IqlBatch::default());
-            let every = (c.steps / 50).max(1);
-            for step in 0..c.steps {
-                sampler.fill_value(dataset, c.batch, c.discount, &mut rng, &mut vb);
-                sampler.fill_actor(dataset, c.batch, gc.actor_goal_horizon, &mut rng, &mut ab);
-                let l = p.update(&vb, &ab, &mut trainer);
-                if (step + 1) % every == 0 || step + 1 == c.steps {
-                    obs.progress(Stage::GoalPolicy, step + 1, c.steps, &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value));
-                    for (name, v) in [("value_loss", l.value), ("actor_loss", l.actor), ("mean_value", l.mean_value), ("mean_advantage", l.mean_advantage)] {
-                        metrics.row(Stage::GoalPolicy, step + 1, name, v)?;
-                    }
-                }
-            }
-            save_stage(dir, Stage::GoalPolicy, config, opts.seed, &p.to_bytes(Stage::GoalPolicy.name()))?;
-            p
+    }
+    run.save(stage, &p.to_bytes(stage.name()))?;
+    Ok(p)
+}
+
+fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPolicy, String> {
+    let stage = Stage::GoalPolicy;
+    if let Some(bytes) = run.reuse(stage)? {
+        return GoalPolicy::from_bytes(&bytes, stage.name()).map_err(|e| format!("{}: {e}", stage.file()));
+    }
+    let dataset = run.dataset;
+    let gc = &run.config.goal_policy;
+    let c = &gc.iql;
+    let sampler = GoalSampler::new(dataset);
+    if sampler.starts.is_empty() {
+        return Err("goal policy: the dataset has no transitions".into());
+    }
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), run.seed(stage));
+    let mut trainer = p.trainer();
+    let mut rng = Rng::new(run.seed(stage) ^ 4);
+    let (mut vb, mut ab) = (IqlBatch::default(), IqlBatch::default());
+    let every = (c.steps / 50).max(1);
+    for step in 0..c.steps {
+        sampler.fill_value(dataset, c.batch, c.discount, &mut rng, &mut vb);
+        sampler.fill_actor(dataset, c.batch, gc.actor_goal_horizon, &mut rng, &mut ab);
+        let l = p.update(&vb, &ab, &mut trainer);
+        if (step + 1) % every == 0 || step + 1 == c.steps {
+            report_iql(run, stage, step + 1, c.steps, &l, rows);
         }
-    };
-    Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config: config.agent.clone() })
+    }
+    run.save(stage, &p.to_bytes(stage.name()))?;
+    Ok(p)
+}
+
+fn report_iql(run: &Run, stage: Stage, step: usize, total: usize, l: &crate::iql::IqlLosses, rows: &mut Rows) {
+    run.progress(stage, step, total, &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value));
+    rows.add(step, "value_loss", l.value);
+    rows.add(step, "actor_loss", l.actor);
+    rows.add(step, "mean_value", l.mean_value);
+    rows.add(step, "mean_advantage", l.mean_advantage);
 }
 
 /// Loads a trained agent from the checkpoints in `dir` (its `config.toml` gives the agent's
@@ -391,18 +437,18 @@ pub fn load_agent(dir: &Path) -> Result<Agent, String> {
 }
 
 /// Rows of a dataset with their episode, for relabelling.
-struct Rows {
+struct EpisodeEnds {
     /// For each row, its episode's end (exclusive).
     end: Vec<usize>,
 }
 
-impl Rows {
-    fn new(dataset: &Dataset) -> Rows {
+impl EpisodeEnds {
+    fn new(dataset: &Dataset) -> EpisodeEnds {
         let mut end = vec![0; dataset.len()];
         for r in dataset.episodes() {
             end[r.clone()].iter_mut().for_each(|e| *e = r.end);
         }
-        Rows { end }
+        EpisodeEnds { end }
     }
 }
 
@@ -457,14 +503,14 @@ impl LandmarkSampler {
 
 /// The goal policy's relabelling (see the module comment).
 struct GoalSampler {
-    rows: Rows,
+    rows: EpisodeEnds,
     /// Rows with a next row in their episode.
     starts: Vec<usize>,
 }
 
 impl GoalSampler {
     fn new(dataset: &Dataset) -> GoalSampler {
-        let rows = Rows::new(dataset);
+        let rows = EpisodeEnds::new(dataset);
         let starts = (0..dataset.len()).filter(|&t| t + 1 < rows.end[t]).collect();
         GoalSampler { rows, starts }
     }

@@ -588,6 +588,62 @@ mod tests {
         assert_eq!(g.token([-5.0, 99.0]), 4, "outside: the nearest border cell");
         assert_eq!(g.token([8.0, 4.0]), 7, "the far edge belongs to the last cell");
     }
+
+    /// The VQ-VAE's gradient (straight through the quantisation, stop-gradients in the
+    /// codebook and commitment terms) equals the finite-difference gradient, in f64, of the
+    /// surrogate that has those semantics at the base point:
+    /// recon(dec(e0 + z - z0)) + |z0 - e|^2 + beta |z - e0|^2 + w (pull(z) + push(z)).
+    #[test]
+    fn vq_gradient_matches_finite_differences() {
+        let config = VqConfig { codes: 4, latent: 3, hidden: vec![6], commitment: 0.25, contrastive: 2.0, margin: 3.0, ..Default::default() };
+        let mut rng = Rng::new(11);
+        let mut params = Params::<f64>::new();
+        let net = VqNet::new(&mut params, &config, &mut rng);
+        let b = 3;
+        let batch = VqBatch { x: (0..6 * b).map(|_| rng.uniform(-1.0, 1.0)).collect::<Vec<f64>>(), pairs: b };
+        let mut s = VqScratch::default();
+        params.zero_grad();
+        net.loss_and_grad(&mut params, &batch, &config, &mut s);
+        let analytic = params.grads.clone();
+        let assigned = s.assigned.clone();
+        let (l, n) = (config.latent, 3 * b);
+        let base = params.values.clone();
+        let encode = |v: &[f64]| net.encoder.forward(v, &batch.x, n, &mut MlpCache::default()).to_vec();
+        let z0 = encode(&base);
+        let e0: Vec<f64> = assigned.iter().flat_map(|&j| base[net.codebook + j * l..net.codebook + (j + 1) * l].to_vec()).collect();
+        let surrogate = |v: &[f64]| -> f64 {
+            let z = encode(v);
+            let input: Vec<f64> = (0..l * n).map(|i| e0[i] + z[i] - z0[i]).collect();
+            let xhat = net.decoder.forward(v, &input, n, &mut MlpCache::default()).to_vec();
+            let mut g = vec![0.0; xhat.len()];
+            let mut loss = mse(&xhat, &batch.x, &mut g);
+            for c in 0..n {
+                let j = assigned[c];
+                for d in 0..l {
+                    let e = v[net.codebook + j * l + d];
+                    loss += (z0[c * l + d] - e).powi(2) / n as f64 + config.commitment * (z[c * l + d] - e0[c * l + d]).powi(2) / n as f64;
+                }
+            }
+            for i in 0..b {
+                let (a, p, q) = (i, b + i, 2 * b + i);
+                let pull: f64 = (0..l).map(|d| (z[a * l + d] - z[p * l + d]).powi(2)).sum();
+                let dist: f64 = (0..l).map(|d| (z[a * l + d] - z[q * l + d]).powi(2)).sum::<f64>().sqrt();
+                loss += config.contrastive * (pull + (config.margin - dist).max(0.0).powi(2)) / b as f64;
+            }
+            loss
+        };
+        let mut worst = 0.0f64;
+        for i in 0..base.len() {
+            let h = 1e-6;
+            let (mut up, mut down) = (base.clone(), base.clone());
+            up[i] += h;
+            down[i] -= h;
+            let numeric = (surrogate(&up) - surrogate(&down)) / (2.0 * h);
+            let err = (numeric - analytic[i]).abs() / (numeric.abs() + analytic[i].abs()).max(1e-6);
+            worst = worst.max(err);
+        }
+        assert!(worst < 1e-5, "worst relative error {worst:e}");
+    }
 }
 
 /// The tokenizer a QPHIL agent was trained with.

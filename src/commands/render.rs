@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use qphil::eval::Report;
 use qphil::render::{read_trajectories, Picture};
@@ -28,14 +28,35 @@ pub struct RenderArgs {
     /// (green on success, red on failure).
     #[arg(long)]
     results: Option<PathBuf>,
+    /// A QPHIL tokenizer checkpoint (`tokenizer.safetensors`, or the `qphil train` folder
+    /// holding it): the free space coloured by landmark, centroids as dots.
+    #[arg(long)]
+    tokens: Option<PathBuf>,
+    /// With --results and --tokens: also draw the plans of the first N episodes.
+    #[arg(long, default_value_t = 0)]
+    plans: usize,
 }
 
 pub fn run(a: RenderArgs) -> Result<()> {
-    render(&a.env.spec()?, &a.out, &a.trajectory, a.dataset.as_deref(), a.results.as_deref())
+    let landmarks = match &a.tokens {
+        Some(p) => Some(load_landmarks(p)?),
+        None => None,
+    };
+    render(&a.env.spec()?, &a.out, &a.trajectory, a.dataset.as_deref(), a.results.as_deref(), landmarks.as_ref(), a.plans)
 }
 
-fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<&Path>, results: Option<&Path>) -> Result<()> {
+/// The landmarks of a tokenizer checkpoint file, or of the one in a training folder.
+pub fn load_landmarks(path: &Path) -> Result<learner::quantizer::Landmarks> {
+    let file = if path.is_dir() { path.join("tokenizer.safetensors") } else { path.to_path_buf() };
+    let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+    learner::quantizer::Landmarks::from_bytes(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))
+}
+
+fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<&Path>, results: Option<&Path>, landmarks: Option<&learner::quantizer::Landmarks>, plans: usize) -> Result<()> {
     let mut pic = Picture::of_maze(&spec.maze);
+    if let Some(l) = landmarks {
+        pic.tokens(&spec.maze, l);
+    }
     if let Some(f) = dataset {
         let d = Dataset::read(f)?;
         if let Some(grid) = d.metadata.get("maze_grid").and_then(|g| g.as_str()) {
@@ -58,12 +79,18 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<
         if report.env != spec.name {
             bail!("{} holds episodes of {}, not {}", f.display(), report.env, spec.name);
         }
+        if let Some(l) = landmarks {
+            for (i, e) in report.episodes.iter().filter_map(|e| e.plan.as_ref()).take(plans).enumerate() {
+                pic.plan(l, &e.landmarks, i);
+            }
+        }
         pic.episodes(&report.episodes);
         let successes = report.episodes.iter().filter(|e| e.success).count();
         episodes = format!(", {} episodes ({successes} successes)", report.episodes.len());
     }
     pic.save(out)?;
     let (w, h) = pic.size();
-    println!("wrote {} ({w} x {h} px, {k} trajectories{}{episodes})", out.display(), if dataset.is_some() { ", dataset coverage" } else { "" });
+    let tokens = landmarks.map(|l| format!(", {} landmarks", l.map.used())).unwrap_or_default();
+    println!("wrote {} ({w} x {h} px, {k} trajectories{}{episodes}{tokens})", out.display(), if dataset.is_some() { ", dataset coverage" } else { "" });
     Ok(())
 }

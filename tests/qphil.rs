@@ -1,0 +1,104 @@
+//! QPHIL end to end through the `qphil` binary at CI size: collect a small point-maze
+//! dataset, train the four stages, evaluate over 200 random pairs, resume and rerun
+//! stages, draw the token map, and refuse broken checkpoints.
+
+use std::path::Path;
+use std::process::Command;
+
+fn qphil(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_qphil")).args(args).output().expect("run qphil");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("qphil-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn qphil_learns_pointmaze_medium_at_ci_size() {
+    let dir = temp_dir("e2e");
+    let data = dir.join("pm.npz");
+    let (ok, _, err) = qphil(&["collect", "pointmaze-medium", "--style", "diverse", "--episodes", "100", "--seed", "0", "--out", s(&data)]);
+    assert!(ok, "{err}");
+    let ckpt = dir.join("agent");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/qphil-ci.toml");
+    let t0 = std::time::Instant::now();
+    let (ok, out, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config, "--seed", "0"]);
+    assert!(ok, "{out}\n{err}");
+    eprintln!("trained in {:.0} s", t0.elapsed().as_secs_f64());
+    assert!(out.contains("stitching: 100 sequences before"), "{out}");
+    for f in ["tokenizer.safetensors", "planner.safetensors", "landmark_policy.safetensors", "goal_policy.safetensors", "config.toml", "metrics.csv"] {
+        assert!(ckpt.join(f).exists(), "{f} missing");
+    }
+    let metrics = std::fs::read_to_string(ckpt.join("metrics.csv")).unwrap();
+    for m in ["tokenizer,2000,codes_used", "planner,800,next_token_accuracy", "landmark_policy,6000,value_loss", "goal_policy,4000,actor_loss"] {
+        assert!(metrics.contains(m), "metrics.csv lacks {m}");
+    }
+
+    // 200 random pairs: at least 80% success.
+    let results = dir.join("results.json");
+    let (ok, out, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "200", "--seed", "1", "--out", s(&results)]);
+    assert!(ok, "{out}\n{err}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&results).unwrap()).unwrap();
+    let rate = r["success_rate"].as_f64().unwrap();
+    eprintln!("success {rate}, diagnostics {}", r["diagnostics"]);
+    assert!(rate >= 0.8, "success {rate} over 200 pairs; diagnostics {}", r["diagnostics"]);
+    let e = &r["episodes"][0];
+    for k in ["task_id", "start", "goal", "success", "steps", "final_distance"] {
+        assert!(!e[k].is_null(), "episode field {k}");
+    }
+    assert!(e["plan"]["landmarks"].as_array().is_some_and(|p| !p.is_empty()), "{e}");
+    assert!(r["diagnostics"]["plan_validity"].as_f64().unwrap() > 0.8, "{}", r["diagnostics"]);
+
+    // The same evaluation through two worker processes reaches about the same rate.
+    let via_workers = dir.join("workers.json");
+    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "200", "--seed", "1", "--workers", "2", "--envs-per-worker", "8", "--out", s(&via_workers)]);
+    assert!(ok, "{err}");
+    let w: serde_json::Value = serde_json::from_slice(&std::fs::read(&via_workers).unwrap()).unwrap();
+    assert!((w["success_rate"].as_f64().unwrap() - rate).abs() <= 0.05, "workers {} vs in process {rate}", w["success_rate"]);
+
+    // The token map and the results with plans.
+    let png = dir.join("tokens.png");
+    let (ok, out, err) = qphil(&["render", "pointmaze-medium", "--tokens", s(&ckpt), "--results", s(&results), "--plans", "5", "--out", s(&png)]);
+    assert!(ok && png.exists(), "{out}{err}");
+
+    // --resume keeps every stage; a rerun of one stage needs the earlier ones.
+    let (ok, out, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config, "--resume"]);
+    assert!(ok, "{err}");
+    assert_eq!(out.matches("kept from an earlier run").count(), 4, "{out}");
+    let (ok, _, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config]);
+    assert!(!ok && err.contains("already holds checkpoints"), "{err}");
+
+    // A truncated checkpoint is refused with the file named.
+    let planner = ckpt.join("planner.safetensors");
+    let bytes = std::fs::read(&planner).unwrap();
+    std::fs::write(&planner, &bytes[..bytes.len() - 100]).unwrap();
+    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "5", "--out", s(&dir.join("x.json"))]);
+    assert!(!ok && err.contains("planner.safetensors") && err.contains("truncated"), "{err}");
+    // A checkpoint of another embodiment is refused.
+    std::fs::write(&planner, &bytes).unwrap();
+    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "antmaze-medium", "--pairs", "5", "--out", s(&dir.join("x.json"))]);
+    assert!(!ok && err.contains("trained on 4-d states"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn train_refuses_bad_settings() {
+    let dir = temp_dir("bad");
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[planner]\nstepz = 3\n").unwrap();
+    let (ok, _, err) = qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--config", s(&cfg)]);
+    assert!(!ok && err.contains("stepz"), "{err}");
+    let (ok, _, err) = qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--stage", "plannr"]);
+    assert!(!ok && err.contains("plannr"), "{err}");
+    let (ok, out, _) = qphil(&["train", "qphil", "--dataset", "x", "--out", "y", "--print-config"]);
+    assert!(ok && out.contains("[planner]") && out.contains("contrastive"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
