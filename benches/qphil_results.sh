@@ -26,12 +26,15 @@ for m in $mazes; do
       t1=$(date +%s.%N)
       $q eval --checkpoint "$dir" --env "pointmaze-$m" --pairs 1000 --seed "$s" --out "$dir/results.json" > "$dir.eval.log" 2>&1
       t2=$(date +%s.%N)
-      python3 - "$dir/results.json" "$m" "$aug" "$s" "$t0" "$t1" "$t2" <<'PY'
+      $q eval --checkpoint "$dir" --env "pointmaze-$m" --pairs 1000 --seed "$s" --constrain-plans --out "$dir/results-constrained.json" >> "$dir.eval.log" 2>&1
+      python3 - "$dir/results.json" "$m" "$aug" "$s" "$t0" "$t1" "$t2" "$dir/results-constrained.json" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))
+c = json.load(open(sys.argv[8]))
 m, aug, s, t0, t1, t2 = sys.argv[2], sys.argv[3], int(sys.argv[4]), *map(float, sys.argv[5:8])
 print(json.dumps({"maze": m, "augmentation": aug, "seed": s, "success": r["success_rate"], "ci95": r["success_ci95"],
-                  "train_s": round(t1 - t0, 1), "eval_s": round(t2 - t1, 1), "diagnostics": r["diagnostics"]}), flush=True)
+                  "success_constrained": c["success_rate"], "train_s": round(t1 - t0, 1), "eval_s": round(t2 - t1, 1),
+                  "diagnostics": r["diagnostics"]}), flush=True)
 PY
     done
   done

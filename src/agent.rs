@@ -8,7 +8,7 @@ use std::path::Path;
 use std::sync::{Arc, Mutex};
 
 use ipc_schemas::TaskSpec;
-use learner::agent::{ActScratch, Agent, Episode};
+use learner::agent::{ActScratch, Agent, Episode, Replan};
 use sim_workers::rng::Rng;
 use sim_workers::{EnvSpec, TaskSet};
 
@@ -82,13 +82,20 @@ fn episode_plan(agent: &Agent, e: &Episode) -> Option<EpisodePlan> {
 
 /// `qphil eval --checkpoint DIR`: the agent in `dir` over the tasks of `set`.
 #[allow(clippy::too_many_arguments)]
-pub fn evaluate_checkpoint(spec: Arc<EnvSpec>, dir: &Path, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
-    let agent = Arc::new(learner::qphil::load_agent(dir).map_err(anyhow::Error::msg)?);
+/// `replan` and `constrain_plans` override the folder's agent settings.
+pub fn evaluate_checkpoint(spec: Arc<EnvSpec>, dir: &Path, replan: Option<Replan>, constrain_plans: bool, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
+    let mut agent = learner::qphil::load_agent(dir).map_err(anyhow::Error::msg)?;
+    if let Some(r) = replan {
+        agent.config.replan = r;
+    }
+    agent.config.constrain_plans |= constrain_plans;
+    let agent = Arc::new(agent);
     if agent.goal_policy.obs_dim != spec.obs_dim() || agent.goal_policy.act_dim != spec.act_dim() {
         anyhow::bail!("{} was trained on {}-d states and {}-d actions; {} has {} and {}", dir.display(), agent.goal_policy.obs_dim, agent.goal_policy.act_dim, spec.name, spec.obs_dim(), spec.act_dim());
     }
     let plans: Plans = Arc::default();
-    let name = format!("qphil {}", dir.display());
+    let c = &agent.config;
+    let name = format!("qphil {} (replan {}{})", dir.display(), serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"), if c.constrain_plans { ", constrained plans" } else { "" });
     let finish = |results: &mut [EpisodeResult]| {
         let plans = plans.lock().unwrap();
         for r in results.iter_mut() {

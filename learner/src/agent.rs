@@ -50,6 +50,9 @@ impl std::str::FromStr for Replan {
 #[serde(default, deny_unknown_fields)]
 pub struct AgentConfig {
     pub replan: Replan,
+    /// Graph-constrained planning: each next landmark only among those the dataset steps
+    /// to from the current one (not in the paper; off by default).
+    pub constrain_plans: bool,
 }
 
 /// A trained QPHIL agent.
@@ -97,14 +100,17 @@ impl Agent {
     }
 
     fn plan(&self, starts: &[u32], goals: &[u32], replan: bool, rng: &mut Rng) -> Vec<Plan> {
+        let edges = &self.landmarks.map.edges;
+        let adjacent = |a: u32, b: u32| edges.contains(&(a, b));
+        let allowed: Option<&dyn Fn(u32, u32) -> bool> = if self.config.constrain_plans { Some(&adjacent) } else { None };
         if !replan || self.config.replan != Replan::ShortestOf10 {
-            return self.planner.plan_batch(starts, goals, rng);
+            return self.planner.plan_batch_within(starts, goals, allowed, rng);
         }
         let mut best: Vec<Option<Plan>> = vec![None; starts.len()];
         let mut sampler = self.planner.clone();
         sampler.config.temperature = sampler.config.temperature.max(1.0);
         for _ in 0..10 {
-            for (b, p) in sampler.plan_batch(starts, goals, rng).into_iter().enumerate() {
+            for (b, p) in sampler.plan_batch_within(starts, goals, allowed, rng).into_iter().enumerate() {
                 let better = match &best[b] {
                     None => true,
                     Some(q) => (p.reaches_goal, std::cmp::Reverse(p.landmarks.len())) > (q.reaches_goal, std::cmp::Reverse(q.landmarks.len())),

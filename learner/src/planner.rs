@@ -5,7 +5,8 @@
 //! Vocabulary, for a tokenizer of K tokens: `0..K` are landmarks in a plan, `K..2K` the goal
 //! landmark (token K + g, always the first position), `2K` padding. A training example is a
 //! piece of a sequence, `s[i..=j]`, with goal g = s[j] cut at the first time the piece
-//! reaches g; its input is `[K + g, s[i], ..., s[j - 1]]` and position p predicts `s[i + p]`
+//! reaches g and its loops cut (see below: a trajectory hovering on the border of two
+//! landmarks writes `a b a b ...`, which would teach the planner to loop); its input is `[K + g, s[i], ..., s[j - 1]]` and position p predicts `s[i + p]`
 //! (the first position, the goal, predicts nothing). Generation feeds the goal and the start
 //! landmark and then its own choices (greedy by default, or sampled with a temperature)
 //! until it writes the goal or the plan reaches the context length; loops are then cut
@@ -112,7 +113,7 @@ impl Planner {
                 let j0 = i + 1 + rng.below(far - i);
                 let g = s[j0];
                 let j = (i + 1..=j0).find(|&j| s[j] == g).unwrap();
-                let piece = &s[i..=j];
+                let piece = cut_loops(&s[i..=j]);
                 let (tk, tg) = (&mut tokens[row * c..(row + 1) * c], &mut targets[row * c..(row + 1) * c]);
                 tk.iter_mut().for_each(|t| *t = 2 * k);
                 tg.iter_mut().for_each(|t| *t = None);
@@ -142,6 +143,13 @@ impl Planner {
     /// Plans from each start landmark to its goal landmark, all in one batch through the
     /// key/value cache. `rng` is used only when sampling (temperature above 0).
     pub fn plan_batch(&self, starts: &[u32], goals: &[u32], rng: &mut Rng) -> Vec<Plan> {
+        self.plan_batch_within(starts, goals, None, rng)
+    }
+
+    /// [`Planner::plan_batch`] with each next landmark chosen only among those `allowed`
+    /// after the current one (graph-constrained decoding); a landmark with no allowed
+    /// successor falls back to the unconstrained choice.
+    pub fn plan_batch_within(&self, starts: &[u32], goals: &[u32], allowed: Option<&dyn Fn(u32, u32) -> bool>, rng: &mut Rng) -> Vec<Plan> {
         assert_eq!(starts.len(), goals.len(), "one goal per start");
         let n = starts.len();
         let k = self.landmarks;
@@ -165,7 +173,14 @@ impl Planner {
                     continue;
                 }
                 let col = &logits[b * (2 * k + 1)..b * (2 * k + 1) + k];
-                let next = choose(col, self.config.temperature, rng) as u32;
+                let last = *plans[b].last().unwrap();
+                let next = match allowed {
+                    Some(ok) if (0..k as u32).any(|t| ok(last, t)) => {
+                        let masked: Vec<f32> = col.iter().enumerate().map(|(t, &v)| if ok(last, t as u32) { v } else { f32::NEG_INFINITY }).collect();
+                        choose(&masked, self.config.temperature, rng) as u32
+                    }
+                    _ => choose(col, self.config.temperature, rng) as u32,
+                };
                 plans[b].push(next);
                 feed[b] = next as usize;
                 if next == goals[b] || plans[b].len() >= self.config.context - 1 {

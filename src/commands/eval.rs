@@ -34,6 +34,13 @@ pub struct EvalArgs {
     /// A `qphil train qphil` output folder: evaluate that QPHIL agent.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// With --checkpoint: replanning off the plan: off, 1 (greedy) or 10 (shortest of 10
+    /// samples). Default: the folder's config.toml.
+    #[arg(long, requires = "checkpoint")]
+    replan: Option<learner::agent::Replan>,
+    /// With --checkpoint: plan only along landmark pairs the dataset steps between.
+    #[arg(long, requires = "checkpoint")]
+    constrain_plans: bool,
     /// antmaze-MAZE or pointmaze-MAZE.
     #[arg(long)]
     env: String,
@@ -80,7 +87,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
-    let EvalArgs { policy, checkpoint, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
+    let EvalArgs { policy, checkpoint, replan, constrain_plans, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
 
     let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
     let set = match (pairs, tasks) {
@@ -117,7 +124,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
             eprintln!("{}: {}, QPHIL agent of {}, {}", spec.name, set_name(set), dir.display(), execution.describe());
-            qphil::agent::evaluate_checkpoint(spec, &dir, set, &set_name(set), seed, &execution, previous, true)?
+            qphil::agent::evaluate_checkpoint(spec, &dir, replan, constrain_plans, set, &set_name(set), seed, &execution, previous, true)?
         }
         (Some(PolicyArg::Expert), None) => {
             eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());
