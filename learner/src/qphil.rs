@@ -14,8 +14,10 @@
 //!    `actor_goal_horizon` steps later on the trajectory (`goal_policy.safetensors`).
 //!
 //! Every stage is deterministic given the seed (each stage draws from its own stream).
-//! `--resume` keeps the stages whose checkpoint exists and was trained with the same
-//! settings; a stage can also be rerun alone (the ones before it must exist).
+//! `--resume` keeps the stages whose checkpoint exists and was trained from the same
+//! dataset (by a fingerprint of its contents), seed and stage settings, recorded beside it
+//! in `STAGE.settings.json`; a stage can also be rerun alone (the ones before it must exist).
+//! Resuming is per stage: a stage interrupted part-way starts again.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -177,19 +179,37 @@ impl Metrics {
     }
 }
 
-/// A stage's checkpoint, if it exists and was trained with these settings and seed.
-fn existing(dir: &Path, stage: Stage, config: &QphilConfig, seed: u64) -> Result<Option<Vec<u8>>, String> {
+/// A fingerprint of a dataset's contents (FNV-1a over its observations, actions and
+/// terminals), so that a checkpoint is kept only for the data it was trained on.
+fn fingerprint(dataset: &Dataset) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for v in dataset.observations.iter().chain(&dataset.actions).chain(&dataset.terminals) {
+        for b in v.to_bits().to_le_bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    format!("{h:016x}:{}", dataset.len())
+}
+
+/// What a stage's checkpoint was trained from: dataset, seed and the stage's settings.
+fn stamp(dataset: &Dataset, stage: Stage, config: &QphilConfig, seed: u64) -> serde_json::Value {
+    serde_json::json!({"dataset": fingerprint(dataset), "seed": seed, "settings": stage.settings(config)})
+}
+
+/// A stage's checkpoint, if it exists and was trained from this dataset with these settings
+/// and seed.
+fn existing(dir: &Path, dataset: &Dataset, stage: Stage, config: &QphilConfig, seed: u64) -> Result<Option<Vec<u8>>, String> {
     let path = dir.join(stage.file());
     let Ok(bytes) = std::fs::read(&path) else { return Ok(None) };
-    let stamp = dir.join(format!("{}.settings.json", stage.name()));
-    let want = serde_json::json!({"seed": seed, "settings": stage.settings(config)});
-    let have: Option<serde_json::Value> = std::fs::read(&stamp).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    let stamp_file = dir.join(format!("{}.settings.json", stage.name()));
+    let want = stamp(dataset, stage, config, seed);
+    let have: Option<serde_json::Value> = std::fs::read(&stamp_file).ok().and_then(|b| serde_json::from_slice(&b).ok());
     Ok(if have.as_ref() == Some(&want) { Some(bytes) } else { None })
 }
 
-fn save_stage(dir: &Path, stage: Stage, config: &QphilConfig, seed: u64, bytes: &[u8]) -> Result<(), String> {
+fn save_stage(dir: &Path, dataset: &Dataset, stage: Stage, config: &QphilConfig, seed: u64, bytes: &[u8]) -> Result<(), String> {
     save_atomically(&dir.join(stage.file()), bytes)?;
-    let want = serde_json::json!({"seed": seed, "settings": stage.settings(config)});
+    let want = stamp(dataset, stage, config, seed);
     save_atomically(&dir.join(format!("{}.settings.json", stage.name())), want.to_string().as_bytes())
 }
 
@@ -234,7 +254,7 @@ impl Run<'_> {
             return Ok(None);
         }
         if only.is_some() || self.opts.resume {
-            let found = existing(dir, stage, self.config, self.opts.seed)?;
+            let found = existing(dir, self.dataset, stage, self.config, self.opts.seed)?;
             if found.is_none() && only.is_some_and(|o| o > stage) {
                 return Err(format!("stage {} has no checkpoint trained with these settings in {}: train it first", stage.name(), dir.display()));
             }
@@ -247,7 +267,7 @@ impl Run<'_> {
     }
 
     fn save(&self, stage: Stage, bytes: &[u8]) -> Result<(), String> {
-        save_stage(&self.opts.out, stage, self.config, self.opts.seed, bytes)
+        save_stage(&self.opts.out, self.dataset, stage, self.config, self.opts.seed, bytes)
     }
 }
 
@@ -552,5 +572,96 @@ impl GoalSampler {
             b.rewards.push(-1.0);
             b.masks.push(1.0);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quantizer::Tokenizer;
+
+    /// Two hand-made episodes on a line: x = 0..5 and x = 5..0, actions = +1 / -1.
+    fn line_dataset() -> Dataset {
+        let xs: Vec<f32> = (0..6).map(|x| x as f32).chain((0..6).rev().map(|x| x as f32)).collect();
+        let mut terminals = vec![0.0; 12];
+        terminals[5] = 1.0;
+        terminals[11] = 1.0;
+        Dataset {
+            obs_dim: 2,
+            act_dim: 1,
+            observations: xs.iter().flat_map(|&x| [x, 0.0]).collect(),
+            actions: (0..12).map(|i| if i < 6 { 1.0 } else { -1.0 }).collect(),
+            terminals,
+            goals: vec![0.0; 24],
+            qpos: None,
+            qvel: None,
+            metadata: serde_json::json!({}),
+        }
+    }
+
+    #[test]
+    fn landmark_relabelling_targets_the_next_landmark() {
+        let d = line_dataset();
+        // Three cells over x in [0, 5]: tokens 0 0 1 1 2 2 and 2 2 1 1 0 0.
+        let grid = GridTokenizer { min: [0.0, -1.0], max: [5.0, 1.0], nx: 3, ny: 1 };
+        let tokens = dataset_tokens(&d, &grid);
+        assert_eq!(tokens, vec![0, 0, 1, 1, 2, 2, 2, 2, 1, 1, 0, 0]);
+        let landmarks = Landmarks { map: LandmarkMap::new(&d, &tokens, grid.tokens()), tokenizer: TrainedTokenizer::Grid(grid) };
+        let s = LandmarkSampler::new(&d, &tokens, &landmarks);
+        // Rows with a later landmark and a next row in the episode.
+        assert_eq!(s.rows, vec![0, 1, 2, 3, 6, 7, 8, 9]);
+        assert_eq!(s.targets, vec![1, 1, 2, 2, 1, 1, 0, 0]);
+        // The episode of the goal ends when the next state is inside the target landmark.
+        assert_eq!(s.reached, vec![false, true, false, true, false, true, false, true]);
+        let mut b = IqlBatch::default();
+        s.fill(&d, 64, &mut Rng::new(0), &mut b);
+        for i in 0..64 {
+            let x = b.obs[2 * i];
+            let row = s.rows.iter().position(|&r| d.observation(r)[0] == x && d.actions[r] == b.actions[i]).unwrap();
+            assert_eq!(b.goals[2 * i], landmarks.map.centroids[s.targets[row] as usize][0] as f32, "goal = the target landmark's centroid");
+            assert_eq!(b.masks[i], if s.reached[row] { 0.0 } else { 1.0 });
+            assert_eq!(b.rewards[i], -1.0);
+            assert_eq!(b.next_obs[2 * i], x + b.actions[i], "the next state follows the action");
+        }
+        // Landmark 1's centroid is the mean of x = 2, 3, 3, 2.
+        assert_eq!(landmarks.map.centroids[1], [2.5, 0.0]);
+        assert!(landmarks.map.adjacent(0, 1) && landmarks.map.adjacent(1, 2) && !landmarks.map.adjacent(0, 2));
+    }
+
+    #[test]
+    fn goal_relabelling_follows_hiql() {
+        let d = line_dataset();
+        let s = GoalSampler::new(&d);
+        assert_eq!(s.starts, vec![0, 1, 2, 3, 4, 6, 7, 8, 9, 10], "every row with a next row in its episode");
+        let mut b = IqlBatch::default();
+        let n = 4000;
+        s.fill_value(&d, n, 0.9, &mut Rng::new(1), &mut b);
+        let reached = b.rewards.iter().filter(|&&r| r == 0.0).count() as f64 / n as f64;
+        assert!((0.18..0.30).contains(&reached), "about 20% of value goals are the state itself (plus random hits): {reached}");
+        for i in 0..n {
+            let success = b.rewards[i] == 0.0;
+            assert_eq!(b.masks[i], if success { 0.0 } else { 1.0 });
+            if success {
+                assert_eq!(b.goals[2 * i], b.obs[2 * i], "a reached goal is the state's own position");
+            }
+        }
+        s.fill_actor(&d, n, 2, &mut Rng::new(2), &mut b);
+        for i in 0..n {
+            // Actor goals lie 1..=2 steps ahead on the same trajectory (clamped to its end).
+            let (x, g, a) = (b.obs[2 * i], b.goals[2 * i], b.actions[i]);
+            let ahead = (g - x) * a;
+            assert!((1.0..=2.0).contains(&ahead), "x {x} goal {g} action {a}");
+        }
+    }
+
+    #[test]
+    fn settings_read_from_toml_and_refuse_unknown_keys() {
+        let c = QphilConfig::from_toml("[planner]\nsteps = 5\n[goal_policy.iql]\nbeta = 1.0\n").unwrap();
+        assert_eq!(c.planner.steps, 5);
+        assert_eq!(c.planner.dim, PlannerConfig::default().dim, "missing keys keep their defaults");
+        assert_eq!(c.goal_policy.iql.beta, 1.0);
+        assert_eq!(QphilConfig::from_toml(&c.to_toml()).unwrap(), c, "round trip");
+        let e = QphilConfig::from_toml("[planer]\nsteps = 5\n").unwrap_err();
+        assert!(e.contains("planer"), "{e}");
     }
 }

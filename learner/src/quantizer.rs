@@ -127,7 +127,8 @@ impl LandmarkMap {
             sums[t as usize][1] += p[1];
             counts[t as usize] += 1;
         }
-        let centroids = sums.iter().zip(&counts).map(|(s, &c)| if c > 0 { [s[0] / c as f64, s[1] / c as f64] } else { [f64::NAN; 2] }).collect();
+        // Rounded to f32, as the checkpoint stores them, so a loaded map equals this one.
+        let centroids = sums.iter().zip(&counts).map(|(s, &c)| if c > 0 { [(s[0] / c as f64) as f32 as f64, (s[1] / c as f64) as f32 as f64] } else { [f64::NAN; 2] }).collect();
         let mut edges = BTreeSet::new();
         for range in dataset.episodes() {
             for w in tokens[range].windows(2) {

@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use qphil::eval::Execution;
 use qphil::render::Picture;
+use learner::qphil::{QphilConfig, TrainOptions};
 use serde_json::json;
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::{EnvSpec, TaskSet};
@@ -29,13 +30,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
 }
 
 /// The small default job, on the medium maze: collect a point-mass dataset with the noisy
-/// expert and draw its coverage, then evaluate the noise-free expert over 1,000 random pairs
-/// (point mass) and OGBench's 5 tasks (ant) through two simulator worker processes, writing
-/// results and pictures.
+/// expert, train QPHIL on it, evaluate the agent and the noise-free expert over the same
+/// 1,000 random pairs through two simulator worker processes, and draw the token map and
+/// the results; the ant expert on OGBench's 5 tasks shows the ant through the same runtime.
 fn demo(out: &Path, seed: u64) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let t0 = std::time::Instant::now();
-    let point = EnvSpec::parse("pointmaze-medium", None, None).map_err(anyhow::Error::msg)?;
+    let env = "pointmaze-medium";
+    let point = EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?;
     let cfg = CollectConfig { style: Style::Diverse, episodes: 100, steps: 1001, noise: 0.2, seed };
     let data = collect(&point, &cfg, default_jobs(), &|_, _| {}).map_err(anyhow::Error::msg)?;
     let npz = out.join("pointmaze-medium-diverse.npz");
@@ -46,24 +48,60 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     pic.save(&coverage)?;
     println!("collected {} transitions ({} episodes, noise 0.2) into {}; coverage in {}", data.len(), cfg.episodes, npz.display(), coverage.display());
 
-    let mut summary = vec![json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string()})];
-    for (env, set) in [("pointmaze-medium", TaskSet::Random { count: 1000 }), ("antmaze-medium", TaskSet::Ogbench { episodes: 2 })] {
-        let spec = Arc::new(EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?);
-        // Through the runtime: two simulator worker processes of 16 envs.
-        let execution = Execution::workers(2, 16, sim_workers::worker::env_args(env, None, None), Duration::from_secs(30), runtime::rollout::default_spin(2))?;
-        let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &execution, None, false)?;
+    // QPHIL with its default settings.
+    let agent_dir = out.join("qphil-pointmaze-medium");
+    let config = QphilConfig::default();
+    let opts = TrainOptions { out: agent_dir.clone(), seed, resume: true, only: None };
+    let t_train = std::time::Instant::now();
+    learner::qphil::train(&data, &config, &opts, &mut super::train::Console::default()).map_err(anyhow::Error::msg)?;
+    let train_s = t_train.elapsed().as_secs_f64();
+    println!("trained QPHIL in {train_s:.0} s into {}", agent_dir.display());
+    let landmarks = super::render::load_landmarks(&agent_dir)?;
+    let mut pic = Picture::of_maze(&point.maze);
+    pic.tokens(&point.maze, &landmarks);
+    let token_png = out.join("pointmaze-medium-tokens.png");
+    pic.save(&token_png)?;
+
+    let mut summary = vec![json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string(), "tokens": token_png.display().to_string(), "train_seconds": train_s})];
+    let spec = Arc::new(point.clone());
+    let set = TaskSet::Random { count: 1000 };
+    let workers = || Execution::workers(2, 16, sim_workers::worker::env_args(env, None, None), Duration::from_secs(30), runtime::rollout::default_spin(2));
+    let qphil_report = qphil::agent::evaluate_checkpoint(spec.clone(), &agent_dir, None, false, set, &set_name(set), seed, &workers()?, None, false)?;
+    let expert_report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &workers()?, None, false)?;
+    for (name, report) in [("qphil", &qphil_report), ("expert", &expert_report)] {
         if !report.complete {
             bail!("interrupted");
         }
-        let json_path = out.join(format!("{env}-expert.json"));
+        let json_path = out.join(format!("{env}-{name}.json"));
         report.save(&json_path)?;
         let mut pic = Picture::of_maze(&spec.maze);
+        if name == "qphil" {
+            pic.tokens(&spec.maze, &landmarks);
+        }
         pic.episodes(&report.episodes);
-        let png = out.join(format!("{env}-expert.png"));
+        let png = out.join(format!("{env}-{name}.png"));
         pic.save(&png)?;
-        println!("{}; {} and {}", report.summary(), json_path.display(), png.display());
-        summary.push(json!({"env": env, "tasks": report.tasks, "success_rate": report.success_rate, "results": json_path.display().to_string(), "picture": png.display().to_string()}));
+        println!("{name}: {}; {} and {}", report.summary(), json_path.display(), png.display());
+        summary.push(json!({"env": env, "policy": name, "tasks": report.tasks, "success_rate": report.success_rate, "success_ci95": report.success_ci95, "diagnostics": report.diagnostics, "results": json_path.display().to_string(), "picture": png.display().to_string()}));
     }
+
+    let ant = "antmaze-medium";
+    let spec = Arc::new(EnvSpec::parse(ant, None, None).map_err(anyhow::Error::msg)?);
+    let set = TaskSet::Ogbench { episodes: 2 };
+    let execution = Execution::workers(2, 16, sim_workers::worker::env_args(ant, None, None), Duration::from_secs(30), runtime::rollout::default_spin(2))?;
+    let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &execution, None, false)?;
+    if !report.complete {
+        bail!("interrupted");
+    }
+    let json_path = out.join(format!("{ant}-expert.json"));
+    report.save(&json_path)?;
+    let mut pic = Picture::of_maze(&spec.maze);
+    pic.episodes(&report.episodes);
+    let png = out.join(format!("{ant}-expert.png"));
+    pic.save(&png)?;
+    println!("expert: {}; {} and {}", report.summary(), json_path.display(), png.display());
+    summary.push(json!({"env": ant, "policy": "expert", "tasks": report.tasks, "success_rate": report.success_rate, "results": json_path.display().to_string(), "picture": png.display().to_string()}));
+
     let path = out.join("summary.json");
     qphil::write_atomically(&path, |w| Ok(serde_json::to_writer_pretty(w, &summary)?))?;
     println!("wrote {} ({:.0} s in all)", path.display(), t0.elapsed().as_secs_f64());

@@ -48,7 +48,8 @@ pub fn run(c: TrainCommand) -> Result<()> {
 }
 
 /// Progress bars per stage on stderr, notes on stdout.
-struct Console {
+#[derive(Default)]
+pub struct Console {
     lines: HashMap<Stage, ProgressLine>,
 }
 
@@ -82,7 +83,7 @@ fn train_qphil(a: QphilArgs) -> Result<()> {
     println!("{}: {} transitions, {} episodes, {}-d states, {}-d actions", a.dataset.display(), dataset.len(), dataset.episodes().len(), dataset.obs_dim, dataset.act_dim);
     let t0 = std::time::Instant::now();
     let opts = TrainOptions { out: a.out.clone(), seed: a.seed, resume: a.resume, only };
-    learner::qphil::train(&dataset, &config, &opts, &mut Console { lines: HashMap::new() }).map_err(anyhow::Error::msg)?;
+    learner::qphil::train(&dataset, &config, &opts, &mut Console::default()).map_err(anyhow::Error::msg)?;
     println!("trained in {:.0} s; checkpoints, config.toml and metrics.csv in {}", t0.elapsed().as_secs_f64(), a.out.display());
     Ok(())
 }
