@@ -25,7 +25,7 @@ fn s(p: &Path) -> &str {
 fn qphil_learns_pointmaze_medium_at_ci_size() {
     let dir = temp_dir("e2e");
     let data = dir.join("pm.npz");
-    let (ok, _, err) = qphil(&["collect", "pointmaze-medium", "--style", "diverse", "--episodes", "100", "--seed", "0", "--out", s(&data)]);
+    let (ok, _, err) = qphil(&["collect", "pointmaze-medium", "--style", "diverse", "--episodes", "300", "--seed", "0", "--out", s(&data)]);
     assert!(ok, "{err}");
     let ckpt = dir.join("agent");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/qphil-ci.toml");
@@ -33,7 +33,7 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     let (ok, out, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config, "--seed", "0"]);
     assert!(ok, "{out}\n{err}");
     eprintln!("trained in {:.0} s", t0.elapsed().as_secs_f64());
-    assert!(out.contains("stitching: 100 sequences before"), "{out}");
+    assert!(out.contains("stitching: 300 sequences before"), "{out}");
     for f in ["tokenizer.safetensors", "planner.safetensors", "landmark_policy.safetensors", "goal_policy.safetensors", "config.toml", "metrics.csv"] {
         assert!(ckpt.join(f).exists(), "{f} missing");
     }

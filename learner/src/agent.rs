@@ -103,14 +103,13 @@ impl Agent {
         let edges = &self.landmarks.map.edges;
         let adjacent = |a: u32, b: u32| edges.contains(&(a, b));
         let allowed: Option<&dyn Fn(u32, u32) -> bool> = if self.config.constrain_plans { Some(&adjacent) } else { None };
+        let temperature = self.planner.config.temperature;
         if !replan || self.config.replan != Replan::ShortestOf10 {
-            return self.planner.plan_batch_within(starts, goals, allowed, rng);
+            return self.planner.plan_batch_within(starts, goals, allowed, temperature, rng);
         }
         let mut best: Vec<Option<Plan>> = vec![None; starts.len()];
-        let mut sampler = self.planner.clone();
-        sampler.config.temperature = sampler.config.temperature.max(1.0);
         for _ in 0..10 {
-            for (b, p) in sampler.plan_batch_within(starts, goals, allowed, rng).into_iter().enumerate() {
+            for (b, p) in self.planner.plan_batch_within(starts, goals, allowed, temperature.max(1.0), rng).into_iter().enumerate() {
                 let better = match &best[b] {
                     None => true,
                     Some(q) => (p.reaches_goal, std::cmp::Reverse(p.landmarks.len())) > (q.reaches_goal, std::cmp::Reverse(q.landmarks.len())),

@@ -143,13 +143,13 @@ impl Planner {
     /// Plans from each start landmark to its goal landmark, all in one batch through the
     /// key/value cache. `rng` is used only when sampling (temperature above 0).
     pub fn plan_batch(&self, starts: &[u32], goals: &[u32], rng: &mut Rng) -> Vec<Plan> {
-        self.plan_batch_within(starts, goals, None, rng)
+        self.plan_batch_within(starts, goals, None, self.config.temperature, rng)
     }
 
-    /// [`Planner::plan_batch`] with each next landmark chosen only among those `allowed`
-    /// after the current one (graph-constrained decoding); a landmark with no allowed
-    /// successor falls back to the unconstrained choice.
-    pub fn plan_batch_within(&self, starts: &[u32], goals: &[u32], allowed: Option<&dyn Fn(u32, u32) -> bool>, rng: &mut Rng) -> Vec<Plan> {
+    /// [`Planner::plan_batch`] at `temperature` (0: greedy), with each next landmark chosen
+    /// only among those `allowed` after the current one when given (graph-constrained
+    /// decoding; a landmark with no allowed successor falls back to the unconstrained choice).
+    pub fn plan_batch_within(&self, starts: &[u32], goals: &[u32], allowed: Option<&dyn Fn(u32, u32) -> bool>, temperature: f64, rng: &mut Rng) -> Vec<Plan> {
         assert_eq!(starts.len(), goals.len(), "one goal per start");
         let n = starts.len();
         let k = self.landmarks;
@@ -177,9 +177,9 @@ impl Planner {
                 let next = match allowed {
                     Some(ok) if (0..k as u32).any(|t| ok(last, t)) => {
                         let masked: Vec<f32> = col.iter().enumerate().map(|(t, &v)| if ok(last, t as u32) { v } else { f32::NEG_INFINITY }).collect();
-                        choose(&masked, self.config.temperature, rng) as u32
+                        choose(&masked, temperature, rng) as u32
                     }
-                    _ => choose(col, self.config.temperature, rng) as u32,
+                    _ => choose(col, temperature, rng) as u32,
                 };
                 plans[b].push(next);
                 feed[b] = next as usize;
