@@ -82,20 +82,23 @@ fn episode_plan(agent: &Agent, e: &Episode) -> Option<EpisodePlan> {
 
 /// `qphil eval --checkpoint DIR`: the agent in `dir` over the tasks of `set`.
 #[allow(clippy::too_many_arguments)]
-/// `replan` and `constrain_plans` override the folder's agent settings.
-pub fn evaluate_checkpoint(spec: Arc<EnvSpec>, dir: &Path, replan: Option<Replan>, constrain_plans: bool, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
+/// `replan`, `constrain_plans` and `keep_goal_policy` override the folder's agent settings.
+pub fn evaluate_checkpoint(spec: Arc<EnvSpec>, dir: &Path, replan: Option<Replan>, constrain_plans: bool, keep_goal_policy: Option<bool>, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
     let mut agent = learner::qphil::load_agent(dir).map_err(anyhow::Error::msg)?;
     if let Some(r) = replan {
         agent.config.replan = r;
     }
     agent.config.constrain_plans |= constrain_plans;
+    if let Some(k) = keep_goal_policy {
+        agent.config.keep_goal_policy = k;
+    }
     let agent = Arc::new(agent);
     if agent.goal_policy.obs_dim != spec.obs_dim() || agent.goal_policy.act_dim != spec.act_dim() {
         anyhow::bail!("{} was trained on {}-d states and {}-d actions; {} has {} and {}", dir.display(), agent.goal_policy.obs_dim, agent.goal_policy.act_dim, spec.name, spec.obs_dim(), spec.act_dim());
     }
     let plans: Plans = Arc::default();
     let c = &agent.config;
-    let name = format!("qphil {} (replan {}{})", dir.display(), serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"), if c.constrain_plans { ", constrained plans" } else { "" });
+    let name = format!("qphil {} (replan {}{})", dir.display(), serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"), if c.constrain_plans { ", constrained plans" } else { "" }) + if c.keep_goal_policy { "" } else { ", goal policy not kept" };
     let finish = |results: &mut [EpisodeResult]| {
         let plans = plans.lock().unwrap();
         for r in results.iter_mut() {

@@ -46,13 +46,23 @@ impl std::str::FromStr for Replan {
 }
 
 /// Settings of the agent at run time.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AgentConfig {
     pub replan: Replan,
     /// Graph-constrained planning: each next landmark only among those the dataset steps
     /// to from the current one (not in the paper; off by default).
     pub constrain_plans: bool,
+    /// Once inside the goal's landmark, keep the goal policy even if the agent drifts out
+    /// of it (otherwise the landmark policy pulls it back toward the landmark's centroid);
+    /// on by default (measured in RESULTS.md).
+    pub keep_goal_policy: bool,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        AgentConfig { replan: Replan::Off, constrain_plans: false, keep_goal_policy: true }
+    }
 }
 
 /// A trained QPHIL agent.
@@ -163,7 +173,7 @@ impl Agent {
         for i in (0..n).filter(|&i| running[i]) {
             let e = &mut episodes[i];
             let tok = s.tokens[i];
-            if tok == e.goal_token {
+            if tok == e.goal_token || (e.in_goal_landmark && self.config.keep_goal_policy) {
                 if !e.in_goal_landmark {
                     e.in_goal_landmark = true;
                     e.reached += 1;

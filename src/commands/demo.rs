@@ -66,7 +66,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let spec = Arc::new(point.clone());
     let set = TaskSet::Random { count: 1000 };
     let workers = || Execution::workers(2, 16, sim_workers::worker::env_args(env, None, None), Duration::from_secs(30), runtime::rollout::default_spin(2));
-    let qphil_report = qphil::agent::evaluate_checkpoint(spec.clone(), &agent_dir, None, false, set, &set_name(set), seed, &workers()?, None, false)?;
+    let qphil_report = qphil::agent::evaluate_checkpoint(spec.clone(), &agent_dir, None, false, None, set, &set_name(set), seed, &workers()?, None, false)?;
     let expert_report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &workers()?, None, false)?;
     for (name, report) in [("qphil", &qphil_report), ("expert", &expert_report)] {
         if !report.complete {

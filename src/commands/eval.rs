@@ -41,6 +41,11 @@ pub struct EvalArgs {
     /// With --checkpoint: plan only along landmark pairs the dataset steps between.
     #[arg(long, requires = "checkpoint")]
     constrain_plans: bool,
+    /// With --checkpoint: once inside the goal's landmark, keep the goal policy (true) or
+    /// let the landmark policy take over when the agent drifts out of it (false). Default:
+    /// the folder's config.toml (true unless set).
+    #[arg(long, requires = "checkpoint")]
+    keep_goal_policy: Option<bool>,
     /// antmaze-MAZE or pointmaze-MAZE.
     #[arg(long)]
     env: String,
@@ -87,7 +92,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
-    let EvalArgs { policy, checkpoint, replan, constrain_plans, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
+    let EvalArgs { policy, checkpoint, replan, constrain_plans, keep_goal_policy, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
 
     let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
     let set = match (pairs, tasks) {
@@ -124,7 +129,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
             eprintln!("{}: {}, QPHIL agent of {}, {}", spec.name, set_name(set), dir.display(), execution.describe());
-            qphil::agent::evaluate_checkpoint(spec, &dir, replan, constrain_plans, set, &set_name(set), seed, &execution, previous, true)?
+            qphil::agent::evaluate_checkpoint(spec, &dir, replan, constrain_plans, keep_goal_policy, set, &set_name(set), seed, &execution, previous, true)?
         }
         (Some(PolicyArg::Expert), None) => {
             eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());
