@@ -98,7 +98,7 @@ pub fn evaluate_checkpoint(spec: Arc<EnvSpec>, dir: &Path, replan: Option<Replan
     }
     let plans: Plans = Arc::default();
     let c = &agent.config;
-    let name = format!("qphil {} (replan {}{})", dir.display(), serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"), if c.constrain_plans { ", constrained plans" } else { "" }) + if c.keep_goal_policy { "" } else { ", goal policy not kept" };
+    let name = format!("qphil {} (replan {}{})", dir.display(), serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"), if c.constrain_plans { ", constrained plans" } else { "" }) + if c.keep_goal_policy { ", goal policy kept" } else { "" };
     let finish = |results: &mut [EpisodeResult]| {
         let plans = plans.lock().unwrap();
         for r in results.iter_mut() {

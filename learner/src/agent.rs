@@ -54,14 +54,15 @@ pub struct AgentConfig {
     /// to from the current one (not in the paper; off by default).
     pub constrain_plans: bool,
     /// Once inside the goal's landmark, keep the goal policy even if the agent drifts out
-    /// of it (otherwise the landmark policy pulls it back toward the landmark's centroid);
-    /// on by default (measured in RESULTS.md).
+    /// of it (otherwise the landmark policy pulls it back toward the landmark's centroid).
+    /// Off by default: it helped the point mass on 12 of 14 checkpoints and cost the ant
+    /// 10 points (RESULTS.md).
     pub keep_goal_policy: bool,
 }
 
 impl Default for AgentConfig {
     fn default() -> Self {
-        AgentConfig { replan: Replan::Off, constrain_plans: false, keep_goal_policy: true }
+        AgentConfig { replan: Replan::Off, constrain_plans: false, keep_goal_policy: false }
     }
 }
 

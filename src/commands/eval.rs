@@ -43,7 +43,7 @@ pub struct EvalArgs {
     constrain_plans: bool,
     /// With --checkpoint: once inside the goal's landmark, keep the goal policy (true) or
     /// let the landmark policy take over when the agent drifts out of it (false). Default:
-    /// the folder's config.toml (true unless set).
+    /// the folder's config.toml (false unless set).
     #[arg(long, requires = "checkpoint")]
     keep_goal_policy: Option<bool>,
     /// antmaze-MAZE or pointmaze-MAZE.
