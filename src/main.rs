@@ -18,8 +18,9 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// The small built-in default job on the medium maze: a point-mass dataset from the noisy
-    /// expert with its coverage map, and the expert evaluated on point mass and ant through
-    /// two simulator worker processes.
+    /// expert, QPHIL trained on it, the agent and the expert evaluated over 1,000 random
+    /// pairs through two simulator worker processes, token and results maps; the ant expert
+    /// on OGBench's tasks.
     Demo(demo::DemoArgs),
     /// List the built-in mazes.
     Mazes(info::MazesArgs),
