@@ -74,7 +74,7 @@ fn episode_plan(agent: &Agent, e: &Episode) -> Option<EpisodePlan> {
         landmarks: plan.landmarks.clone(),
         valid: agent.landmarks.map.plan_is_valid(&plan.landmarks),
         reaches_goal: plan.reaches_goal,
-        landmarks_reached: e.reached,
+        landmarks_reached: e.reached.clone(),
         replans: e.replans,
         ended_in_goal_landmark: false,
     })

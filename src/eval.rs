@@ -44,8 +44,8 @@ pub struct EpisodePlan {
     pub landmarks: Vec<u32>,
     pub valid: bool,
     pub reaches_goal: bool,
-    /// Plan landmarks reached after the start's, the goal's landmark included.
-    pub landmarks_reached: usize,
+    /// The plan landmarks reached after the start's, in order, the goal's included.
+    pub landmarks_reached: Vec<u32>,
     pub replans: u32,
     /// The episode ended inside the goal's landmark.
     pub ended_in_goal_landmark: bool,
@@ -373,7 +373,7 @@ impl Diagnostics {
         Some(Diagnostics {
             plan_validity: share(&|p| p.valid),
             plans_reaching_goal: share(&|p| p.reaches_goal),
-            landmark_reaching: planned.iter().map(|(_, p)| if p.landmarks.len() > 1 { (p.landmarks_reached as f64 / (p.landmarks.len() - 1) as f64).min(1.0) } else { 1.0 }).sum::<f64>() / n,
+            landmark_reaching: planned.iter().map(|(_, p)| if p.landmarks.len() > 1 { (p.landmarks_reached.len() as f64 / (p.landmarks.len() - 1) as f64).min(1.0) } else { 1.0 }).sum::<f64>() / n,
             mean_plan_length: planned.iter().map(|(_, p)| p.landmarks.len() as f64).sum::<f64>() / n,
             failures: failed.len(),
             failures_in_goal_landmark: in_goal,

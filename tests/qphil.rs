@@ -55,6 +55,7 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
         assert!(!e[k].is_null(), "episode field {k}");
     }
     assert!(e["plan"]["landmarks"].as_array().is_some_and(|p| !p.is_empty()), "{e}");
+    assert!(e["plan"]["landmarks_reached"].is_array(), "the landmarks reached, in order: {e}");
     assert!(r["diagnostics"]["plan_validity"].as_f64().unwrap() > 0.8, "{}", r["diagnostics"]);
 
     // The same evaluation through two worker processes reaches about the same rate.

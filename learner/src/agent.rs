@@ -84,8 +84,8 @@ pub struct Episode {
     pub plan: Option<Plan>,
     /// Index in the plan of the last landmark reached.
     pub at: usize,
-    /// Distinct plan landmarks reached after the start's (the goal's included).
-    pub reached: usize,
+    /// The plan landmarks reached after the start's, in order (the goal's included).
+    pub reached: Vec<u32>,
     pub replans: u32,
     /// Whether the agent has been inside the goal's landmark.
     pub in_goal_landmark: bool,
@@ -107,7 +107,7 @@ pub struct ActScratch {
 impl Agent {
     /// A new episode toward `goal`.
     pub fn begin(&self, goal: [f64; 2]) -> Episode {
-        Episode { goal: [goal[0] as f32, goal[1] as f32], goal_token: self.landmarks.tokenizer.token(goal), plan: None, at: 0, reached: 0, replans: 0, in_goal_landmark: false }
+        Episode { goal: [goal[0] as f32, goal[1] as f32], goal_token: self.landmarks.tokenizer.token(goal), plan: None, at: 0, reached: Vec::new(), replans: 0, in_goal_landmark: false }
     }
 
     fn plan(&self, starts: &[u32], goals: &[u32], replan: bool, rng: &mut Rng) -> Vec<Plan> {
@@ -177,7 +177,7 @@ impl Agent {
             if tok == e.goal_token || (e.in_goal_landmark && self.config.keep_goal_policy) {
                 if !e.in_goal_landmark {
                     e.in_goal_landmark = true;
-                    e.reached += 1;
+                    e.reached.push(e.goal_token);
                 }
                 goal_rows.push(i);
                 continue;
@@ -185,7 +185,7 @@ impl Agent {
             let plan = e.plan.as_ref().unwrap();
             if let Some(p) = plan.landmarks[e.at + 1..].iter().position(|&t| t == tok) {
                 e.at += 1 + p;
-                e.reached += 1;
+                e.reached.push(tok);
             }
             let target = plan.landmarks.get(e.at + 1).copied().unwrap_or(e.goal_token);
             match self.landmarks.centroid(target) {
