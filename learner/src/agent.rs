@@ -96,7 +96,9 @@ pub struct Episode {
 pub struct ActScratch {
     xy: Vec<[f64; 2]>,
     tokens: Vec<u32>,
-    rows: Vec<usize>,
+    /// Rows for each policy this call, with the goal position each is sent to.
+    landmark_rows: Vec<(usize, [f32; 2])>,
+    goal_rows: Vec<(usize, [f32; 2])>,
     obs: Vec<f32>,
     goals: Vec<f32>,
     out: Vec<f32>,
@@ -168,9 +170,8 @@ impl Agent {
             }
         }
         // Advance along the plans; pick each row's policy and goal.
-        let mut landmark_rows = Vec::new();
-        let mut goal_rows = Vec::new();
-        let mut targets = Vec::new();
+        s.landmark_rows.clear();
+        s.goal_rows.clear();
         for i in (0..n).filter(|&i| running[i]) {
             let e = &mut episodes[i];
             let tok = s.tokens[i];
@@ -179,7 +180,7 @@ impl Agent {
                     e.in_goal_landmark = true;
                     e.reached.push(e.goal_token);
                 }
-                goal_rows.push(i);
+                s.goal_rows.push((i, e.goal));
                 continue;
             }
             let plan = e.plan.as_ref().unwrap();
@@ -189,31 +190,26 @@ impl Agent {
             }
             let target = plan.landmarks.get(e.at + 1).copied().unwrap_or(e.goal_token);
             match self.landmarks.centroid(target) {
-                Some(c) => {
-                    landmark_rows.push(i);
-                    targets.push(c);
-                }
+                Some(c) => s.landmark_rows.push((i, [c[0] as f32, c[1] as f32])),
                 // A landmark no data fell in has no centroid: aim at the goal itself.
-                None => goal_rows.push(i),
+                None => s.goal_rows.push((i, e.goal)),
             }
         }
-        for (rows, policy, landmark) in [(&landmark_rows, &self.landmark_policy, true), (&goal_rows, &self.goal_policy, false)] {
+        let ActScratch { landmark_rows, goal_rows, obs: rows_obs, goals, out, input, cache, .. } = s;
+        for (rows, policy) in [(&*landmark_rows, &self.landmark_policy), (&*goal_rows, &self.goal_policy)] {
             if rows.is_empty() {
                 continue;
             }
-            s.rows.clear();
-            s.rows.extend_from_slice(rows);
-            s.obs.clear();
-            s.goals.clear();
-            for (k, &i) in s.rows.iter().enumerate() {
-                s.obs.extend_from_slice(&obs[i * od..(i + 1) * od]);
-                let g = if landmark { [targets[k][0] as f32, targets[k][1] as f32] } else { episodes[i].goal };
-                s.goals.extend_from_slice(&g);
+            rows_obs.clear();
+            goals.clear();
+            for &(i, g) in rows {
+                rows_obs.extend_from_slice(&obs[i * od..(i + 1) * od]);
+                goals.extend_from_slice(&g);
             }
-            s.out.resize(s.rows.len() * ad, 0.0);
-            policy.act(&s.obs, &s.goals, &mut s.input, &mut s.cache, &mut s.out);
-            for (k, &i) in s.rows.iter().enumerate() {
-                actions[i * ad..(i + 1) * ad].copy_from_slice(&s.out[k * ad..(k + 1) * ad]);
+            out.resize(rows.len() * ad, 0.0);
+            policy.act(rows_obs, goals, input, cache, out);
+            for (k, &(i, _)) in rows.iter().enumerate() {
+                actions[i * ad..(i + 1) * ad].copy_from_slice(&out[k * ad..(k + 1) * ad]);
             }
         }
     }

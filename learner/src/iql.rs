@@ -107,6 +107,11 @@ pub struct GoalPolicy {
     actor_params: Params<f32>,
 }
 
+/// Each ensemble member's output on `x` (`[inputs x n]`), copied out of the caches.
+fn members(value: &Ensemble, params: &Params<f32>, x: &[f32], n: usize, caches: &mut Vec<MlpCache<f32>>) -> Vec<Vec<f32>> {
+    value.forward(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
+}
+
 /// Training state of one [`GoalPolicy`]: its two optimisers and the buffers kept between
 /// steps.
 pub struct IqlTrainer {
@@ -164,10 +169,9 @@ impl GoalPolicy {
         let n = batch.rewards.len();
         self.input(&batch.obs, &batch.goals, &mut s.x);
         self.input(&batch.next_obs, &batch.goals, &mut s.x_next);
-        let tn: Vec<Vec<f32>> = self.value.forward(&self.target_params.values, &s.x_next, n, &mut s.t_next).into_iter().map(|v| v.to_vec()).collect();
-        let tc: Vec<Vec<f32>> = self.value.forward(&self.target_params.values, &s.x, n, &mut s.t).into_iter().map(|v| v.to_vec()).collect();
-        let vn: Vec<Vec<f32>> = self.value.forward(&self.value_params.values, &s.x_next, n, &mut s.v_next).into_iter().map(|v| v.to_vec()).collect();
-        let vc: Vec<Vec<f32>> = self.value.forward(&self.value_params.values, &s.x, n, &mut s.v).into_iter().map(|v| v.to_vec()).collect();
+        let tn = members(&self.value, &self.target_params, &s.x_next, n, &mut s.t_next);
+        let tc = members(&self.value, &self.target_params, &s.x, n, &mut s.t);
+        let vc = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
         let gamma = c.discount as f32;
         let mut adv = vec![0.0f32; n];
         for b in 0..n {
@@ -189,16 +193,16 @@ impl GoalPolicy {
             let Params { values, grads } = &mut self.value_params;
             self.value.backward_member(k, values, grads, &s.x, n, &mut s.v, &s.dv);
         }
-        // Actor: advantage-weighted regression with the online value.
-        let (vc, vn) = if std::ptr::eq(batch, actor_batch) {
-            (vc, vn)
+        // Actor: advantage-weighted regression with the online value (the value step above
+        // changed only gradients, so these are the values before the update).
+        let vc = if std::ptr::eq(batch, actor_batch) {
+            vc
         } else {
             self.input(&actor_batch.obs, &actor_batch.goals, &mut s.x);
             self.input(&actor_batch.next_obs, &actor_batch.goals, &mut s.x_next);
-            let vn: Vec<Vec<f32>> = self.value.forward(&self.value_params.values, &s.x_next, n, &mut s.v_next).into_iter().map(|v| v.to_vec()).collect();
-            let vc: Vec<Vec<f32>> = self.value.forward(&self.value_params.values, &s.x, n, &mut s.v).into_iter().map(|v| v.to_vec()).collect();
-            (vc, vn)
+            members(&self.value, &self.value_params, &s.x, n, &mut s.v)
         };
+        let vn = members(&self.value, &self.value_params, &s.x_next, n, &mut s.v_next);
         assert_eq!(actor_batch.rewards.len(), n, "the actor batch has the value batch's size");
         s.weights.resize(n, 0.0);
         let mut mean_adv = 0.0f64;
@@ -258,8 +262,7 @@ impl GoalPolicy {
         let n = goals.len() / 2;
         let mut x = Vec::new();
         self.input(obs, goals, &mut x);
-        let mut caches = Vec::new();
-        let v = self.value.forward(&self.value_params.values, &x, n, &mut caches);
+        let v = members(&self.value, &self.value_params, &x, n, &mut Vec::new());
         (0..n).map(|b| 0.5 * (v[0][b] + v[1][b])).collect()
     }
 

@@ -29,7 +29,7 @@ use sim_workers::rng::Rng;
 use crate::agent::{Agent, AgentConfig};
 use crate::iql::{GoalPolicy, IqlBatch, IqlConfig, Standardizer};
 use crate::planner::{Planner, PlannerConfig};
-use crate::quantizer::{dataset_tokens, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer};
+use crate::quantizer::{dataset_tokens, Episodes, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer};
 use crate::sequences::{collapse, landmark_targets, stitch, StitchConfig};
 
 /// Which tokenizer, and its settings.
@@ -456,22 +456,6 @@ pub fn load_agent(dir: &Path) -> Result<Agent, String> {
     Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config })
 }
 
-/// Rows of a dataset with their episode, for relabelling.
-struct EpisodeEnds {
-    /// For each row, its episode's end (exclusive).
-    end: Vec<usize>,
-}
-
-impl EpisodeEnds {
-    fn new(dataset: &Dataset) -> EpisodeEnds {
-        let mut end = vec![0; dataset.len()];
-        for r in dataset.episodes() {
-            end[r.clone()].iter_mut().for_each(|e| *e = r.end);
-        }
-        EpisodeEnds { end }
-    }
-}
-
 fn push_transition(dataset: &Dataset, t: usize, b: &mut IqlBatch) {
     b.obs.extend_from_slice(dataset.observation(t));
     b.next_obs.extend_from_slice(dataset.observation(t + 1));
@@ -523,15 +507,15 @@ impl LandmarkSampler {
 
 /// The goal policy's relabelling (see the module comment).
 struct GoalSampler {
-    rows: EpisodeEnds,
+    rows: Episodes,
     /// Rows with a next row in their episode.
     starts: Vec<usize>,
 }
 
 impl GoalSampler {
     fn new(dataset: &Dataset) -> GoalSampler {
-        let rows = EpisodeEnds::new(dataset);
-        let starts = (0..dataset.len()).filter(|&t| t + 1 < rows.end[t]).collect();
+        let rows = Episodes::new(dataset);
+        let starts = (0..dataset.len()).filter(|&t| t + 1 < rows.end(t)).collect();
         GoalSampler { rows, starts }
     }
 
@@ -550,7 +534,7 @@ impl GoalSampler {
             } else if u < 0.7 {
                 // Geometric offset with success probability 1 - discount, at least 1.
                 let k = 1 + ((1.0 - rng.next_f64()).ln() / discount.ln()).floor() as usize;
-                (t + k).min(self.rows.end[t] - 1)
+                (t + k).min(self.rows.end(t) - 1)
             } else {
                 rng.below(dataset.len())
             };
@@ -566,7 +550,7 @@ impl GoalSampler {
         clear(b);
         for _ in 0..n {
             let t = self.starts[rng.below(self.starts.len())];
-            let g = (t + 1 + rng.below(horizon.max(1))).min(self.rows.end[t] - 1);
+            let g = (t + 1 + rng.below(horizon.max(1))).min(self.rows.end(t) - 1);
             push_transition(dataset, t, b);
             b.goals.extend_from_slice(&Self::xy(dataset, g));
             b.rewards.push(-1.0);

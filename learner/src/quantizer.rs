@@ -254,6 +254,11 @@ pub struct VqBatch<T> {
     pub pairs: usize,
 }
 
+/// A position scaled to [-1, 1] over the extent `min..max`: the VQ-VAE's input.
+fn scale_to_extent(p: [f64; 2], min: [f64; 2], max: [f64; 2]) -> [f32; 2] {
+    [0, 1].map(|k| (2.0 * (p[k] - min[k]) / (max[k] - min[k]).max(1e-9) - 1.0) as f32)
+}
+
 /// Index of the code nearest to `z` in `codebook` `[latent x codes]`.
 fn nearest<T: Float>(codebook: &[T], latent: usize, z: &[T]) -> usize {
     let mut best = (0, T::infinity());
@@ -371,14 +376,19 @@ impl VqNet {
     }
 }
 
-/// Rows of a dataset grouped by episode, for sampling pairs in time.
-struct Episodes {
-    of_row: Vec<usize>,
-    ranges: Vec<std::ops::Range<usize>>,
+/// Rows of a dataset grouped by episode, for sampling pairs in time and relabelling.
+pub(crate) struct Episodes {
+    pub of_row: Vec<usize>,
+    pub ranges: Vec<std::ops::Range<usize>>,
 }
 
 impl Episodes {
-    fn new(dataset: &Dataset) -> Episodes {
+    /// The end (exclusive) of `row`'s episode (0 for a row in no episode).
+    pub fn end(&self, row: usize) -> usize {
+        self.ranges.get(self.of_row[row]).map_or(0, |r| r.end)
+    }
+
+    pub fn new(dataset: &Dataset) -> Episodes {
         let ranges = dataset.episodes();
         let mut of_row = vec![0; dataset.len()];
         for (e, r) in ranges.iter().enumerate() {
@@ -417,7 +427,7 @@ impl VqTokenizer {
         let mut opt = Adam::new(AdamConfig { lr: config.lr, ..Default::default() }, &params);
         let scale = |row: usize| -> [f32; 2] {
             let o = dataset.observation(row);
-            [(2.0 * (o[0] as f64 - min[0]) / (max[0] - min[0]).max(1e-9) - 1.0) as f32, (2.0 * (o[1] as f64 - min[1]) / (max[1] - min[1]).max(1e-9) - 1.0) as f32]
+            scale_to_extent([o[0] as f64, o[1] as f64], min, max)
         };
         let delta = config.delta.max(1) as i64;
         let b = config.batch;
@@ -452,8 +462,7 @@ impl VqTokenizer {
             }
             if step == 0 {
                 // Codes start at encoder outputs of random states.
-                let mut cache = MlpCache::default();
-                let z = net.encoder.forward(&params.values, &batch.x, 3 * b, &mut cache).to_vec();
+                let z = scratch_z(&net, &params, &batch, 3 * b);
                 let l = config.latent;
                 for k in 0..config.codes {
                     let c = rng.below(3 * b);
@@ -493,9 +502,7 @@ impl VqTokenizer {
 
     /// Positions scaled to [-1, 1] over the training extent, `[2 x n]`.
     fn scaled(&self, xy: &[[f64; 2]]) -> Vec<f32> {
-        xy.iter()
-            .flat_map(|p| (0..2).map(move |k| (2.0 * (p[k] - self.min[k]) / (self.max[k] - self.min[k]).max(1e-9) - 1.0) as f32))
-            .collect()
+        xy.iter().flat_map(|&p| scale_to_extent(p, self.min, self.max)).collect()
     }
 
     /// The checkpoint: encoder, decoder and codebook tensors, config and extent in metadata.
@@ -542,17 +549,9 @@ impl VqTokenizer {
         params.values[net.codebook..net.codebook + config.codes * config.latent].copy_from_slice(&map["tokenizer.codebook"].data);
         Ok(VqTokenizer { config, min, max, encoder: net.encoder, decoder: net.decoder, codebook: net.codebook, params })
     }
-
-    /// The decoder's position of each code (where the code "is" on the map).
-    pub fn code_positions(&self) -> Vec<[f64; 2]> {
-        let (l, k) = (self.config.latent, self.config.codes);
-        let mut cache = MlpCache::default();
-        let out = self.decoder.forward(&self.params.values, &self.params.values[self.codebook..self.codebook + l * k], k, &mut cache);
-        out.chunks_exact(2).map(|u| [(u[0] as f64 + 1.0) / 2.0 * (self.max[0] - self.min[0]) + self.min[0], (u[1] as f64 + 1.0) / 2.0 * (self.max[1] - self.min[1]) + self.min[1]]).collect()
-    }
 }
 
-/// The encoder output of the batch (for re-seeding codes).
+/// The encoder output of the batch (for seeding and re-seeding codes).
 fn scratch_z(net: &VqNet, params: &Params<f32>, batch: &VqBatch<f32>, n: usize) -> Vec<f32> {
     let mut cache = MlpCache::default();
     net.encoder.forward(&params.values, &batch.x, n, &mut cache).to_vec()
@@ -697,32 +696,17 @@ impl Landmarks {
 
     /// Reads `tokenizer.safetensors`, checking every tensor.
     pub fn from_bytes(bytes: &[u8]) -> Result<Landmarks, CheckpointError> {
-        let (mut tensors, meta) = checkpoint::from_bytes(bytes)?;
+        let (tensors, meta) = checkpoint::from_bytes(bytes)?;
         let bad = |m: String| CheckpointError::Config(m);
         if meta.get("kind").and_then(|k| k.as_str()) != Some("landmarks") {
             return Err(bad("not a tokenizer checkpoint (metadata kind is not \"landmarks\")".into()));
         }
         let tm = &meta["tokenizer"];
-        let take = |tensors: &mut Vec<Tensor>, name: &str, shape: Vec<usize>| -> Result<Tensor, CheckpointError> {
-            let i = tensors.iter().position(|t| t.name == name).ok_or_else(|| CheckpointError::Tensor { name: name.into(), message: "missing".into() })?;
-            let t = tensors.remove(i);
-            if t.shape != shape {
-                return Err(CheckpointError::Tensor { name: name.into(), message: format!("shape {:?}, expected {shape:?}", t.shape) });
-            }
-            Ok(t)
-        };
+        let (tokenizer_tensors, landmark_tensors): (Vec<Tensor>, Vec<Tensor>) = tensors.into_iter().partition(|t| t.name.starts_with("tokenizer."));
         let tokenizer = match tm.get("kind").and_then(|k| k.as_str()) {
-            Some("vq") => {
-                let codes = tm["vq"]["codes"].as_u64().ok_or_else(|| bad("tokenizer settings: no codes".into()))? as usize;
-                let c = take(&mut tensors, "landmarks.centroids", vec![codes, 2])?;
-                let n = take(&mut tensors, "landmarks.counts", vec![codes])?;
-                tensors.push(c);
-                tensors.push(n);
-                let rest: Vec<Tensor> = tensors.iter().filter(|t| t.name.starts_with("tokenizer.")).cloned().collect();
-                tensors.retain(|t| !t.name.starts_with("tokenizer."));
-                TrainedTokenizer::Vq(VqTokenizer::from_parts(rest, tm)?)
-            }
+            Some("vq") => TrainedTokenizer::Vq(VqTokenizer::from_parts(tokenizer_tensors, tm)?),
             Some("grid") => {
+                checkpoint::expect_tensors(tokenizer_tensors, &[])?;
                 let g: Result<GridTokenizer, String> = (|| {
                     let pair = |k: &str| serde_json::from_value::<[f64; 2]>(tm[k].clone()).map_err(|e| format!("{k}: {e}"));
                     let n = |k: &str| tm[k].as_u64().filter(|&v| v > 0).map(|v| v as usize).ok_or(format!("{k}: not a positive count"));
@@ -733,11 +717,8 @@ impl Landmarks {
             other => return Err(bad(format!("unknown tokenizer kind {other:?}"))),
         };
         let k = tokenizer.tokens();
-        let c = take(&mut tensors, "landmarks.centroids", vec![k, 2])?;
-        let n = take(&mut tensors, "landmarks.counts", vec![k])?;
-        if let Some(t) = tensors.first() {
-            return Err(CheckpointError::Tensor { name: t.name.clone(), message: "not expected in a tokenizer checkpoint".into() });
-        }
+        let mut lm = checkpoint::expect_tensors(landmark_tensors, &[("landmarks.centroids".into(), vec![k, 2]), ("landmarks.counts".into(), vec![k])])?;
+        let (c, n) = (lm.remove("landmarks.centroids").unwrap(), lm.remove("landmarks.counts").unwrap());
         let edges: Vec<[u32; 2]> = serde_json::from_value(meta["edges"].clone()).map_err(|e| bad(format!("edges: {e}")))?;
         if let Some(e) = edges.iter().find(|e| e[0] as usize >= k || e[1] as usize >= k) {
             return Err(bad(format!("edge {e:?} names a token beyond {k}")));
