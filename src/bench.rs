@@ -197,16 +197,27 @@ pub mod nn {
         )
     }
 
-    /// Median us of one forward pass of the bf16 inference copy of the MLP 512x3, batch 1.
-    pub fn mlp_infer_bf16_us() -> f64 {
+    /// Median us of one forward pass of an inference copy (`bf16` or `int8`) of the MLP
+    /// 512x3, batch 1.
+    pub fn mlp_infer_copy_us(precision: &str) -> f64 {
         let mut rng = Rng::new(0);
         let mut params = Params::<f32>::new();
         let net = mlp(512, &mut rng, &mut params);
-        let mut copy = learner::nn::bf16::MlpBf16::new(&net, &params.values);
         let x: Vec<f32> = (0..58).map(|_| rng.normal() as f32).collect();
+        let mut forward: Box<dyn FnMut(&[f32]) -> f32> = match precision {
+            "bf16" => {
+                let mut copy = learner::nn::bf16::MlpBf16::new(&net, &params.values);
+                Box::new(move |x| copy.forward(x)[0])
+            }
+            "int8" => {
+                let mut copy = learner::nn::int8::MlpInt8::new(&net, &params.values);
+                Box::new(move |x| copy.forward(x)[0])
+            }
+            other => panic!("no {other} inference copy"),
+        };
         1e6 * median_secs(
             || {
-                std::hint::black_box(copy.forward(std::hint::black_box(&x)));
+                std::hint::black_box(forward(std::hint::black_box(&x)));
             },
             10,
             200,

@@ -48,6 +48,14 @@ fn inference_allocates_nothing_once_warm() {
     }
     assert_eq!(ALLOCATIONS.load(Ordering::SeqCst) - before, 0, "bf16 MLP forward allocated");
 
+    let mut copy = learner::nn::int8::MlpInt8::new(&mlp, &params.values);
+    copy.forward(&x);
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    for _ in 0..100 {
+        std::hint::black_box(copy.forward(&x));
+    }
+    assert_eq!(ALLOCATIONS.load(Ordering::SeqCst) - before, 0, "int8 MLP forward allocated");
+
     let mut gp = Params::<f32>::new();
     let gpt = Gpt::new(&mut gp, GptConfig { vocab: 16, context: 20, dim: 32, heads: 4, layers: 2 }, &mut rng);
     let mut dec = gpt.decoder::<f32>(3);

@@ -13,6 +13,7 @@ pub mod activation;
 pub mod adam;
 pub mod attention;
 pub mod bf16;
+pub mod int8;
 pub mod checkpoint;
 pub mod gpt;
 pub mod layer_norm;
