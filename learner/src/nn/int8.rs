@@ -20,8 +20,15 @@ use super::layer_norm::LayerNorm;
 use super::mlp::Mlp;
 use super::simd;
 
-/// Outputs per weight panel: four 16-lane registers of i32 sums.
-const BLOCK: usize = 64;
+/// Outputs per weight panel: four 16-lane registers of i32 sums, or one for layers with at
+/// most 16 outputs (so an 8-output head reads no padding).
+const WIDE: usize = 64;
+const NARROW: usize = 16;
+
+/// The panel width for a layer with `outputs` outputs.
+fn panel_width(outputs: usize) -> usize {
+    if outputs <= NARROW { NARROW } else { WIDE }
+}
 
 struct Layer {
     inputs: usize,
@@ -33,6 +40,8 @@ struct Layer {
     /// `128 sum_j q_w(o, j)`, one per output: what the input's offset adds to `S(o)`.
     offset: Vec<i32>,
     b: Vec<f32>,
+    /// Outputs per panel ([`panel_width`]).
+    block: usize,
 }
 
 /// A batch-1 inference copy of an [`Mlp`] in 8-bit integers; see the module comment.
@@ -63,7 +72,8 @@ impl MlpInt8 {
                 let b = &params[l.offset + l.inputs * l.outputs..l.offset + l.num_params()];
                 let (q, scale) = quantize_weights(w, l.inputs, l.outputs);
                 let offset = (0..l.outputs).map(|o| 128 * (0..l.inputs).map(|j| q[j * l.outputs + o] as i32).sum::<i32>()).collect();
-                Layer { inputs: l.inputs, outputs: l.outputs, w: panels(&q, l.inputs, l.outputs), scale, offset, b: b.to_vec() }
+                let block = panel_width(l.outputs);
+                Layer { inputs: l.inputs, outputs: l.outputs, w: panels(&q, l.inputs, l.outputs, block), scale, offset, b: b.to_vec(), block }
             })
             .collect();
         let mut norm_params = Vec::new();
@@ -85,7 +95,7 @@ impl MlpInt8 {
             a: vec![0.0; widest],
             b: vec![0.0; widest],
             xq: vec![128; widest.div_ceil(4) * 4],
-            sums: vec![0; widest.div_ceil(BLOCK) * BLOCK],
+            sums: vec![0; widest.div_ceil(WIDE) * WIDE],
         }
     }
 
@@ -107,8 +117,8 @@ impl MlpInt8 {
             let (n_in, n_out) = (layer.inputs, layer.outputs);
             let xq = &mut xq[..n_in.div_ceil(4) * 4];
             let s_x = quantize_input(if input_in_a { &a[..n_in] } else { &b[..n_in] }, xq);
-            let sums = &mut sums[..n_out.div_ceil(BLOCK) * BLOCK];
-            matvec(&layer.w, xq, sums);
+            let sums = &mut sums[..n_out.div_ceil(layer.block) * layer.block];
+            matvec(&layer.w, xq, layer.block, sums);
             dequantize(layer, s_x, sums, &mut b[..n_out]);
             if k < last {
                 activation.forward(&b[..n_out], &mut a[..n_out]);
@@ -174,16 +184,16 @@ fn quantize_input(x: &[f32], xq: &mut [u8]) -> f32 {
     })
 }
 
-/// The layout of [`Layer::w`]: panels of 64 outputs (the last padded with zeros); in each,
-/// for each quad of inputs (4q .. 4q + 4; past the last input, zeros), the 64 outputs' four
-/// weights side by side: `[W(o, 4q), .., W(o, 4q + 3)]` for o = 0..64. That is the operand
-/// order of `vpdpbusd`, and the kernel reads it in one sweep.
-fn panels(q: &[i8], inputs: usize, outputs: usize) -> Vec<i8> {
+/// The layout of [`Layer::w`]: panels of `block` outputs (the last padded with zeros); in
+/// each, for each quad of inputs (4q .. 4q + 4; past the last input, zeros), the panel's
+/// outputs' four weights side by side: `[W(o, 4q), .., W(o, 4q + 3)]` for each o. That is the
+/// operand order of `vpdpbusd`, and the kernel reads it in one sweep.
+fn panels(q: &[i8], inputs: usize, outputs: usize, block: usize) -> Vec<i8> {
     let quads = inputs.div_ceil(4);
-    let mut p = Vec::with_capacity(outputs.div_ceil(BLOCK) * quads * 4 * BLOCK);
-    for r0 in (0..outputs).step_by(BLOCK) {
+    let mut p = Vec::with_capacity(outputs.div_ceil(block) * quads * 4 * block);
+    for r0 in (0..outputs).step_by(block) {
         for quad in 0..quads {
-            for o in r0..r0 + BLOCK {
+            for o in r0..r0 + block {
                 for j in 4 * quad..4 * quad + 4 {
                     p.push(if o < outputs && j < inputs { q[j * outputs + o] } else { 0 });
                 }
@@ -193,25 +203,33 @@ fn panels(q: &[i8], inputs: usize, outputs: usize) -> Vec<i8> {
     p
 }
 
-/// `sums(o) = sum_j xq(j) W(o, j)` over the [`panels`] layout, for whole panels (`sums` is
-/// a multiple of 64 long): `vpdpbusd` where the CPU has AVX512-VNNI, else the same exact
-/// sums in portable code.
-fn matvec(w: &[i8], xq: &[u8], sums: &mut [i32]) {
+/// `sums(o) = sum_j xq(j) W(o, j)` over the [`panels`] layout of width `block`, for whole
+/// panels (`sums` is a multiple of `block` long): `vpdpbusd` where the CPU has AVX512-VNNI,
+/// else the same exact sums in portable code.
+fn matvec(w: &[i8], xq: &[u8], block: usize, sums: &mut [i32]) {
     assert_eq!(xq.len() % 4, 0, "int8 input: whole quads");
     assert_eq!(w.len(), sums.len() * xq.len(), "int8 panel size");
+    assert!(block == WIDE || block == NARROW, "int8 panel width {block}");
+    assert_eq!(sums.len() % block, 0, "int8 sums: whole panels");
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx512vnni") && std::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has the features (checked above); the lengths are checked above.
-        return unsafe { matvec_avx512vnni(w, xq, sums) };
+        return unsafe {
+            if block == WIDE {
+                matvec_avx512vnni::<4>(w, xq, sums)
+            } else {
+                matvec_avx512vnni::<1>(w, xq, sums)
+            }
+        };
     }
-    matvec_portable(w, xq, sums)
+    matvec_portable(w, xq, block, sums)
 }
 
-fn matvec_portable(w: &[i8], xq: &[u8], sums: &mut [i32]) {
+fn matvec_portable(w: &[i8], xq: &[u8], block: usize, sums: &mut [i32]) {
     let quads = xq.len() / 4;
-    for (panel, out) in w.chunks_exact(quads * 4 * BLOCK).zip(sums.chunks_exact_mut(BLOCK)) {
+    for (panel, out) in w.chunks_exact(quads * 4 * block).zip(sums.chunks_exact_mut(block)) {
         out.fill(0);
-        for (x, wq) in xq.chunks_exact(4).zip(panel.chunks_exact(4 * BLOCK)) {
+        for (x, wq) in xq.chunks_exact(4).zip(panel.chunks_exact(4 * block)) {
             for (o, wo) in out.iter_mut().zip(wq.chunks_exact(4)) {
                 *o += (0..4).map(|i| x[i] as i32 * wo[i] as i32).sum::<i32>();
             }
@@ -219,36 +237,45 @@ fn matvec_portable(w: &[i8], xq: &[u8], sums: &mut [i32]) {
     }
 }
 
+/// The VNNI kernel for panels of `G` registers (16 G outputs): `8 / G` quads at a time, so
+/// eight independent chains of sums.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vnni")]
-unsafe fn matvec_avx512vnni(w: &[i8], xq: &[u8], sums: &mut [i32]) {
+unsafe fn matvec_avx512vnni<const G: usize>(w: &[i8], xq: &[u8], sums: &mut [i32]) {
     use std::arch::x86_64::*;
     let quads = xq.len() / 4;
+    let block = 16 * G;
+    let step = 8 / G;
     // SAFETY (both closures): callers pass i + 64 <= w.len() and 4 q + 4 <= xq.len().
     let load = |i: usize| unsafe { _mm512_loadu_si512(w.as_ptr().add(i) as *const __m512i) };
     let broadcast = |q: usize| _mm512_set1_epi32(i32::from_le_bytes([xq[4 * q], xq[4 * q + 1], xq[4 * q + 2], xq[4 * q + 3]]));
-    for (panel, out) in sums.chunks_exact_mut(BLOCK).enumerate() {
-        let base = panel * quads * 4 * BLOCK;
-        // Two quads at a time into two sets of four registers: eight independent chains.
+    for (panel, out) in sums.chunks_exact_mut(block).enumerate() {
+        let base = panel * quads * 4 * block;
         let mut acc = [_mm512_setzero_si512(); 8];
         let mut q = 0;
-        while q + 2 <= quads {
-            let (x0, x1) = (broadcast(q), broadcast(q + 1));
-            for g in 0..4 {
-                acc[g] = _mm512_dpbusd_epi32(acc[g], x0, load(base + q * 4 * BLOCK + g * 64));
-                acc[4 + g] = _mm512_dpbusd_epi32(acc[4 + g], x1, load(base + (q + 1) * 4 * BLOCK + g * 64));
+        while q + step <= quads {
+            for k in 0..step {
+                let x = broadcast(q + k);
+                for g in 0..G {
+                    acc[k * G + g] = _mm512_dpbusd_epi32(acc[k * G + g], x, load(base + (q + k) * 4 * block + g * 64));
+                }
             }
-            q += 2;
+            q += step;
         }
-        if q < quads {
-            let x0 = broadcast(q);
-            for g in 0..4 {
-                acc[g] = _mm512_dpbusd_epi32(acc[g], x0, load(base + q * 4 * BLOCK + g * 64));
+        while q < quads {
+            let x = broadcast(q);
+            for g in 0..G {
+                acc[g] = _mm512_dpbusd_epi32(acc[g], x, load(base + q * 4 * block + g * 64));
             }
+            q += 1;
         }
-        for g in 0..4 {
-            // SAFETY: out is 64 i32s long; 16 g + 16 <= 64.
-            unsafe { _mm512_storeu_si512(out.as_mut_ptr().add(16 * g) as *mut __m512i, _mm512_add_epi32(acc[g], acc[4 + g])) };
+        for g in 0..G {
+            let mut total = acc[g];
+            for k in 1..step {
+                total = _mm512_add_epi32(total, acc[k * G + g]);
+            }
+            // SAFETY: out is 16 G i32s long; 16 g + 16 <= 16 G.
+            unsafe { _mm512_storeu_si512(out.as_mut_ptr().add(16 * g) as *mut __m512i, total) };
         }
     }
 }
@@ -260,7 +287,7 @@ mod tests {
     #[test]
     fn both_kernels_agree_exactly() {
         let mut rng = sim_workers::rng::Rng::new(5);
-        for (inputs, outputs) in [(58, 512), (7, 3), (129, 70), (512, 8)] {
+        for (inputs, outputs) in [(58, 512), (7, 3), (129, 70), (512, 8), (37, 16), (9, 17)] {
             let w: Vec<f32> = (0..inputs * outputs).map(|_| rng.normal() as f32 * 0.1).collect();
             let x: Vec<f32> = (0..inputs).map(|_| rng.normal() as f32).collect();
             let (q, scale) = super::quantize_weights(&w, inputs, outputs);
@@ -271,17 +298,18 @@ mod tests {
                     assert!((q[j * outputs + o] as f32 * scale[o] - w[j * outputs + o]).abs() <= 0.5 * scale[o] + 1e-7);
                 }
             }
-            let panels = super::panels(&q, inputs, outputs);
+            let block = super::panel_width(outputs);
+            let panels = super::panels(&q, inputs, outputs, block);
             let mut xq = vec![0u8; inputs.div_ceil(4) * 4];
             let s_x = super::quantize_input(&x, &mut xq);
             assert!(xq[inputs..].iter().all(|&v| v == 128), "padding is zero");
             for j in 0..inputs {
                 assert!(((xq[j] as f32 - 128.0) * s_x - x[j]).abs() <= 0.5 * s_x + 1e-6);
             }
-            let n = outputs.div_ceil(super::BLOCK) * super::BLOCK;
+            let n = outputs.div_ceil(block) * block;
             let (mut s1, mut s2) = (vec![0i32; n], vec![0i32; n]);
-            super::matvec(&panels, &xq, &mut s1);
-            super::matvec_portable(&panels, &xq, &mut s2);
+            super::matvec(&panels, &xq, block, &mut s1);
+            super::matvec_portable(&panels, &xq, block, &mut s2);
             assert_eq!(s1, s2, "{inputs}x{outputs}");
             for o in 0..outputs {
                 let exact: i32 = (0..inputs).map(|j| xq[j] as i32 * q[j * outputs + o] as i32).sum();
