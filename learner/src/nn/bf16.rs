@@ -58,16 +58,7 @@ impl MlpBf16 {
                 Layer { inputs: l.inputs, outputs: l.outputs, w: panels(w, l.inputs, l.outputs), b: b.to_vec() }
             })
             .collect();
-        let mut norm_params = Vec::new();
-        let norms = mlp
-            .norms()
-            .iter()
-            .map(|n| {
-                let offset = norm_params.len();
-                norm_params.extend_from_slice(&params[n.offset..n.offset + n.num_params()]);
-                LayerNorm { features: n.features, offset, eps: n.eps }
-            })
-            .collect();
+        let (norms, norm_params) = mlp.norms_copied(params);
         let widest = mlp.config.widths.iter().copied().max().unwrap_or(0);
         MlpBf16 { activation: mlp.config.activation, layers, norms, norm_params, a: vec![0.0; widest], b: vec![0.0; widest], xp: vec![0; widest.div_ceil(2)] }
     }

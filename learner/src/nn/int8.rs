@@ -76,16 +76,7 @@ impl MlpInt8 {
                 Layer { inputs: l.inputs, outputs: l.outputs, w: panels(&q, l.inputs, l.outputs, block), scale, offset, b: b.to_vec(), block }
             })
             .collect();
-        let mut norm_params = Vec::new();
-        let norms = mlp
-            .norms()
-            .iter()
-            .map(|n| {
-                let offset = norm_params.len();
-                norm_params.extend_from_slice(&params[n.offset..n.offset + n.num_params()]);
-                LayerNorm { features: n.features, offset, eps: n.eps }
-            })
-            .collect();
+        let (norms, norm_params) = mlp.norms_copied(params);
         let widest = mlp.config.widths.iter().copied().max().unwrap_or(0);
         MlpInt8 {
             activation: mlp.config.activation,

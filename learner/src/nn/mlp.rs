@@ -70,6 +70,21 @@ impl Mlp {
     pub fn norms(&self) -> &[LayerNorm] {
         &self.norms
     }
+    /// The LayerNorms with their gamma and beta copied out of `params` into a buffer of
+    /// their own, the returned norms' offsets pointing into it (for inference copies).
+    pub fn norms_copied(&self, params: &[f32]) -> (Vec<LayerNorm>, Vec<f32>) {
+        let mut copied = Vec::new();
+        let norms = self
+            .norms
+            .iter()
+            .map(|n| {
+                let offset = copied.len();
+                copied.extend_from_slice(&params[n.offset..n.offset + n.num_params()]);
+                LayerNorm { features: n.features, offset, eps: n.eps }
+            })
+            .collect();
+        (norms, copied)
+    }
 
     fn hidden(&self) -> usize {
         self.linears.len() - 1
