@@ -41,7 +41,7 @@ pub struct IqlConfig {
 
 impl Default for IqlConfig {
     fn default() -> Self {
-        IqlConfig { hidden: vec![256, 256], discount: 0.99, expectile: 0.7, beta: 3.0, polyak: 0.005, lr: 1e-3, batch: 256, steps: 8000 }
+        IqlConfig { hidden: vec![256, 256], discount: 0.99, expectile: 0.7, beta: 3.0, polyak: 0.005, lr: 1e-3, batch: 256, steps: 16000 }
     }
 }
 
