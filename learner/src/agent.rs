@@ -46,7 +46,7 @@ impl std::str::FromStr for Replan {
 }
 
 /// Settings of the agent at run time.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct AgentConfig {
     pub replan: Replan,
@@ -58,12 +58,6 @@ pub struct AgentConfig {
     /// Off by default: it helped the point mass on 12 of 14 checkpoints and cost the ant
     /// 10 points (RESULTS.md).
     pub keep_goal_policy: bool,
-}
-
-impl Default for AgentConfig {
-    fn default() -> Self {
-        AgentConfig { replan: Replan::Off, constrain_plans: false, keep_goal_policy: false }
-    }
 }
 
 /// A trained QPHIL agent.

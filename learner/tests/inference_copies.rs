@@ -7,31 +7,6 @@ use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
 use learner::nn::Params;
 use sim_workers::rng::Rng;
 
-#[test]
-fn bf16_copy_matches_the_f32_mlp() {
-    let mut rng = Rng::new(3);
-    for (widths, ln) in [(vec![58, 512, 512, 512, 8], true), (vec![7, 100, 30, 3], false)] {
-        let mut params = Params::<f32>::new();
-        let mlp = Mlp::new(&mut params, MlpConfig { widths: widths.clone(), activation: Activation::Gelu, layer_norm: ln }, &mut rng);
-        let mut copy = MlpBf16::new(&mlp, &params.values);
-        let mut cache = MlpCache::default();
-        let (mut worst, mut scale) = (0.0f32, 0.0f32);
-        for _ in 0..20 {
-            let x: Vec<f32> = (0..widths[0]).map(|_| rng.normal() as f32).collect();
-            let exact = mlp.forward(&params.values, &x, 1, &mut cache).to_vec();
-            let approx = copy.forward(&x);
-            assert_eq!(approx.len(), exact.len());
-            for (a, e) in approx.iter().zip(&exact) {
-                worst = worst.max((a - e).abs());
-                scale = scale.max(e.abs());
-            }
-        }
-        assert!(scale > 0.0);
-        assert!(worst <= 2e-2 * scale, "{widths:?}: worst error {worst} against outputs up to {scale}");
-        assert!(worst > 0.0, "the weights really are rounded");
-    }
-}
-
 /// Worst absolute error of `approx` against the f32 MLP over 20 random inputs, and the
 /// largest f32 output.
 fn worst_error(widths: &[usize], ln: bool, rng: &mut Rng, mut approx: impl FnMut(&Mlp, &[f32], &[f32]) -> Vec<f32>) -> (f32, f32) {
@@ -50,6 +25,17 @@ fn worst_error(widths: &[usize], ln: bool, rng: &mut Rng, mut approx: impl FnMut
         }
     }
     (worst, scale)
+}
+
+#[test]
+fn bf16_copy_matches_the_f32_mlp() {
+    let mut rng = Rng::new(3);
+    for (widths, ln) in [(vec![58, 512, 512, 512, 8], true), (vec![7, 100, 30, 3], false)] {
+        let (worst, scale) = worst_error(&widths, ln, &mut rng, |mlp, p, x| MlpBf16::new(mlp, p).forward(x).to_vec());
+        assert!(scale > 0.0);
+        assert!(worst <= 2e-2 * scale, "{widths:?}: worst error {worst} against outputs up to {scale}");
+        assert!(worst > 0.0, "the weights really are rounded");
+    }
 }
 
 #[test]

@@ -40,8 +40,6 @@ struct Layer {
     /// `128 sum_j q_w(o, j)`, one per output: what the input's offset adds to `S(o)`.
     offset: Vec<i32>,
     b: Vec<f32>,
-    /// Outputs per panel ([`panel_width`]).
-    block: usize,
 }
 
 /// A batch-1 inference copy of an [`Mlp`] in 8-bit integers; see the module comment.
@@ -72,8 +70,7 @@ impl MlpInt8 {
                 let b = &params[l.offset + l.inputs * l.outputs..l.offset + l.num_params()];
                 let (q, scale) = quantize_weights(w, l.inputs, l.outputs);
                 let offset = (0..l.outputs).map(|o| 128 * (0..l.inputs).map(|j| q[j * l.outputs + o] as i32).sum::<i32>()).collect();
-                let block = panel_width(l.outputs);
-                Layer { inputs: l.inputs, outputs: l.outputs, w: panels(&q, l.inputs, l.outputs, block), scale, offset, b: b.to_vec(), block }
+                Layer { inputs: l.inputs, outputs: l.outputs, w: panels(&q, l.inputs, l.outputs, panel_width(l.outputs)), scale, offset, b: b.to_vec() }
             })
             .collect();
         let (norms, norm_params) = mlp.norms_copied(params);
@@ -105,11 +102,11 @@ impl MlpInt8 {
         // its output to `b`.
         let mut input_in_a = true;
         for (k, layer) in layers.iter().enumerate() {
-            let (n_in, n_out) = (layer.inputs, layer.outputs);
+            let (n_in, n_out, block) = (layer.inputs, layer.outputs, panel_width(layer.outputs));
             let xq = &mut xq[..n_in.div_ceil(4) * 4];
             let s_x = quantize_input(if input_in_a { &a[..n_in] } else { &b[..n_in] }, xq);
-            let sums = &mut sums[..n_out.div_ceil(layer.block) * layer.block];
-            matvec(&layer.w, xq, layer.block, sums);
+            let sums = &mut sums[..n_out.div_ceil(block) * block];
+            matvec(&layer.w, xq, block, sums);
             dequantize(layer, s_x, sums, &mut b[..n_out]);
             if k < last {
                 activation.forward(&b[..n_out], &mut a[..n_out]);
