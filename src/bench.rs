@@ -242,8 +242,7 @@ pub mod nn {
             || {
                 params.zero_grad();
                 let logits = gpt.forward(&params.values, &inputs, batch, ctx, &mut cache);
-                let logits = logits.to_vec();
-                cross_entropy(&logits, 64, &targets, &mut dlogits);
+                cross_entropy(logits, 64, &targets, &mut dlogits);
                 let Params { values, grads } = &mut params;
                 gpt.backward(values, grads, &inputs, batch, ctx, &mut cache, &dlogits);
                 opt.step(&mut params);

@@ -24,8 +24,8 @@ fn main() {
     let t = std::time::Instant::now();
     for _ in 0..steps {
         params.zero_grad();
-        let logits = gpt.forward(&params.values, &inputs, batch, ctx, &mut cache).to_vec();
-        cross_entropy(&logits, 64, &targets, &mut dlogits);
+        let logits = gpt.forward(&params.values, &inputs, batch, ctx, &mut cache);
+        cross_entropy(logits, 64, &targets, &mut dlogits);
         let Params { values, grads } = &mut params;
         gpt.backward(values, grads, &inputs, batch, ctx, &mut cache, &dlogits);
         opt.step(&mut params);

@@ -1,7 +1,8 @@
 //! Attention, the GPT and the remaining losses: gradient checks in f64, the GPT learning a
 //! sequence, and key/value-cache decoding against the full forward pass.
 
-use learner::nn::attention::{AttentionCache, CausalSelfAttention};
+use learner::nn::attention::{AttentionCache, AttentionProducts, CausalSelfAttention};
+use learner::nn::fused_attention;
 use learner::nn::gpt::{Gpt, GptCache, GptConfig};
 use learner::nn::loss::{cross_entropy, expectile, l2_normalize, l2_normalize_backward, weighted_gaussian_nll};
 use learner::nn::adam::{Adam, AdamConfig};
@@ -73,6 +74,43 @@ fn attention_gradients() {
     attn.forward(&params.values, &x2, batch, len, &mut AttentionCache::default(), &mut y2);
     assert_eq!(&y[..8 * (len - 1)], &y2[..8 * (len - 1)]);
     assert_ne!(&y[8 * (len - 1)..8 * len], &y2[8 * (len - 1)..8 * len]);
+}
+
+/// The fused f32 attention loops give faer's bits: outputs, input gradients and parameter
+/// gradients, over head widths 16 and 32, lengths with and without whole 16-key chunks and
+/// whole 8-column blocks. (The f64 gradient check above covers faer's path.)
+#[test]
+fn fused_attention_matches_faer_bit_for_bit() {
+    if !fused_attention::available(16) {
+        eprintln!("skipped: this CPU has no AVX-512F, so the fused attention loops never run here");
+        return;
+    }
+    for (dim, heads, batch, len) in [(128, 4, 3, 32), (64, 4, 2, 32), (32, 2, 2, 13), (64, 2, 2, 64), (32, 1, 1, 5), (32, 2, 1, 1), (64, 2, 2, 41)] {
+        let mut rng = Rng::new(dim as u64 + len as u64);
+        let mut params = Params::<f32>::new();
+        let attn = CausalSelfAttention::new(&mut params, dim, heads, &mut rng);
+        let x: Vec<f32> = (0..dim * batch * len).map(|_| rng.normal() as f32).collect();
+        let dy: Vec<f32> = (0..dim * batch * len).map(|_| rng.normal() as f32).collect();
+        let run = |products| {
+            let mut p = params.clone();
+            let (mut y, mut dx) = (vec![0.0f32; x.len()], vec![0.0f32; x.len()]);
+            let mut cache = AttentionCache::default();
+            attn.forward_with(products, &p.values, &x, batch, len, &mut cache, &mut y);
+            let Params { values, grads } = &mut p;
+            attn.backward_with(products, values, grads, &x, batch, len, &mut cache, &dy, &mut dx);
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<u32>>();
+            (bits(&y), bits(&dx), bits(&p.grads))
+        };
+        let (faer, fused) = (run(AttentionProducts::Faer), run(AttentionProducts::Fused));
+        let shape = format!("d {dim}, {heads} heads, {batch} x {len}");
+        assert!(faer.0 == fused.0, "outputs differ ({shape})");
+        assert!(faer.1 == fused.1, "input gradients differ ({shape})");
+        assert!(faer.2 == fused.2, "parameter gradients differ ({shape})");
+        assert!(faer.0.iter().any(|&b| b != 0), "outputs all zero ({shape})");
+    }
+    assert_eq!(AttentionProducts::best::<f32>(32), AttentionProducts::Fused);
+    assert_eq!(AttentionProducts::best::<f32>(8), AttentionProducts::Faer);
+    assert_eq!(AttentionProducts::best::<f64>(32), AttentionProducts::Faer);
 }
 
 fn tiny_gpt(params: &mut Params<f64>) -> Gpt {

@@ -15,6 +15,7 @@ pub mod attention;
 pub mod bf16;
 pub mod int8;
 pub mod checkpoint;
+pub mod fused_attention;
 pub mod gpt;
 pub mod layer_norm;
 pub mod linear;
@@ -37,6 +38,9 @@ pub trait Float: faer::traits::RealField + num_traits::Float + Copy + Default + 
     /// exp: a branch-free, vectorisable version for f32 (relative error about 1e-7), the exact
     /// function for f64.
     fn exp_fast(self) -> Self;
+    /// `x` as f32 values where `Self` is f32 (for kernels written for f32 only), else None.
+    fn as_f32(x: &[Self]) -> Option<&[f32]>;
+    fn as_f32_mut(x: &mut [Self]) -> Option<&mut [f32]>;
 }
 
 impl Float for f64 {
@@ -51,6 +55,12 @@ impl Float for f64 {
     }
     fn exp_fast(self) -> Self {
         self.exp()
+    }
+    fn as_f32(_: &[Self]) -> Option<&[f32]> {
+        None
+    }
+    fn as_f32_mut(_: &mut [Self]) -> Option<&mut [f32]> {
+        None
     }
 }
 
@@ -68,6 +78,12 @@ impl Float for f32 {
     #[inline(always)]
     fn exp_fast(self) -> Self {
         fast_exp_f32(self)
+    }
+    fn as_f32(x: &[Self]) -> Option<&[f32]> {
+        Some(x)
+    }
+    fn as_f32_mut(x: &mut [Self]) -> Option<&mut [f32]> {
+        Some(x)
     }
 }
 
