@@ -151,10 +151,23 @@ pub struct TrainOptions {
     pub only: Option<Stage>,
 }
 
-/// Writes `bytes` to `path` through a temporary name and a rename.
+/// Writes `bytes` to `path` through a temporary name in the same folder (this process's
+/// own), flushed to disk before it is renamed into place, so a killed run or a full disk
+/// never leaves a half-written file under the final name; the temporary file is removed
+/// when the write fails.
 pub fn save_atomically(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| format!("writing {}: {e}", path.display()))
+    use std::io::Write as _;
+    let name = path.file_name().ok_or_else(|| format!("{} has no file name", path.display()))?;
+    let tmp = path.with_file_name(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
+    let written = std::fs::File::create(&tmp).and_then(|mut f| {
+        f.write_all(bytes)?;
+        f.sync_all()
+    });
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(format!("writing {}: {e}", tmp.display()));
+    }
+    std::fs::rename(&tmp, path).map_err(|e| format!("renaming {} to {}: {e}", tmp.display(), path.display()))
 }
 
 struct Metrics {
@@ -563,6 +576,22 @@ impl GoalSampler {
 mod tests {
     use super::*;
     use crate::quantizer::Tokenizer;
+
+    #[test]
+    fn saving_replaces_the_file_whole_and_leaves_no_temporary() {
+        let dir = std::env::temp_dir().join(format!("qphil-save-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("stage.safetensors");
+        save_atomically(&path, b"first").unwrap();
+        save_atomically(&path, b"second, longer").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"second, longer");
+        let names: Vec<String> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        assert_eq!(names, vec!["stage.safetensors".to_string()]);
+        let missing = dir.join("no-such-folder").join("stage.safetensors");
+        let err = save_atomically(&missing, b"x").unwrap_err();
+        assert!(err.contains("no-such-folder"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     /// Two hand-made episodes on a line: x = 0..5 and x = 5..0, actions = +1 / -1.
     fn line_dataset() -> Dataset {
