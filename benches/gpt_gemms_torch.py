@@ -7,7 +7,7 @@ for _ in range(2):
         sh += [(o,i,n,1),(o,n,i,1),(i,o,n,1)]
     sh.append((32,32,32,256*6))
 sh += [(64,128,n,1),(64,n,128,1),(128,64,n,1)]
-tot=0
+tot=0; dense=0
 for m,k,nn,c in sh:
     a=torch.randn(m,k); b=torch.randn(k,nn); out=torch.empty(m,nn)
     reps=min(max(3000//c,3),20); best=1e9
@@ -16,4 +16,5 @@ for m,k,nn,c in sh:
         for _ in range(reps*c): torch.mm(a,b,out=out)
         best=min(best,(time.perf_counter()-s)/reps)
     tot+=best
-print(f"torch: the GEMMs of one GPT step take {tot*1e3:.1f} ms")
+    if c == 1: dense+=best
+print(f"torch: the GEMMs of one GPT step take {tot*1e3:.1f} ms ({dense*1e3:.1f} ms without the per-head attention products)")

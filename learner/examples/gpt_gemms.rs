@@ -23,7 +23,7 @@ fn shapes() -> Vec<(usize, usize, usize, bool, bool, usize)> {
     v
 }
 fn main() {
-    let mut total = 0.0;
+    let (mut total, mut dense) = (0.0, 0.0);
     for (m, k, n, ta, tb, count) in shapes() {
         let a = Mat::<f32>::from_fn(if ta { k } else { m }, if ta { m } else { k }, |i, j| ((i * 7 + j) % 13) as f32 * 0.01);
         let b = Mat::<f32>::from_fn(if tb { n } else { k }, if tb { k } else { n }, |i, j| ((i * 3 + j) % 11) as f32 * 0.01);
@@ -40,6 +40,9 @@ fn main() {
             best = best.min(s.elapsed().as_secs_f64() / reps as f64);
         }
         total += best;
+        if count == 1 {
+            dense += best;
+        }
     }
-    println!("faer: the GEMMs of one GPT step take {:.1} ms", total * 1e3);
+    println!("faer: the GEMMs of one GPT step take {:.1} ms ({:.1} ms without the per-head attention products)", total * 1e3, dense * 1e3);
 }
