@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex};
 
 use ipc_schemas::TaskSpec;
 use learner::agent::{ActScratch, Agent, Episode, Replan};
-use sim_workers::rng::Rng;
+use sim_workers::rng::{derive_seed, Rng};
 use sim_workers::{EnvSpec, TaskSet};
 
 use crate::eval::{Controller, EpisodePlan, EpisodeResult, Execution, Report};
@@ -23,14 +23,20 @@ pub struct AgentPolicy {
     episodes: Vec<Episode>,
     tasks: Vec<Option<u64>>,
     plans: Plans,
-    rng: Rng,
+    /// Each slot's stream for sampled plans, seeded by its task (so a task's plans do not
+    /// depend on the batch or worker it runs in).
+    rngs: Vec<Rng>,
+    seed: u64,
     scratch: ActScratch,
 }
+
+/// The index of the planning streams among the streams derived from an evaluation's seed.
+const PLANNING_STREAMS: u64 = 0x706c_616e;
 
 impl AgentPolicy {
     fn new(agent: Arc<Agent>, envs: usize, plans: Plans, seed: u64) -> AgentPolicy {
         let blank = agent.begin([0.0, 0.0]);
-        AgentPolicy { agent, episodes: vec![blank; envs], tasks: vec![None; envs], plans, rng: Rng::new(seed), scratch: ActScratch::default() }
+        AgentPolicy { agent, episodes: vec![blank; envs], tasks: vec![None; envs], plans, rngs: vec![Rng::new(seed); envs], seed: derive_seed(seed, PLANNING_STREAMS), scratch: ActScratch::default() }
     }
 
     fn record(&mut self, slot: usize) {
@@ -44,11 +50,12 @@ impl Controller for AgentPolicy {
     fn start(&mut self, slot: usize, task: &TaskSpec) {
         self.record(slot);
         self.episodes[slot] = self.agent.begin(task.goal);
+        self.rngs[slot] = Rng::new(derive_seed(self.seed, task.task_id));
         self.tasks[slot] = Some(task.task_id);
     }
     fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
         let mut one = [self.episodes[slot].clone()];
-        self.agent.act(&mut one, &[true], obs, action, &mut self.rng, &mut self.scratch);
+        self.agent.act(&mut one, &[true], obs, action, std::slice::from_mut(&mut self.rngs[slot]), &mut self.scratch);
         self.episodes[slot] = one[0].clone();
         // The latest state of the episode is what gets recorded.
         if let Some(id) = self.tasks[slot] {
@@ -57,7 +64,7 @@ impl Controller for AgentPolicy {
     }
     fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
         let n = running.len();
-        self.agent.act(&mut self.episodes[first..first + n], running, obs, actions, &mut self.rng, &mut self.scratch);
+        self.agent.act(&mut self.episodes[first..first + n], running, obs, actions, &mut self.rngs[first..first + n], &mut self.scratch);
         let mut plans = self.plans.lock().unwrap();
         for i in (0..n).filter(|&i| running[i]) {
             if let Some(id) = self.tasks[first + i] {

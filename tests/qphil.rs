@@ -65,6 +65,27 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     let w: serde_json::Value = serde_json::from_slice(&std::fs::read(&via_workers).unwrap()).unwrap();
     assert!((w["success_rate"].as_f64().unwrap() - rate).abs() <= 0.05, "workers {} vs in process {rate}", w["success_rate"]);
 
+    // Sampled replanning draws from one stream per task, so it gives the same episodes in
+    // process and through workers, task for task.
+    let episodes = |f: &Path| -> Vec<String> {
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(f).unwrap()).unwrap();
+        let mut v: Vec<String> = r["episodes"].as_array().unwrap().iter().map(|e| format!("{} {} {} {}", e["task_id"], e["success"], e["steps"], e["plan"])).collect();
+        v.sort();
+        v
+    };
+    let (one, two) = (dir.join("replan-in-process.json"), dir.join("replan-workers.json"));
+    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "100", "--seed", "2", "--replan", "10", "--out", s(&one)]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "100", "--seed", "2", "--replan", "10", "--workers", "2", "--envs-per-worker", "3", "--out", s(&two)]);
+    assert!(ok, "{err}");
+    let (a, b) = (episodes(&one), episodes(&two));
+    assert_eq!(a.len(), 100);
+    let replanned = a.iter().filter(|e| !e.contains("\"replans\":0")).count();
+    assert!(replanned > 0, "no episode replanned, so the comparison checks nothing: {}", a[0]);
+    eprintln!("{replanned} of 100 episodes replanned");
+    let differ = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+    assert_eq!(differ, 0, "{differ} of 100 episodes differ between in process and 2 workers x 3 envs with --replan 10");
+
     // The token map and the results with plans.
     let png = dir.join("tokens.png");
     let (ok, out, err) = qphil(&["render", "pointmaze-medium", "--tokens", s(&ckpt), "--results", s(&results), "--plans", "5", "--out", s(&png)]);

@@ -106,17 +106,17 @@ impl Agent {
         Episode { goal: [goal[0] as f32, goal[1] as f32], goal_token: self.landmarks.tokenizer.token(goal), plan: None, at: 0, reached: Vec::new(), replans: 0, in_goal_landmark: false }
     }
 
-    fn plan(&self, starts: &[u32], goals: &[u32], replan: bool, rng: &mut Rng) -> Vec<Plan> {
+    fn plan(&self, starts: &[u32], goals: &[u32], replan: bool, rngs: &mut [Rng]) -> Vec<Plan> {
         let edges = &self.landmarks.map.edges;
         let adjacent = |a: u32, b: u32| edges.contains(&(a, b));
         let allowed: Option<&dyn Fn(u32, u32) -> bool> = if self.config.constrain_plans { Some(&adjacent) } else { None };
         let temperature = self.planner.config.temperature;
         if !replan || self.config.replan != Replan::ShortestOf10 {
-            return self.planner.plan_batch_within(starts, goals, allowed, temperature, rng);
+            return self.planner.plan_batch_within(starts, goals, allowed, temperature, rngs);
         }
         let mut best: Vec<Option<Plan>> = vec![None; starts.len()];
         for _ in 0..10 {
-            for (b, p) in self.planner.plan_batch_within(starts, goals, allowed, temperature.max(1.0), rng).into_iter().enumerate() {
+            for (b, p) in self.planner.plan_batch_within(starts, goals, allowed, temperature.max(1.0), rngs).into_iter().enumerate() {
                 let better = match &best[b] {
                     None => true,
                     Some(q) => (p.reaches_goal, std::cmp::Reverse(p.landmarks.len())) > (q.reaches_goal, std::cmp::Reverse(q.landmarks.len())),
@@ -130,9 +130,11 @@ impl Agent {
     }
 
     /// Actions `[act_dim x n]` for the running rows of `obs` `[obs_dim x n]`, one
-    /// [`Episode`] per row. Plans (in one batch) for rows that have none yet.
-    pub fn act(&self, episodes: &mut [Episode], running: &[bool], obs: &[f32], actions: &mut [f32], rng: &mut Rng, s: &mut ActScratch) {
+    /// [`Episode`] and one random stream (for sampled plans) per row. Plans (in one batch)
+    /// for rows that have none yet.
+    pub fn act(&self, episodes: &mut [Episode], running: &[bool], obs: &[f32], actions: &mut [f32], rngs: &mut [Rng], s: &mut ActScratch) {
         let n = running.len();
+        assert_eq!(rngs.len(), n, "one random stream per row");
         let (od, ad) = (self.goal_policy.obs_dim, self.goal_policy.act_dim);
         assert_eq!(obs.len(), n * od, "observations: expected {n} x {od}");
         s.xy.clear();
@@ -156,7 +158,12 @@ impl Agent {
             }
             let starts: Vec<u32> = need.iter().map(|&i| s.tokens[i]).collect();
             let goals: Vec<u32> = need.iter().map(|&i| episodes[i].goal_token).collect();
-            for (&i, p) in need.iter().zip(self.plan(&starts, &goals, pass, rng)) {
+            let mut streams: Vec<Rng> = need.iter().map(|&i| rngs[i].clone()).collect();
+            let plans = self.plan(&starts, &goals, pass, &mut streams);
+            for (&i, stream) in need.iter().zip(streams) {
+                rngs[i] = stream;
+            }
+            for (&i, p) in need.iter().zip(plans) {
                 let e = &mut episodes[i];
                 e.replans += pass as u32;
                 e.plan = Some(p);

@@ -141,16 +141,18 @@ impl Planner {
     }
 
     /// Plans from each start landmark to its goal landmark, all in one batch through the
-    /// key/value cache. `rng` is used only when sampling (temperature above 0).
-    pub fn plan_batch(&self, starts: &[u32], goals: &[u32], rng: &mut Rng) -> Vec<Plan> {
-        self.plan_batch_within(starts, goals, None, self.config.temperature, rng)
+    /// key/value cache. `rngs` holds one random stream per plan, used only when sampling
+    /// (temperature above 0), so a plan does not depend on the others in its batch.
+    pub fn plan_batch(&self, starts: &[u32], goals: &[u32], rngs: &mut [Rng]) -> Vec<Plan> {
+        self.plan_batch_within(starts, goals, None, self.config.temperature, rngs)
     }
 
     /// [`Planner::plan_batch`] at `temperature` (0: greedy), with each next landmark chosen
     /// only among those `allowed` after the current one when given (graph-constrained
     /// decoding; a landmark with no allowed successor falls back to the unconstrained choice).
-    pub fn plan_batch_within(&self, starts: &[u32], goals: &[u32], allowed: Option<&dyn Fn(u32, u32) -> bool>, temperature: f64, rng: &mut Rng) -> Vec<Plan> {
+    pub fn plan_batch_within(&self, starts: &[u32], goals: &[u32], allowed: Option<&dyn Fn(u32, u32) -> bool>, temperature: f64, rngs: &mut [Rng]) -> Vec<Plan> {
         assert_eq!(starts.len(), goals.len(), "one goal per start");
+        assert_eq!(starts.len(), rngs.len(), "one random stream per start");
         let n = starts.len();
         let k = self.landmarks;
         let mut plans: Vec<Vec<u32>> = starts.iter().map(|&s| vec![s]).collect();
@@ -177,9 +179,9 @@ impl Planner {
                 let next = match allowed {
                     Some(ok) if (0..k as u32).any(|t| ok(last, t)) => {
                         let masked: Vec<f32> = col.iter().enumerate().map(|(t, &v)| if ok(last, t as u32) { v } else { f32::NEG_INFINITY }).collect();
-                        choose(&masked, temperature, rng) as u32
+                        choose(&masked, temperature, &mut rngs[b]) as u32
                     }
-                    _ => choose(col, temperature, rng) as u32,
+                    _ => choose(col, temperature, &mut rngs[b]) as u32,
                 };
                 plans[b].push(next);
                 feed[b] = next as usize;
@@ -313,7 +315,7 @@ mod tests {
         assert!(last.unwrap().accuracy > 0.95, "{last:?}");
         let starts = [0u32, 7, 2, 5];
         let goals = [7u32, 0, 6, 1];
-        let plans = p.plan_batch(&starts, &goals, &mut Rng::new(0));
+        let plans = p.plan_batch(&starts, &goals, &mut [Rng::new(0), Rng::new(1), Rng::new(2), Rng::new(3)]);
         for ((pl, &s), &g) in plans.iter().zip(&starts).zip(&goals) {
             assert!(pl.reaches_goal, "{pl:?}");
             let want: Vec<u32> = if s < g { (s..=g).collect() } else { (g..=s).rev().collect() };
@@ -321,7 +323,7 @@ mod tests {
         }
         // A checkpoint plans the same.
         let q = Planner::from_bytes(&p.to_bytes()).unwrap();
-        assert_eq!(q.plan_batch(&starts, &goals, &mut Rng::new(0)), plans);
+        assert_eq!(q.plan_batch(&starts, &goals, &mut [Rng::new(0), Rng::new(1), Rng::new(2), Rng::new(3)]), plans);
         let bytes = p.to_bytes();
         assert!(Planner::from_bytes(&bytes[..bytes.len() - 10]).is_err(), "a truncated checkpoint is refused");
     }
