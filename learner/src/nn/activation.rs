@@ -43,3 +43,36 @@ impl Activation {
         })
     }
 }
+
+/// GELU of `pre + bias` for a `[features x batch]` block, in one pass: adds each feature's
+/// bias into `pre` (the Linear layer's own bias pass, moved here), writes the GELU into `y`
+/// and each element's tanh into `tanh` for [`gelu_backward_from_tanh`]. The same operations
+/// as `Linear::forward` then [`Activation::forward`], so the same bits.
+pub fn gelu_forward_with_bias<T: Float>(pre: &mut [T], bias: &[T], y: &mut [T], tanh: &mut [T]) {
+    let f = bias.len();
+    assert!(pre.len() % f == 0 && y.len() == pre.len() && tanh.len() == pre.len(), "GELU: buffers of {} and {} values for {f} features", pre.len(), y.len());
+    let (k, c, half) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5));
+    super::simd::dispatch(#[inline(always)] || {
+        for ((p, y), t) in pre.chunks_exact_mut(f).zip(y.chunks_exact_mut(f)).zip(tanh.chunks_exact_mut(f)) {
+            for (((a, &b), y), t) in p.iter_mut().zip(bias).zip(y.iter_mut()).zip(t.iter_mut()) {
+                *a += b;
+                let x = *a;
+                *t = (k * (x + c * x * x * x)).tanh_fast();
+                *y = half * x * (T::one() + *t);
+            }
+        }
+    })
+}
+
+/// GELU's backward pass from the tanh values [`gelu_forward_with_bias`] kept: the same
+/// operations as [`Activation::backward`] without computing tanh again, so the same bits.
+pub fn gelu_backward_from_tanh<T: Float>(x: &[T], tanh: &[T], dy: &[T], dx: &mut [T]) {
+    assert!(tanh.len() == x.len() && dy.len() == x.len() && dx.len() == x.len(), "GELU backward: buffers differ in length");
+    let (k, c, half, three) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5), T::from_f64(3.0));
+    super::simd::dispatch(#[inline(always)] || {
+        for (((&a, &t), &g), d) in x.iter().zip(tanh).zip(dy).zip(dx.iter_mut()) {
+            let dt = (T::one() - t * t) * k * (T::one() + three * c * a * a);
+            *d = g * (half * (T::one() + t) + half * a * dt);
+        }
+    })
+}

@@ -5,7 +5,7 @@
 
 use sim_workers::rng::Rng;
 
-use super::activation::Activation;
+use super::activation::{gelu_backward_from_tanh, gelu_forward_with_bias, Activation};
 use super::attention::{AttentionCache, CausalSelfAttention, Embedding, KvCache};
 use super::layer_norm::LayerNorm;
 use super::linear::Linear;
@@ -49,6 +49,8 @@ struct BlockCache<T> {
     ln2: Vec<T>,
     fc_pre: Vec<T>,
     fc_act: Vec<T>,
+    /// tanh inside GELU, kept for its backward pass.
+    fc_tanh: Vec<T>,
     mlp_out: Vec<T>,
 }
 
@@ -116,8 +118,9 @@ impl Gpt {
             for v in [&mut bc.ln1, &mut bc.attn_out, &mut bc.x_mid, &mut bc.ln2, &mut bc.mlp_out] {
                 v.resize(d * n, T::zero());
             }
-            bc.fc_pre.resize(4 * d * n, T::zero());
-            bc.fc_act.resize(4 * d * n, T::zero());
+            for v in [&mut bc.fc_pre, &mut bc.fc_act, &mut bc.fc_tanh] {
+                v.resize(4 * d * n, T::zero());
+            }
             bc.x_in.clear();
             bc.x_in.extend_from_slice(&x);
             blk.ln1.forward(params, &bc.x_in, n, &mut bc.ln1);
@@ -126,8 +129,8 @@ impl Gpt {
                 *m = a + b;
             }
             blk.ln2.forward(params, &bc.x_mid, n, &mut bc.ln2);
-            blk.fc.forward(params, &bc.ln2, n, &mut bc.fc_pre);
-            Activation::Gelu.forward(&bc.fc_pre, &mut bc.fc_act);
+            blk.fc.forward_without_bias(params, &bc.ln2, n, &mut bc.fc_pre);
+            gelu_forward_with_bias(&mut bc.fc_pre, blk.fc.bias(params), &mut bc.fc_act, &mut bc.fc_tanh);
             blk.out.forward(params, &bc.fc_act, n, &mut bc.mlp_out);
             for ((o, &a), &b) in x.iter_mut().zip(&bc.x_mid).zip(&bc.mlp_out) {
                 *o = a + b;
@@ -157,7 +160,7 @@ impl Gpt {
             // x_out = x_mid + mlp(ln2(x_mid))
             blk.out.backward(params, grads, &bc.fc_act, &g1[..], n, Some(&mut g3[..]));
             let mut d_pre = std::mem::take(&mut bc.fc_act);
-            Activation::Gelu.backward(&bc.fc_pre, &g3[..], &mut d_pre);
+            gelu_backward_from_tanh(&bc.fc_pre, &bc.fc_tanh, &g3[..], &mut d_pre);
             blk.fc.backward(params, grads, &bc.ln2, &d_pre, n, Some(&mut g2[..]));
             bc.fc_act = d_pre; // contents are scratch now; the buffer is kept for reuse
             let mut d_mid = std::mem::take(&mut bc.mlp_out);

@@ -33,9 +33,8 @@ impl Linear {
 
     /// `y [out x batch] = W x [in x batch] + b`.
     pub fn forward<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
-        let (w, b) = self.split(params);
-        let mut ym = mat_mut(y, self.outputs, batch);
-        matmul(ym.as_mut(), Accum::Replace, mat(w, self.outputs, self.inputs), mat(x, self.inputs, batch), T::one(), par_for(self.outputs, batch, self.inputs));
+        self.forward_without_bias(params, x, batch, y);
+        let b = self.bias(params);
         super::simd::dispatch(#[inline(always)] || {
             for col in y[..batch * self.outputs].chunks_exact_mut(self.outputs) {
                 for (v, &bi) in col.iter_mut().zip(b) {
@@ -43,6 +42,18 @@ impl Linear {
                 }
             }
         });
+    }
+
+    /// `y = W x` alone, for a caller that adds the bias in a pass of its own (the same bits
+    /// as `forward` once it has).
+    pub fn forward_without_bias<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
+        let (w, _) = self.split(params);
+        matmul(mat_mut(y, self.outputs, batch), Accum::Replace, mat(w, self.outputs, self.inputs), mat(x, self.inputs, batch), T::one(), par_for(self.outputs, batch, self.inputs));
+    }
+
+    /// The bias b `[out]`.
+    pub fn bias<'a, T>(&self, params: &'a [T]) -> &'a [T] {
+        self.split(params).1
     }
 
     /// Accumulates dW += dy x^T and db += sum(dy) into `grads`; writes dx = W^T dy when asked.
