@@ -132,8 +132,7 @@ unsafe fn scores_block<const N: usize>(xt: *const f32, lp: usize, y: *const f32,
                 *a = _mm512_fmadd_ps(row, _mm512_set1_ps(*y.add((t0 + i) * ld + j)), *a);
             }
         }
-        let n = LANES.min(len - c * LANES);
-        let mask: __mmask16 = if n == LANES { !0 } else { (1u16 << n) - 1 };
+        let mask = first_lanes(len - c * LANES);
         for (i, a) in acc.iter().enumerate() {
             _mm512_mask_storeu_ps(out.add((t0 + i) * len + c * LANES), mask, _mm512_mul_ps(*a, scale));
         }
@@ -246,7 +245,7 @@ unsafe fn exp_lanes(x: __m512) -> __m512 {
     _mm512_mul_ps(p, _mm512_castsi512_ps(bits))
 }
 
-/// The mask of the first `n` lanes (n <= 16).
+/// The mask of the first `n` lanes (all of them for n >= 16).
 fn first_lanes(n: usize) -> u16 {
     if n >= LANES { !0 } else { (1u16 << n) - 1 }
 }
@@ -256,9 +255,9 @@ fn first_lanes(n: usize) -> u16 {
 /// exp, divided by the sum), rows past t become 0.
 pub fn softmax_columns(st: &mut [f32], len: usize) {
     assert!(st.len() >= len * len, "softmax: scores out of range");
+    assert!(available(LANES), "fused softmax needs AVX-512F");
     #[cfg(target_arch = "x86_64")]
     {
-        assert!(std::is_x86_feature_detected!("avx512f"), "fused softmax needs AVX-512F");
         for t in 0..len {
             // SAFETY: AVX-512F is present (asserted) and the column is in range.
             unsafe { softmax_column(&mut st[t * len..(t + 1) * len], t + 1) };
@@ -301,9 +300,9 @@ unsafe fn softmax_column(col: &mut [f32], n: usize) {
 /// 0..=t and 0 past t.
 pub fn softmax_backward_columns(p: &[f32], ds: &mut [f32], len: usize, scale: f32) {
     assert!(p.len() >= len * len && ds.len() >= len * len, "softmax backward: operands out of range");
+    assert!(available(LANES), "fused softmax needs AVX-512F");
     #[cfg(target_arch = "x86_64")]
     {
-        assert!(std::is_x86_feature_detected!("avx512f"), "fused softmax needs AVX-512F");
         for t in 0..len {
             // SAFETY: AVX-512F is present (asserted) and the columns are in range.
             unsafe { softmax_backward_column(&p[t * len..(t + 1) * len], &mut ds[t * len..(t + 1) * len], t + 1, scale) };
