@@ -26,7 +26,8 @@ pub struct AgentPolicy {
     /// Each slot's stream for sampled plans, seeded by its task (so a task's plans do not
     /// depend on the batch or worker it runs in).
     rngs: Vec<Rng>,
-    seed: u64,
+    /// The seed the per-task planning streams derive from.
+    planning_seed: u64,
     scratch: ActScratch,
 }
 
@@ -36,7 +37,7 @@ const PLANNING_STREAMS: u64 = 0x706c_616e;
 impl AgentPolicy {
     fn new(agent: Arc<Agent>, envs: usize, plans: Plans, seed: u64) -> AgentPolicy {
         let blank = agent.begin([0.0, 0.0]);
-        AgentPolicy { agent, episodes: vec![blank; envs], tasks: vec![None; envs], plans, rngs: vec![Rng::new(seed); envs], seed: derive_seed(seed, PLANNING_STREAMS), scratch: ActScratch::default() }
+        AgentPolicy { agent, episodes: vec![blank; envs], tasks: vec![None; envs], plans, rngs: vec![Rng::new(seed); envs], planning_seed: derive_seed(seed, PLANNING_STREAMS), scratch: ActScratch::default() }
     }
 
     fn record(&mut self, slot: usize) {
@@ -50,7 +51,7 @@ impl Controller for AgentPolicy {
     fn start(&mut self, slot: usize, task: &TaskSpec) {
         self.record(slot);
         self.episodes[slot] = self.agent.begin(task.goal);
-        self.rngs[slot] = Rng::new(derive_seed(self.seed, task.task_id));
+        self.rngs[slot] = Rng::new(derive_seed(self.planning_seed, task.task_id));
         self.tasks[slot] = Some(task.task_id);
     }
     fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {

@@ -13,17 +13,34 @@ pub enum Activation {
 const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
 const GELU_C: f64 = 0.044_715;
 
+/// tanh(sqrt(2/pi) (x + 0.044715 x^3)), the tanh inside GELU.
+#[inline(always)]
+fn gelu_tanh<T: Float>(x: T) -> T {
+    let (k, c) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C));
+    (k * (x + c * x * x * x)).tanh_fast()
+}
+
+/// GELU(x) from its tanh `t`.
+#[inline(always)]
+fn gelu_from_tanh<T: Float>(x: T, t: T) -> T {
+    T::from_f64(0.5) * x * (T::one() + t)
+}
+
+/// GELU'(x) dy from its tanh `t`.
+#[inline(always)]
+fn gelu_grad_from_tanh<T: Float>(x: T, t: T, dy: T) -> T {
+    let (k, c, half, three) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5), T::from_f64(3.0));
+    let dt = (T::one() - t * t) * k * (T::one() + three * c * x * x);
+    dy * (half * (T::one() + t) + half * x * dt)
+}
+
 impl Activation {
     /// y = f(x), element-wise.
     pub fn forward<T: Float>(self, x: &[T], y: &mut [T]) {
         super::simd::dispatch(#[inline(always)] || match self {
             Activation::Relu => x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = if a > T::zero() { a } else { T::zero() }),
             Activation::Gelu => {
-                let (k, c, half) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5));
-                x.iter().zip(y.iter_mut()).for_each(|(&a, b)| {
-                    let t = (k * (a + c * a * a * a)).tanh_fast();
-                    *b = half * a * (T::one() + t);
-                })
+                x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = gelu_from_tanh(a, gelu_tanh(a)))
             }
         })
     }
@@ -33,12 +50,7 @@ impl Activation {
         super::simd::dispatch(#[inline(always)] || match self {
             Activation::Relu => x.iter().zip(dy).zip(dx.iter_mut()).for_each(|((&a, &g), d)| *d = if a > T::zero() { g } else { T::zero() }),
             Activation::Gelu => {
-                let (k, c, half, three) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5), T::from_f64(3.0));
-                x.iter().zip(dy).zip(dx.iter_mut()).for_each(|((&a, &g), d)| {
-                    let t = (k * (a + c * a * a * a)).tanh_fast();
-                    let dt = (T::one() - t * t) * k * (T::one() + three * c * a * a);
-                    *d = g * (half * (T::one() + t) + half * a * dt);
-                })
+                x.iter().zip(dy).zip(dx.iter_mut()).for_each(|((&a, &g), d)| *d = gelu_grad_from_tanh(a, gelu_tanh(a), g))
             }
         })
     }
@@ -51,14 +63,12 @@ impl Activation {
 pub fn gelu_forward_with_bias<T: Float>(pre: &mut [T], bias: &[T], y: &mut [T], tanh: &mut [T]) {
     let f = bias.len();
     assert!(pre.len() % f == 0 && y.len() == pre.len() && tanh.len() == pre.len(), "GELU: buffers of {} and {} values for {f} features", pre.len(), y.len());
-    let (k, c, half) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5));
     super::simd::dispatch(#[inline(always)] || {
         for ((p, y), t) in pre.chunks_exact_mut(f).zip(y.chunks_exact_mut(f)).zip(tanh.chunks_exact_mut(f)) {
             for (((a, &b), y), t) in p.iter_mut().zip(bias).zip(y.iter_mut()).zip(t.iter_mut()) {
                 *a += b;
-                let x = *a;
-                *t = (k * (x + c * x * x * x)).tanh_fast();
-                *y = half * x * (T::one() + *t);
+                *t = gelu_tanh(*a);
+                *y = gelu_from_tanh(*a, *t);
             }
         }
     })
@@ -68,11 +78,9 @@ pub fn gelu_forward_with_bias<T: Float>(pre: &mut [T], bias: &[T], y: &mut [T], 
 /// operations as [`Activation::backward`] without computing tanh again, so the same bits.
 pub fn gelu_backward_from_tanh<T: Float>(x: &[T], tanh: &[T], dy: &[T], dx: &mut [T]) {
     assert!(tanh.len() == x.len() && dy.len() == x.len() && dx.len() == x.len(), "GELU backward: buffers differ in length");
-    let (k, c, half, three) = (T::from_f64(SQRT_2_OVER_PI), T::from_f64(GELU_C), T::from_f64(0.5), T::from_f64(3.0));
     super::simd::dispatch(#[inline(always)] || {
         for (((&a, &t), &g), d) in x.iter().zip(tanh).zip(dy).zip(dx.iter_mut()) {
-            let dt = (T::one() - t * t) * k * (T::one() + three * c * a * a);
-            *d = g * (half * (T::one() + t) + half * a * dt);
+            *d = gelu_grad_from_tanh(a, t, g);
         }
     })
 }

@@ -219,13 +219,16 @@ unsafe fn mix_transposed_block<const N: usize>(x: *const f32, ld: usize, w: *con
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn fold_like_simd_sum(acc: __m512, rest: &[f32]) -> f32 {
+    fold_lanes(acc) + rest.iter().fold(0.0f32, |a, &v| a + v)
+}
+
+/// The 16 lanes of `acc` added in lane order from zero (`simd`'s fold of its partial sums).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fold_lanes(acc: __m512) -> f32 {
     let mut lanes = [0.0f32; LANES];
     _mm512_storeu_ps(lanes.as_mut_ptr(), acc);
-    let mut s = 0.0f32;
-    for l in lanes {
-        s += l;
-    }
-    s + rest.iter().fold(0.0f32, |a, &v| a + v)
+    lanes.iter().fold(0.0f32, |s, &l| s + l)
 }
 
 /// `super::fast_exp_f32` on 16 lanes, operation for operation (so the same bits).
@@ -320,13 +323,7 @@ unsafe fn softmax_backward_column(pc: &[f32], dc: &mut [f32], n: usize, scale: f
     for c in (0..whole).step_by(LANES) {
         acc = _mm512_add_ps(acc, _mm512_mul_ps(_mm512_loadu_ps(pp.add(c)), _mm512_loadu_ps(dp.add(c))));
     }
-    let mut lanes = [0.0f32; LANES];
-    _mm512_storeu_ps(lanes.as_mut_ptr(), acc);
-    let mut s = 0.0f32;
-    for l in lanes {
-        s += l;
-    }
-    let dot = s + pc[whole..n].iter().zip(&dc[whole..n]).fold(0.0f32, |a, (&x, &y)| a + x * y);
+    let dot = fold_lanes(acc) + pc[whole..n].iter().zip(&dc[whole..n]).fold(0.0f32, |a, (&x, &y)| a + x * y);
     let (dot, scale) = (_mm512_set1_ps(dot), _mm512_set1_ps(scale));
     for c in (0..dc.len()).step_by(LANES) {
         let m = first_lanes(dc.len() - c);
