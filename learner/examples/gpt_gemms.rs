@@ -1,7 +1,8 @@
 //! The matrix products of one GPT train step of `qphil bench nn` (2 layers, d 128, 4 heads,
 //! vocab 64, batch 64 x context 32), each shape timed alone with faer, one thread: the floor
 //! under the step when everything else is free. `benches/gpt_gemm_floor.sh` runs it beside
-//! the same products in PyTorch.
+//! the same products in PyTorch. With `--per-shape`, also each dense shape of the first
+//! layer's products, in ms and GFLOP/s.
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use std::time::Instant;
@@ -23,8 +24,9 @@ fn shapes() -> Vec<(usize, usize, usize, bool, bool, usize)> {
     v
 }
 fn main() {
+    let per_shape = std::env::args().any(|a| a == "--per-shape");
     let (mut total, mut dense) = (0.0, 0.0);
-    for (m, k, n, ta, tb, count) in shapes() {
+    for (index, (m, k, n, ta, tb, count)) in shapes().into_iter().enumerate() {
         let a = Mat::<f32>::from_fn(if ta { k } else { m }, if ta { m } else { k }, |i, j| ((i * 7 + j) % 13) as f32 * 0.01);
         let b = Mat::<f32>::from_fn(if tb { n } else { k }, if tb { k } else { n }, |i, j| ((i * 3 + j) % 11) as f32 * 0.01);
         let mut c = Mat::<f32>::zeros(m, n);
@@ -42,6 +44,9 @@ fn main() {
         total += best;
         if count == 1 {
             dense += best;
+        }
+        if per_shape && count == 1 && index < 12 {
+            println!("{m} x {k} x {n}{}: {:.3} ms, {:.1} GFLOP/s", [" (A transposed)", ""][!ta as usize].to_owned() + [" (B transposed)", ""][!tb as usize], best * 1e3, 2.0 * (m * k * n) as f64 / best / 1e9);
         }
     }
     println!("faer: the GEMMs of one GPT step take {:.1} ms ({:.1} ms without the per-head attention products)", total * 1e3, dense * 1e3);
