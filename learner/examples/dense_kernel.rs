@@ -43,15 +43,11 @@ fn main() {
                 let bm = if tb { MatRef::from_column_major_slice(&b, nn, k).transpose() } else { MatRef::from_column_major_slice(&b, k, nn) };
                 matmul(MatMut::from_column_major_slice_mut(c, m, nn), if acc { Accum::Add } else { Accum::Replace }, am, bm, 1.0f32, Par::Seq);
             };
-            let mut scratch = Vec::new();
+            let (mut scratch_32x12, mut scratch_64x6) = (Vec::new(), Vec::new());
             let mut runs: [Run; 3] = [
                 Box::new(faer_product),
-                Box::new(|c: &mut [f32]| product::<2, 12>(c, m, nn, k, &a, ta, &b, tb, acc, &mut scratch)),
-                Box::new({
-                    let mut scratch = Vec::new();
-                    let (a, b) = (&a, &b);
-                    move |c: &mut [f32]| product::<4, 6>(c, m, nn, k, a, ta, b, tb, acc, &mut scratch)
-                }),
+                Box::new(|c: &mut [f32]| product::<2, 12>(c, m, nn, k, &a, ta, &b, tb, acc, &mut scratch_32x12)),
+                Box::new(|c: &mut [f32]| product::<4, 6>(c, m, nn, k, &a, ta, &b, tb, acc, &mut scratch_64x6)),
             ];
             let mut outputs = vec![c0.clone(), c0.clone(), c0.clone()];
             for (run, c) in runs.iter_mut().zip(&mut outputs) {

@@ -27,26 +27,26 @@ fn worst_error(widths: &[usize], ln: bool, rng: &mut Rng, mut approx: impl FnMut
     (worst, scale)
 }
 
-#[test]
-fn bf16_copy_matches_the_f32_mlp() {
-    let mut rng = Rng::new(3);
+/// An inference copy (`approx`) stays within `tolerance` of the f32 MLP's largest output,
+/// on a 512-wide MLP with LayerNorm and a small one without, and really differs from it.
+fn assert_copy_close(seed: u64, tolerance: f32, mut approx: impl FnMut(&Mlp, &[f32], &[f32]) -> Vec<f32>) {
+    let mut rng = Rng::new(seed);
     for (widths, ln) in [(vec![58, 512, 512, 512, 8], true), (vec![7, 100, 30, 3], false)] {
-        let (worst, scale) = worst_error(&widths, ln, &mut rng, |mlp, p, x| MlpBf16::new(mlp, p).forward(x).to_vec());
+        let (worst, scale) = worst_error(&widths, ln, &mut rng, &mut approx);
         assert!(scale > 0.0);
-        assert!(worst <= 2e-2 * scale, "{widths:?}: worst error {worst} against outputs up to {scale}");
+        assert!(worst <= tolerance * scale, "{widths:?}: worst error {worst} against outputs up to {scale}");
         assert!(worst > 0.0, "the weights really are rounded");
     }
 }
 
 #[test]
+fn bf16_copy_matches_the_f32_mlp() {
+    assert_copy_close(3, 2e-2, |mlp, p, x| MlpBf16::new(mlp, p).forward(x).to_vec());
+}
+
+#[test]
 fn int8_copy_matches_the_f32_mlp() {
-    let mut rng = Rng::new(4);
-    for (widths, ln) in [(vec![58, 512, 512, 512, 8], true), (vec![7, 100, 30, 3], false)] {
-        let (worst, scale) = worst_error(&widths, ln, &mut rng, |mlp, p, x| MlpInt8::new(mlp, p).forward(x).to_vec());
-        assert!(scale > 0.0);
-        assert!(worst <= 5e-2 * scale, "{widths:?}: worst error {worst} against outputs up to {scale}");
-        assert!(worst > 0.0, "the weights really are rounded");
-    }
+    assert_copy_close(4, 5e-2, |mlp, p, x| MlpInt8::new(mlp, p).forward(x).to_vec());
 }
 
 #[test]

@@ -75,19 +75,18 @@ pub fn run(command: BenchCommand) -> Result<()> {
         learner::nn::set_threads(threads);
         let mut r = serde_json::Map::new();
         r.insert("threads".into(), json!(learner::nn::threads()));
-        if gpt_only {
-            r.insert("gpt_2l_d128_b64_ctx32_train_ms".into(), json!(nn::gpt_train_ms(64, 32)));
-        } else {
+        if !gpt_only {
             r.insert("mlp_512x3_b1024_train_ms".into(), json!(nn::mlp_train_ms(512, 1024)));
             r.insert("mlp_256x3_b256_train_ms".into(), json!(nn::mlp_train_ms(256, 256)));
             r.insert("mlp_512x3_b1_infer_us".into(), json!(nn::mlp_infer_us(1)));
             r.insert("mlp_512x3_b1_infer_bf16_us".into(), json!(nn::mlp_infer_copy_us("bf16")));
             r.insert("mlp_512x3_b1_infer_int8_us".into(), json!(nn::mlp_infer_copy_us("int8")));
             r.insert("mlp_512x3_b64_infer_us".into(), json!(nn::mlp_infer_us(64)));
-            r.insert("gpt_2l_d128_b64_ctx32_train_ms".into(), json!(nn::gpt_train_ms(64, 32)));
-            if large_gpt {
-                r.insert("gpt_2l_d128_b256_ctx64_train_ms".into(), json!(nn::gpt_train_ms(256, 64)));
-            }
+        }
+        r.insert("gpt_2l_d128_b64_ctx32_train_ms".into(), json!(nn::gpt_train_ms(64, 32)));
+        // (--gpt-only and --large-gpt exclude each other.)
+        if large_gpt {
+            r.insert("gpt_2l_d128_b256_ctx64_train_ms".into(), json!(nn::gpt_train_ms(256, 64)));
         }
         if as_json {
             println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(r))?);
