@@ -37,7 +37,15 @@ const PLANNING_STREAMS: u64 = 0x706c_616e;
 impl AgentPolicy {
     fn new(agent: Arc<Agent>, envs: usize, plans: Plans, seed: u64) -> AgentPolicy {
         let blank = agent.begin([0.0, 0.0]);
-        AgentPolicy { agent, episodes: vec![blank; envs], tasks: vec![None; envs], plans, rngs: vec![Rng::new(seed); envs], planning_seed: derive_seed(seed, PLANNING_STREAMS), scratch: ActScratch::default() }
+        AgentPolicy {
+            agent,
+            episodes: vec![blank; envs],
+            tasks: vec![None; envs],
+            plans,
+            rngs: vec![Rng::new(seed); envs],
+            planning_seed: derive_seed(seed, PLANNING_STREAMS),
+            scratch: ActScratch::default(),
+        }
     }
 
     fn record(&mut self, slot: usize) {
@@ -65,7 +73,14 @@ impl Controller for AgentPolicy {
     }
     fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
         let n = running.len();
-        self.agent.act(&mut self.episodes[first..first + n], running, obs, actions, &mut self.rngs[first..first + n], &mut self.scratch);
+        self.agent.act(
+            &mut self.episodes[first..first + n],
+            running,
+            obs,
+            actions,
+            &mut self.rngs[first..first + n],
+            &mut self.scratch,
+        );
         let mut plans = self.plans.lock().unwrap();
         for i in (0..n).filter(|&i| running[i]) {
             if let Some(id) = self.tasks[first + i] {
@@ -91,7 +106,19 @@ fn episode_plan(agent: &Agent, e: &Episode) -> Option<EpisodePlan> {
 /// `qphil eval --checkpoint DIR`: the agent in `dir` over the tasks of `set`.
 #[allow(clippy::too_many_arguments)]
 /// `replan`, `constrain_plans` and `keep_goal_policy` override the folder's agent settings.
-pub fn evaluate_checkpoint(spec: Arc<EnvSpec>, dir: &Path, replan: Option<Replan>, constrain_plans: bool, keep_goal_policy: Option<bool>, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
+pub fn evaluate_checkpoint(
+    spec: Arc<EnvSpec>,
+    dir: &Path,
+    replan: Option<Replan>,
+    constrain_plans: bool,
+    keep_goal_policy: Option<bool>,
+    set: TaskSet,
+    tasks_name: &str,
+    seed: u64,
+    execution: &Execution,
+    resume: Option<Report>,
+    show_progress: bool,
+) -> anyhow::Result<Report> {
     let mut agent = learner::qphil::load_agent(dir).map_err(anyhow::Error::msg)?;
     if let Some(r) = replan {
         agent.config.replan = r;
@@ -102,18 +129,34 @@ pub fn evaluate_checkpoint(spec: Arc<EnvSpec>, dir: &Path, replan: Option<Replan
     }
     let agent = Arc::new(agent);
     if agent.goal_policy.obs_dim != spec.obs_dim() || agent.goal_policy.act_dim != spec.act_dim() {
-        anyhow::bail!("{} was trained on {}-d states and {}-d actions; {} has {} and {}", dir.display(), agent.goal_policy.obs_dim, agent.goal_policy.act_dim, spec.name, spec.obs_dim(), spec.act_dim());
+        anyhow::bail!(
+            "{} was trained on {}-d states and {}-d actions; {} has {} and {}",
+            dir.display(),
+            agent.goal_policy.obs_dim,
+            agent.goal_policy.act_dim,
+            spec.name,
+            spec.obs_dim(),
+            spec.act_dim()
+        );
     }
     let plans: Plans = Arc::default();
     let c = &agent.config;
-    let name = format!("qphil {} (replan {}{})", dir.display(), serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"), if c.constrain_plans { ", constrained plans" } else { "" }) + if c.keep_goal_policy { ", goal policy kept" } else { "" };
+    let name = format!(
+        "qphil {} (replan {}{})",
+        dir.display(),
+        serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"),
+        if c.constrain_plans { ", constrained plans" } else { "" }
+    ) + if c.keep_goal_policy { ", goal policy kept" } else { "" };
     let finish = |results: &mut [EpisodeResult]| {
         let plans = plans.lock().unwrap();
         for r in results.iter_mut() {
             if let Some(e) = plans.get(&r.task_id) {
                 let mut p = episode_plan(&agent, e);
                 if let Some(p) = p.as_mut() {
-                    p.ended_in_goal_landmark = learner::quantizer::Tokenizer::token(&agent.landmarks.tokenizer, [r.final_position[0] as f64, r.final_position[1] as f64]) == e.goal_token;
+                    p.ended_in_goal_landmark = learner::quantizer::Tokenizer::token(
+                        &agent.landmarks.tokenizer,
+                        [r.final_position[0] as f64, r.final_position[1] as f64],
+                    ) == e.goal_token;
                 }
                 r.plan = p;
             }

@@ -43,7 +43,11 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
     let mut rng = Rng::new(seed);
     let (mut resets, mut errors) = (0, 0);
     let wall_boxes = match spec.embodiment {
-        sim_workers::Embodiment::Ant => Some(sim_workers::ant::Ant::new(&spec.maze, &spec.ant, &sim_workers::ant::AntState::rest(0.0, 0.0)).static_colliders() - 1),
+        sim_workers::Embodiment::Ant => Some(
+            sim_workers::ant::Ant::new(&spec.maze, &spec.ant, &sim_workers::ant::AntState::rest(0.0, 0.0))
+                .static_colliders()
+                - 1,
+        ),
         sim_workers::Embodiment::Point => None,
     };
     let is_ant = spec.embodiment == sim_workers::Embodiment::Ant;
@@ -154,7 +158,11 @@ pub mod nn {
     }
 
     fn mlp(width: usize, rng: &mut Rng, params: &mut Params<f32>) -> Mlp {
-        Mlp::new(params, MlpConfig { widths: vec![58, width, width, width, 8], activation: Activation::Gelu, layer_norm: true }, rng)
+        Mlp::new(
+            params,
+            MlpConfig { widths: vec![58, width, width, width, 8], activation: Activation::Gelu, layer_norm: true },
+            rng,
+        )
     }
 
     /// Median ms of one MLP train step (forward, MSE, backward, Adam).

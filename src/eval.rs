@@ -115,7 +115,13 @@ pub enum Execution {
 
 impl Execution {
     /// The worker command for `spec`'s env: this program's `sim-worker` subcommand.
-    pub fn workers(workers: usize, envs: usize, env_args: Vec<String>, reply_timeout: Duration, spin: Duration) -> anyhow::Result<Execution> {
+    pub fn workers(
+        workers: usize,
+        envs: usize,
+        env_args: Vec<String>,
+        reply_timeout: Duration,
+        spin: Duration,
+    ) -> anyhow::Result<Execution> {
         let program = std::env::current_exe()?;
         let mut args = vec!["sim-worker".to_string()];
         args.extend(env_args);
@@ -138,25 +144,52 @@ pub struct EvalRun {
 }
 
 /// Runs every task once as `execution` says.
-pub fn evaluate<P: Controller + Send>(spec: Arc<EnvSpec>, tasks: &[Task], execution: &Execution, make_policy: impl Fn(&EnvSpec, usize) -> P + Sync, show_progress: bool) -> anyhow::Result<EvalRun> {
+pub fn evaluate<P: Controller + Send>(
+    spec: Arc<EnvSpec>,
+    tasks: &[Task],
+    execution: &Execution,
+    make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
+    show_progress: bool,
+) -> anyhow::Result<EvalRun> {
     match execution {
         Execution::InProcess { jobs, envs } => {
             let results = evaluate_in_process(spec, tasks, *jobs, *envs, make_policy, show_progress);
             Ok(EvalRun { complete: results.len() == tasks.len(), results, worker_restarts: 0 })
         }
         Execution::Workers { workers, envs, command, reply_timeout, spin } => {
-            let config = runtime::RolloutConfig { workers: *workers, envs_per_worker: *envs, obs_dim: spec.obs_dim(), act_dim: spec.act_dim(), reply_timeout: *reply_timeout, max_failures: 3, spin: *spin };
+            let config = runtime::RolloutConfig {
+                workers: *workers,
+                envs_per_worker: *envs,
+                obs_dim: spec.obs_dim(),
+                act_dim: spec.act_dim(),
+                reply_timeout: *reply_timeout,
+                max_failures: 3,
+                spin: *spin,
+            };
             let specs: Vec<TaskSpec> = tasks.iter().map(|&t| TaskSpec::from(t)).collect();
             let mut controller = make_policy(&spec, workers * envs);
             let line = ProgressLine::new();
             let summary = runtime::run_episodes(&config, command, &specs, &mut controller, |p| {
                 if show_progress {
                     let pct = if p.done > 0 { 100.0 * p.successes as f64 / p.done as f64 } else { 0.0 };
-                    let restarts = if p.restarts > 0 { format!("  {} worker restarts", p.restarts) } else { String::new() };
-                    line.update("tasks", p.done, p.total, &format!("success {pct:.1}%  {:.0} env steps/s{restarts}", p.env_steps as f64 / line.elapsed().max(1e-9)));
+                    let restarts =
+                        if p.restarts > 0 { format!("  {} worker restarts", p.restarts) } else { String::new() };
+                    line.update(
+                        "tasks",
+                        p.done,
+                        p.total,
+                        &format!(
+                            "success {pct:.1}%  {:.0} env steps/s{restarts}",
+                            p.env_steps as f64 / line.elapsed().max(1e-9)
+                        ),
+                    );
                 }
             })?;
-            let results = summary.outcomes.iter().map(|o| EpisodeResult::new(&Task::from(o.task), &o.status, &o.final_obs)).collect();
+            let results = summary
+                .outcomes
+                .iter()
+                .map(|o| EpisodeResult::new(&Task::from(o.task), &o.status, &o.final_obs))
+                .collect();
             Ok(EvalRun { results, complete: summary.complete, worker_restarts: summary.progress.restarts })
         }
     }
@@ -206,7 +239,14 @@ fn evaluate_in_process<P: Controller + Send>(
     results
 }
 
-fn run_batch<P: Controller>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicUsize, n: usize, mut policy: P, progress: &Progress) -> Vec<EpisodeResult> {
+fn run_batch<P: Controller>(
+    spec: &Arc<EnvSpec>,
+    tasks: &[Task],
+    next: &AtomicUsize,
+    n: usize,
+    mut policy: P,
+    progress: &Progress,
+) -> Vec<EpisodeResult> {
     let (od, ad) = (spec.obs_dim(), spec.act_dim());
     let mut batch = EnvBatch::new(spec.clone(), n);
     let mut obs = vec![0.0f32; n * od];
@@ -254,7 +294,15 @@ fn run_batch<P: Controller>(spec: &Arc<EnvSpec>, tasks: &[Task], next: &AtomicUs
 /// Draws the tasks of `set` and runs the scripted expert over them: the report of
 /// `qphil eval --policy expert` (and of the demo). `tasks_name` describes `set` in the report.
 /// With `resume`, the tasks that report already holds are kept and only the others run.
-pub fn evaluate_expert(spec: Arc<EnvSpec>, set: TaskSet, tasks_name: &str, seed: u64, execution: &Execution, resume: Option<Report>, show_progress: bool) -> anyhow::Result<Report> {
+pub fn evaluate_expert(
+    spec: Arc<EnvSpec>,
+    set: TaskSet,
+    tasks_name: &str,
+    seed: u64,
+    execution: &Execution,
+    resume: Option<Report>,
+    show_progress: bool,
+) -> anyhow::Result<Report> {
     evaluate_tasks(spec, set, tasks_name, seed, execution, resume, show_progress, "expert", ExpertPolicy::new, |_| {})
 }
 
@@ -361,7 +409,8 @@ pub struct Diagnostics {
 
 impl Diagnostics {
     pub fn of(episodes: &[EpisodeResult]) -> Option<Diagnostics> {
-        let planned: Vec<(&EpisodeResult, &EpisodePlan)> = episodes.iter().filter_map(|e| e.plan.as_ref().map(|p| (e, p))).collect();
+        let planned: Vec<(&EpisodeResult, &EpisodePlan)> =
+            episodes.iter().filter_map(|e| e.plan.as_ref().map(|p| (e, p))).collect();
         if planned.is_empty() {
             return None;
         }
@@ -373,7 +422,17 @@ impl Diagnostics {
         Some(Diagnostics {
             plan_validity: share(&|p| p.valid),
             plans_reaching_goal: share(&|p| p.reaches_goal),
-            landmark_reaching: planned.iter().map(|(_, p)| if p.landmarks.len() > 1 { (p.landmarks_reached.len() as f64 / (p.landmarks.len() - 1) as f64).min(1.0) } else { 1.0 }).sum::<f64>() / n,
+            landmark_reaching: planned
+                .iter()
+                .map(|(_, p)| {
+                    if p.landmarks.len() > 1 {
+                        (p.landmarks_reached.len() as f64 / (p.landmarks.len() - 1) as f64).min(1.0)
+                    } else {
+                        1.0
+                    }
+                })
+                .sum::<f64>()
+                / n,
             mean_plan_length: planned.iter().map(|(_, p)| p.landmarks.len() as f64).sum::<f64>() / n,
             failures: failed.len(),
             failures_in_goal_landmark: in_goal,
@@ -384,7 +443,14 @@ impl Diagnostics {
 }
 
 impl Report {
-    pub fn new(spec: &EnvSpec, policy: &str, tasks: &str, seed: u64, episodes: Vec<EpisodeResult>, wall_seconds: f64) -> Report {
+    pub fn new(
+        spec: &EnvSpec,
+        policy: &str,
+        tasks: &str,
+        seed: u64,
+        episodes: Vec<EpisodeResult>,
+        wall_seconds: f64,
+    ) -> Report {
         let successes = episodes.iter().filter(|e| e.success).count();
         let n = episodes.len();
         let mut steps: Vec<u32> = episodes.iter().filter(|e| e.success).map(|e| e.steps).collect();

@@ -9,7 +9,11 @@ use clap::{Parser, Subcommand};
 use commands::{bench, collect, demo, eval, info, render, train};
 
 #[derive(Parser)]
-#[command(name = "qphil", version, about = "Offline goal-conditioned RL for long-range navigation (QPHIL) on a rapier AntMaze")]
+#[command(
+    name = "qphil",
+    version,
+    about = "Offline goal-conditioned RL for long-range navigation (QPHIL) on a rapier AntMaze"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

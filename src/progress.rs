@@ -37,7 +37,11 @@ impl ProgressLine {
         }
         *last = Some(Instant::now());
         let secs = self.elapsed().max(1e-9);
-        let left = if done > 0 { format!("{:.0}s", secs * (total - done.min(total)) as f64 / done as f64) } else { "?".into() };
+        let left = if done > 0 {
+            format!("{:.0}s", secs * (total - done.min(total)) as f64 / done as f64)
+        } else {
+            "?".into()
+        };
         let line = format!("  {what} {done}/{total}  {detail}  elapsed {secs:.0}s  left ~{left}");
         if self.tty {
             eprint!("\r{line}   {}", if finished { "\n" } else { "" });

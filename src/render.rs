@@ -18,7 +18,8 @@ const FREE: [u8; 3] = [238, 236, 230];
 const GRID: [u8; 3] = [215, 212, 204];
 const START: [u8; 3] = [196, 230, 196];
 const GOAL: [u8; 3] = [246, 214, 170];
-const PALETTE: [[u8; 3]; 6] = [[31, 119, 180], [214, 39, 40], [44, 160, 44], [148, 103, 189], [255, 127, 14], [23, 190, 207]];
+const PALETTE: [[u8; 3]; 6] =
+    [[31, 119, 180], [214, 39, 40], [44, 160, 44], [148, 103, 189], [255, 127, 14], [23, 190, 207]];
 
 /// An RGB picture of a maze with world-to-pixel mapping.
 pub struct Picture {
@@ -185,7 +186,10 @@ impl Picture {
         let mut at = Vec::with_capacity(self.width * self.height);
         for py in 0..self.height {
             for px in 0..self.width {
-                let p = [self.origin[0] + (px as f64 + 0.5) / SCALE, self.origin[1] + (self.height as f64 - py as f64 - 0.5) / SCALE];
+                let p = [
+                    self.origin[0] + (px as f64 + 0.5) / SCALE,
+                    self.origin[1] + (self.height as f64 - py as f64 - 0.5) / SCALE,
+                ];
                 if maze.cell_of(p).is_some_and(|c| maze.is_free(c)) {
                     xy.push(p);
                     at.push(py * self.width + px);
@@ -200,7 +204,8 @@ impl Picture {
         }
         for (&k, &t) in at.iter().zip(&tok) {
             let (px, py) = (k % self.width, k / self.width);
-            let border = (px + 1 < self.width && grid[k + 1] != t && grid[k + 1] != u32::MAX) || (py + 1 < self.height && grid[k + self.width] != t && grid[k + self.width] != u32::MAX);
+            let border = (px + 1 < self.width && grid[k + 1] != t && grid[k + 1] != u32::MAX)
+                || (py + 1 < self.height && grid[k + self.width] != t && grid[k + self.width] != u32::MAX);
             let c = token_colour(t);
             let c = if border { c.map(|v| (v as f64 * 0.55) as u8) } else { c };
             self.rgb[3 * k..3 * k + 3].copy_from_slice(&c);
@@ -270,7 +275,9 @@ pub fn read_trajectories(path: &Path) -> Result<Vec<Vec<[f64; 2]>>> {
             bail!("{}: line {}: expected `x y` or `x,y`, got {raw:?}", path.display(), n + 1);
         }
         let parse = |f: &str, what: &str| -> Result<f64> {
-            let v: f64 = f.parse().map_err(|_| anyhow::anyhow!("{}: line {}: {what} {f:?} is not a number", path.display(), n + 1))?;
+            let v: f64 = f
+                .parse()
+                .map_err(|_| anyhow::anyhow!("{}: line {}: {what} {f:?} is not a number", path.display(), n + 1))?;
             if !v.is_finite() {
                 bail!("{}: line {}: {what} is {v}", path.display(), n + 1);
             }

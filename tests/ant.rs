@@ -52,7 +52,10 @@ fn observation_reads_back_the_state_it_was_given() {
     // Where the bodies are: with the 90 deg yaw, leg 1's thigh (direction (+1, +1) in the
     // torso frame) starts at torso + R (0.2, 0.2, 0) = torso + (-0.2, 0.2, 0).
     let thigh1 = ant.body_positions()[1];
-    assert!((thigh1[0] - 3.8).abs() < 1e-5 && (thigh1[1] - 8.2).abs() < 1e-5 && (thigh1[2] - 0.8).abs() < 1e-5, "{thigh1:?}");
+    assert!(
+        (thigh1[0] - 3.8).abs() < 1e-5 && (thigh1[1] - 8.2).abs() < 1e-5 && (thigh1[2] - 0.8).abs() < 1e-5,
+        "{thigh1:?}"
+    );
 }
 
 #[test]

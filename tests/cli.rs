@@ -4,7 +4,11 @@ use std::process::Command;
 
 fn qphil(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_qphil")).args(args).output().expect("run qphil");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn temp_dir(name: &str) -> std::path::PathBuf {
@@ -49,7 +53,14 @@ fn custom_maze_files_and_their_errors() {
     assert_eq!(v["free_cells"], 12);
     let bad = d.join("bad.txt");
     std::fs::write(&bad, "#######\n#r..#g#\n#.#.?.#\n#######\n").unwrap();
-    let (ok, _, err) = qphil(&["render", "pointmaze-custom", "--maze-file", bad.to_str().unwrap(), "--out", d.join("x.png").to_str().unwrap()]);
+    let (ok, _, err) = qphil(&[
+        "render",
+        "pointmaze-custom",
+        "--maze-file",
+        bad.to_str().unwrap(),
+        "--out",
+        d.join("x.png").to_str().unwrap(),
+    ]);
     assert!(!ok);
     assert!(err.contains("unknown character '?' at line 3, column 5"), "{err}");
     assert!(!d.join("x.png").exists());
@@ -64,7 +75,8 @@ fn render_writes_a_png_with_trajectories() {
     let traj = d.join("t.txt");
     std::fs::write(&traj, "# x y\n0 0\n0,4\n4 4\n\n8 8\n12 8\n").unwrap();
     let png = d.join("maze.png");
-    let (ok, out, err) = qphil(&["render", "antmaze-medium", "--out", png.to_str().unwrap(), "--trajectory", traj.to_str().unwrap()]);
+    let (ok, out, err) =
+        qphil(&["render", "antmaze-medium", "--out", png.to_str().unwrap(), "--trajectory", traj.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(out.contains("2 trajectories"), "{out}");
     let bytes = std::fs::read(&png).unwrap();
@@ -74,7 +86,8 @@ fn render_writes_a_png_with_trajectories() {
     let reader = decoder.read_info().unwrap();
     assert_eq!((reader.info().width, reader.info().height), (384, 384));
     std::fs::write(&traj, "0 0\n1 nan\n").unwrap();
-    let (ok, _, err) = qphil(&["render", "antmaze-medium", "--out", png.to_str().unwrap(), "--trajectory", traj.to_str().unwrap()]);
+    let (ok, _, err) =
+        qphil(&["render", "antmaze-medium", "--out", png.to_str().unwrap(), "--trajectory", traj.to_str().unwrap()]);
     assert!(!ok && err.contains("line 2"), "{err}");
     std::fs::remove_dir_all(&d).unwrap();
 }
@@ -83,10 +96,21 @@ fn render_writes_a_png_with_trajectories() {
 fn render_draws_a_results_file_and_refuses_another_maze() {
     let d = temp_dir("render-results");
     let results = d.join("results.json");
-    let (ok, _, err) = qphil(&["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--pairs", "20", "--out", results.to_str().unwrap()]);
+    let (ok, _, err) = qphil(&[
+        "eval",
+        "--policy",
+        "expert",
+        "--env",
+        "pointmaze-umaze",
+        "--pairs",
+        "20",
+        "--out",
+        results.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     let png = d.join("results.png");
-    let (ok, out, err) = qphil(&["render", "pointmaze-umaze", "--results", results.to_str().unwrap(), "--out", png.to_str().unwrap()]);
+    let (ok, out, err) =
+        qphil(&["render", "pointmaze-umaze", "--results", results.to_str().unwrap(), "--out", png.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(out.contains("20 episodes (20 successes)"), "{out}");
     // Green end dots: the pixel colour of a success is in the picture.
@@ -96,7 +120,8 @@ fn render_draws_a_results_file_and_refuses_another_maze() {
     let info = reader.next_frame(&mut buf).unwrap();
     let px = info.color_type.samples();
     assert!(buf[..info.buffer_size()].chunks(px).any(|c| c[..3] == [44, 160, 44]), "no success dot drawn");
-    let (ok, _, err) = qphil(&["render", "pointmaze-medium", "--results", results.to_str().unwrap(), "--out", png.to_str().unwrap()]);
+    let (ok, _, err) =
+        qphil(&["render", "pointmaze-medium", "--results", results.to_str().unwrap(), "--out", png.to_str().unwrap()]);
     assert!(!ok && err.contains("holds episodes of pointmaze-umaze, not pointmaze-medium"), "{err}");
     std::fs::remove_dir_all(&d).unwrap();
 }

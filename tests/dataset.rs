@@ -60,19 +60,23 @@ fn styles_pick_their_goals() {
     let vertex = maze.vertex_cells();
     assert!(goal_cells(&nav).iter().all(|c| vertex.contains(c)));
     // New goals on arrival: several goals within one long episode.
-    let first: std::collections::HashSet<_> = nav.goals[..2002].chunks_exact(2).map(|g| (g[0].to_bits(), g[1].to_bits())).collect();
+    let first: std::collections::HashSet<_> =
+        nav.goals[..2002].chunks_exact(2).map(|g| (g[0].to_bits(), g[1].to_bits())).collect();
     assert!(first.len() >= 3, "navigate changed goal {} times in 1001 steps", first.len() - 1);
     let stitch = small("pointmaze-large", Style::Stitch, 20, 201, 2);
     for e in stitch.episodes() {
         let s = stitch.observation(e.start);
         let g = &stitch.goals[2 * e.start..2 * e.start + 2];
-        let (sc, gc) = (maze.cell_of([s[0] as f64, s[1] as f64]).unwrap(), maze.cell_of([g[0] as f64, g[1] as f64]).unwrap());
+        let (sc, gc) =
+            (maze.cell_of([s[0] as f64, s[1] as f64]).unwrap(), maze.cell_of([g[0] as f64, g[1] as f64]).unwrap());
         assert_eq!(maze.distance(sc, gc), Some(4), "stitch goal 4 BFS steps away");
     }
     // Diverse goals stay put within an episode, and differ between episodes.
     let div = small("pointmaze-large", Style::Diverse, 10, 100, 2);
     for e in div.episodes() {
-        assert!(div.goals[2 * e.start..2 * e.end].chunks_exact(2).all(|g| g == &div.goals[2 * e.start..2 * e.start + 2]));
+        assert!(div.goals[2 * e.start..2 * e.end]
+            .chunks_exact(2)
+            .all(|g| g == &div.goals[2 * e.start..2 * e.start + 2]));
     }
     assert!(goal_cells(&div).len() > 3);
     assert!(sim_workers::collect::check_style(Style::Play, &sim_workers::maze::Maze::named("giant").unwrap()).is_err());
@@ -96,7 +100,8 @@ fn reads_numpy_written_files() {
 #[test]
 fn numpy_reads_qphil_files() {
     let python = std::env::var("QPHIL_PYTHON").unwrap_or_else(|_| "python3".into());
-    let has_numpy = Command::new(&python).args(["-c", "import numpy"]).output().map(|o| o.status.success()).unwrap_or(false);
+    let has_numpy =
+        Command::new(&python).args(["-c", "import numpy"]).output().map(|o| o.status.success()).unwrap_or(false);
     if !has_numpy {
         eprintln!("numpy_reads_qphil_files: no NumPy in `{python}`, skipped (set QPHIL_PYTHON)");
         return;
@@ -155,13 +160,22 @@ fn broken_files_are_refused_with_the_key_and_the_problem() {
     let act = NpyArray::f32(vec![3, 2], vec![0.0; 6]);
     let term = NpyArray::f32(vec![3], vec![0.0, 0.0, 1.0]);
     let goals = NpyArray::f32(vec![3, 2], vec![0.0; 6]);
-    assert!(Dataset::from_npz_bytes(&write(&[("observations", &obs), ("actions", &act), ("terminals", &term), ("goals", &goals)]), "ok").is_ok());
+    assert!(Dataset::from_npz_bytes(
+        &write(&[("observations", &obs), ("actions", &act), ("terminals", &term), ("goals", &goals)]),
+        "ok"
+    )
+    .is_ok());
     let goals3 = NpyArray::f32(vec![3, 3], vec![0.0; 9]);
     let e = msg(&write(&[("observations", &obs), ("actions", &act), ("terminals", &term), ("goals", &goals3)]));
     assert!(e.contains("key `goals`") && e.contains("expected 2 columns"), "{e}");
     let mut nan = vec![0.0; 12];
     nan[9] = f32::NAN;
-    let e = msg(&write(&[("observations", &NpyArray::f32(vec![3, 4], nan)), ("actions", &act), ("terminals", &term), ("goals", &goals)]));
+    let e = msg(&write(&[
+        ("observations", &NpyArray::f32(vec![3, 4], nan)),
+        ("actions", &act),
+        ("terminals", &term),
+        ("goals", &goals),
+    ]));
     assert!(e.contains("key `observations`") && e.contains("NaN at row 2, column 1"), "{e}");
     let act2 = NpyArray::f32(vec![2, 2], vec![0.0; 4]);
     let e = msg(&write(&[("observations", &obs), ("actions", &act2), ("terminals", &term), ("goals", &goals)]));
@@ -181,9 +195,15 @@ fn the_expert_reaches_the_goal_on_a_fixed_medium_task() {
     for env in ["antmaze-medium", "pointmaze-medium"] {
         let spec = Arc::new(EnvSpec::parse(env, None, None).unwrap());
         // OGBench medium task 1: (1,1) -> (6,6), the long diagonal, 3 noisy episodes.
-        let tasks: Vec<_> = sample_tasks(&spec.maze, TaskSet::Ogbench { episodes: 3 }, 0).unwrap().into_iter().filter(|t| t.group == 1).collect();
+        let tasks: Vec<_> = sample_tasks(&spec.maze, TaskSet::Ogbench { episodes: 3 }, 0)
+            .unwrap()
+            .into_iter()
+            .filter(|t| t.group == 1)
+            .collect();
         let execution = qphil::eval::Execution::InProcess { jobs: 1, envs: 3 };
-        let results = qphil::eval::evaluate(spec.clone(), &tasks, &execution, qphil::eval::ExpertPolicy::new, false).unwrap().results;
+        let results = qphil::eval::evaluate(spec.clone(), &tasks, &execution, qphil::eval::ExpertPolicy::new, false)
+            .unwrap()
+            .results;
         assert_eq!(results.len(), 3);
         for r in &results {
             assert!(r.success && r.final_distance <= 0.5 && r.steps < 1000, "{env}: {r:?}");
@@ -200,7 +220,21 @@ fn collect_gives_identical_bytes_whatever_jobs() {
         for jobs in ["1", "2"] {
             let f = dir.join(format!("{env}-{jobs}.npz"));
             let o = Command::new(q)
-                .args(["collect", env, "--style", "diverse", "--episodes", "3", "--steps", "40", "--seed", "7", "--jobs", jobs, "--out"])
+                .args([
+                    "collect",
+                    env,
+                    "--style",
+                    "diverse",
+                    "--episodes",
+                    "3",
+                    "--steps",
+                    "40",
+                    "--seed",
+                    "7",
+                    "--jobs",
+                    jobs,
+                    "--out",
+                ])
                 .arg(&f)
                 .output()
                 .unwrap();
@@ -212,9 +246,14 @@ fn collect_gives_identical_bytes_whatever_jobs() {
         assert_eq!(d.len(), 120);
     }
     // No temporary file left behind, and dataset info reads the result.
-    let left: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.contains("tmp")).collect();
+    let left: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("tmp"))
+        .collect();
     assert!(left.is_empty(), "{left:?}");
-    let o = Command::new(q).args(["dataset", "info", "--json"]).arg(dir.join("pointmaze-medium-1.npz")).output().unwrap();
+    let o =
+        Command::new(q).args(["dataset", "info", "--json"]).arg(dir.join("pointmaze-medium-1.npz")).output().unwrap();
     assert!(o.status.success());
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!((v["transitions"].as_u64(), v["episodes"].as_u64()), (Some(120), Some(3)));

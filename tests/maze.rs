@@ -15,7 +15,10 @@ fn parser_rejects_malformed_maps_naming_line_and_column() {
     assert!(matches!(err("#####\n#...#\n##.##\n"), MazeError::OpenBorder { line: 3, column: 3, .. }));
     assert!(matches!(err("#####\n#####\n#####\n"), MazeError::NoFreeCell { .. }));
     assert!(matches!(err("\n \n"), MazeError::Empty { .. }));
-    assert!(matches!(err("#####\n#r.r#\n#####\n"), MazeError::MultipleStarts { line: 2, column: 2, other_column: 4, .. }));
+    assert!(matches!(
+        err("#####\n#r.r#\n#####\n"),
+        MazeError::MultipleStarts { line: 2, column: 2, other_column: 4, .. }
+    ));
     let e = err("######\n#.#..#\n######\n");
     match &e {
         MazeError::Disconnected { components, .. } => {
@@ -122,7 +125,9 @@ fn extreme_is_clearly_harder_than_ultra() {
         let text: String = g.iter().map(|r| r.iter().collect::<String>() + "\n").collect();
         let joined = match Maze::parse("cut", &text) {
             Ok(cut) => cut.distance(a, b).is_some(),
-            Err(MazeError::Disconnected { components, .. }) => components.iter().any(|k| k.contains(&a) && k.contains(&b)),
+            Err(MazeError::Disconnected { components, .. }) => {
+                components.iter().any(|k| k.contains(&a) && k.contains(&b))
+            }
             Err(e) => panic!("{e}"),
         };
         assert!(joined, "removing cell {c:?} separates {a:?} from {b:?}");

@@ -7,7 +7,11 @@ use std::process::Command;
 
 fn qphil(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_qphil")).args(args).output().expect("run qphil");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn temp_dir(name: &str) -> std::path::PathBuf {
@@ -25,26 +29,62 @@ fn s(p: &Path) -> &str {
 fn qphil_learns_pointmaze_medium_at_ci_size() {
     let dir = temp_dir("e2e");
     let data = dir.join("pm.npz");
-    let (ok, _, err) = qphil(&["collect", "pointmaze-medium", "--style", "diverse", "--episodes", "300", "--seed", "0", "--out", s(&data)]);
+    let (ok, _, err) = qphil(&[
+        "collect",
+        "pointmaze-medium",
+        "--style",
+        "diverse",
+        "--episodes",
+        "300",
+        "--seed",
+        "0",
+        "--out",
+        s(&data),
+    ]);
     assert!(ok, "{err}");
     let ckpt = dir.join("agent");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/qphil-ci.toml");
     let t0 = std::time::Instant::now();
-    let (ok, out, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config, "--seed", "0"]);
+    let (ok, out, err) =
+        qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config, "--seed", "0"]);
     assert!(ok, "{out}\n{err}");
     eprintln!("trained in {:.0} s", t0.elapsed().as_secs_f64());
     assert!(out.contains("stitching: 300 sequences before"), "{out}");
-    for f in ["tokenizer.safetensors", "planner.safetensors", "landmark_policy.safetensors", "goal_policy.safetensors", "config.toml", "metrics.csv"] {
+    for f in [
+        "tokenizer.safetensors",
+        "planner.safetensors",
+        "landmark_policy.safetensors",
+        "goal_policy.safetensors",
+        "config.toml",
+        "metrics.csv",
+    ] {
         assert!(ckpt.join(f).exists(), "{f} missing");
     }
     let metrics = std::fs::read_to_string(ckpt.join("metrics.csv")).unwrap();
-    for m in ["tokenizer,2000,codes_used", "planner,800,next_token_accuracy", "landmark_policy,6000,value_loss", "goal_policy,4000,actor_loss"] {
+    for m in [
+        "tokenizer,2000,codes_used",
+        "planner,800,next_token_accuracy",
+        "landmark_policy,6000,value_loss",
+        "goal_policy,4000,actor_loss",
+    ] {
         assert!(metrics.contains(m), "metrics.csv lacks {m}");
     }
 
     // 200 random pairs: at least 80% success.
     let results = dir.join("results.json");
-    let (ok, out, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "200", "--seed", "1", "--out", s(&results)]);
+    let (ok, out, err) = qphil(&[
+        "eval",
+        "--checkpoint",
+        s(&ckpt),
+        "--env",
+        "pointmaze-medium",
+        "--pairs",
+        "200",
+        "--seed",
+        "1",
+        "--out",
+        s(&results),
+    ]);
     assert!(ok, "{out}\n{err}");
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&results).unwrap()).unwrap();
     let rate = r["success_rate"].as_f64().unwrap();
@@ -60,23 +100,80 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
 
     // The same evaluation through two worker processes reaches about the same rate.
     let via_workers = dir.join("workers.json");
-    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "200", "--seed", "1", "--workers", "2", "--envs-per-worker", "8", "--out", s(&via_workers)]);
+    let (ok, _, err) = qphil(&[
+        "eval",
+        "--checkpoint",
+        s(&ckpt),
+        "--env",
+        "pointmaze-medium",
+        "--pairs",
+        "200",
+        "--seed",
+        "1",
+        "--workers",
+        "2",
+        "--envs-per-worker",
+        "8",
+        "--out",
+        s(&via_workers),
+    ]);
     assert!(ok, "{err}");
     let w: serde_json::Value = serde_json::from_slice(&std::fs::read(&via_workers).unwrap()).unwrap();
-    assert!((w["success_rate"].as_f64().unwrap() - rate).abs() <= 0.05, "workers {} vs in process {rate}", w["success_rate"]);
+    assert!(
+        (w["success_rate"].as_f64().unwrap() - rate).abs() <= 0.05,
+        "workers {} vs in process {rate}",
+        w["success_rate"]
+    );
 
     // Sampled replanning draws from one stream per task, so it gives the same episodes in
     // process and through workers, task for task.
     let episodes = |f: &Path| -> Vec<String> {
         let r: serde_json::Value = serde_json::from_slice(&std::fs::read(f).unwrap()).unwrap();
-        let mut v: Vec<String> = r["episodes"].as_array().unwrap().iter().map(|e| format!("{} {} {} {}", e["task_id"], e["success"], e["steps"], e["plan"])).collect();
+        let mut v: Vec<String> = r["episodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| format!("{} {} {} {}", e["task_id"], e["success"], e["steps"], e["plan"]))
+            .collect();
         v.sort();
         v
     };
     let (one, two) = (dir.join("replan-in-process.json"), dir.join("replan-workers.json"));
-    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "100", "--seed", "2", "--replan", "10", "--out", s(&one)]);
+    let (ok, _, err) = qphil(&[
+        "eval",
+        "--checkpoint",
+        s(&ckpt),
+        "--env",
+        "pointmaze-medium",
+        "--pairs",
+        "100",
+        "--seed",
+        "2",
+        "--replan",
+        "10",
+        "--out",
+        s(&one),
+    ]);
     assert!(ok, "{err}");
-    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "100", "--seed", "2", "--replan", "10", "--workers", "2", "--envs-per-worker", "3", "--out", s(&two)]);
+    let (ok, _, err) = qphil(&[
+        "eval",
+        "--checkpoint",
+        s(&ckpt),
+        "--env",
+        "pointmaze-medium",
+        "--pairs",
+        "100",
+        "--seed",
+        "2",
+        "--replan",
+        "10",
+        "--workers",
+        "2",
+        "--envs-per-worker",
+        "3",
+        "--out",
+        s(&two),
+    ]);
     assert!(ok, "{err}");
     let (a, b) = (episodes(&one), episodes(&two));
     assert_eq!(a.len(), 100);
@@ -88,11 +185,23 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
 
     // The token map and the results with plans.
     let png = dir.join("tokens.png");
-    let (ok, out, err) = qphil(&["render", "pointmaze-medium", "--tokens", s(&ckpt), "--results", s(&results), "--plans", "5", "--out", s(&png)]);
+    let (ok, out, err) = qphil(&[
+        "render",
+        "pointmaze-medium",
+        "--tokens",
+        s(&ckpt),
+        "--results",
+        s(&results),
+        "--plans",
+        "5",
+        "--out",
+        s(&png),
+    ]);
     assert!(ok && png.exists(), "{out}{err}");
 
     // --resume keeps every stage; a rerun of one stage needs the earlier ones.
-    let (ok, out, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config, "--resume"]);
+    let (ok, out, err) =
+        qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config, "--resume"]);
     assert!(ok, "{err}");
     assert_eq!(out.matches("kept from an earlier run").count(), 4, "{out}");
     let (ok, _, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config]);
@@ -102,11 +211,31 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     let planner = ckpt.join("planner.safetensors");
     let bytes = std::fs::read(&planner).unwrap();
     std::fs::write(&planner, &bytes[..bytes.len() - 100]).unwrap();
-    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "5", "--out", s(&dir.join("x.json"))]);
+    let (ok, _, err) = qphil(&[
+        "eval",
+        "--checkpoint",
+        s(&ckpt),
+        "--env",
+        "pointmaze-medium",
+        "--pairs",
+        "5",
+        "--out",
+        s(&dir.join("x.json")),
+    ]);
     assert!(!ok && err.contains("planner.safetensors") && err.contains("truncated"), "{err}");
     // A checkpoint of another embodiment is refused.
     std::fs::write(&planner, &bytes).unwrap();
-    let (ok, _, err) = qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "antmaze-medium", "--pairs", "5", "--out", s(&dir.join("x.json"))]);
+    let (ok, _, err) = qphil(&[
+        "eval",
+        "--checkpoint",
+        s(&ckpt),
+        "--env",
+        "antmaze-medium",
+        "--pairs",
+        "5",
+        "--out",
+        s(&dir.join("x.json")),
+    ]);
     assert!(!ok && err.contains("trained on 4-d states"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -116,9 +245,11 @@ fn train_refuses_bad_settings() {
     let dir = temp_dir("bad");
     let cfg = dir.join("bad.toml");
     std::fs::write(&cfg, "[planner]\nstepz = 3\n").unwrap();
-    let (ok, _, err) = qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--config", s(&cfg)]);
+    let (ok, _, err) =
+        qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--config", s(&cfg)]);
     assert!(!ok && err.contains("stepz"), "{err}");
-    let (ok, _, err) = qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--stage", "plannr"]);
+    let (ok, _, err) =
+        qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--stage", "plannr"]);
     assert!(!ok && err.contains("plannr"), "{err}");
     let (ok, out, _) = qphil(&["train", "qphil", "--dataset", "x", "--out", "y", "--print-config"]);
     assert!(ok && out.contains("[planner]") && out.contains("contrastive"), "{out}");

@@ -52,7 +52,9 @@ fn children(pid: u32) -> Vec<u32> {
 
 /// Alive and not a zombie (an orphan's zombie waits for init to reap it).
 fn alive(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).map(|s| !s[s.rfind(')').unwrap() + 2..].starts_with('Z')).unwrap_or(false)
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| !s[s.rfind(')').unwrap() + 2..].starts_with('Z'))
+        .unwrap_or(false)
 }
 
 fn wait_for_children(child: &Child, n: usize) -> Vec<u32> {
@@ -113,10 +115,44 @@ fn workers_give_the_in_process_results_task_for_task() {
     let dir = temp_dir("lockstep");
     for (env, pairs) in [("pointmaze-medium", "150"), ("antmaze-umaze", "6")] {
         let local = dir.join(format!("{env}-local.json"));
-        run_ok(&d, &["eval", "--policy", "expert", "--env", env, "--pairs", pairs, "--jobs", "2", "--envs-per-worker", "5", "--out", local.to_str().unwrap()]);
+        run_ok(
+            &d,
+            &[
+                "eval",
+                "--policy",
+                "expert",
+                "--env",
+                env,
+                "--pairs",
+                pairs,
+                "--jobs",
+                "2",
+                "--envs-per-worker",
+                "5",
+                "--out",
+                local.to_str().unwrap(),
+            ],
+        );
         for (w, m) in [("1", "4"), ("2", "3")] {
             let path = dir.join(format!("{env}-w{w}.json"));
-            run_ok(&d, &["eval", "--policy", "expert", "--env", env, "--pairs", pairs, "--workers", w, "--envs-per-worker", m, "--out", path.to_str().unwrap()]);
+            run_ok(
+                &d,
+                &[
+                    "eval",
+                    "--policy",
+                    "expert",
+                    "--env",
+                    env,
+                    "--pairs",
+                    pairs,
+                    "--workers",
+                    w,
+                    "--envs-per-worker",
+                    m,
+                    "--out",
+                    path.to_str().unwrap(),
+                ],
+            );
             let (a, b) = (report(&local), report(&path));
             assert_eq!(episodes(&a).len(), pairs.parse::<usize>().unwrap());
             assert_eq!(episodes(&a), episodes(&b), "{env}: {w} workers x {m} envs differ from the in-process run");
@@ -135,7 +171,11 @@ fn a_killed_worker_is_replaced_and_every_task_runs_once() {
     let dir = temp_dir("kill");
     let out = dir.join("killed.json");
     let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "16", "--envs-per-worker", "4"];
-    let child = qphil(&d, &args).args(["--workers", "1", "--out", out.to_str().unwrap()]).stderr(Stdio::piped()).spawn().unwrap();
+    let child = qphil(&d, &args)
+        .args(["--workers", "1", "--out", out.to_str().unwrap()])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let workers = wait_for_children(&child, 1);
     std::thread::sleep(Duration::from_millis(700));
     // SAFETY: signalling the worker this test started.
@@ -160,7 +200,29 @@ fn a_killed_worker_is_replaced_and_every_task_runs_once() {
 fn a_stuck_worker_is_treated_as_dead() {
     let d = domain("stuck");
     let out = temp_dir("stuck").join("stuck.json");
-    let child = qphil(&d, &["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "8", "--workers", "1", "--envs-per-worker", "4", "--worker-timeout", "0.5", "--out", out.to_str().unwrap()]).stderr(Stdio::piped()).spawn().unwrap();
+    let child = qphil(
+        &d,
+        &[
+            "eval",
+            "--policy",
+            "expert",
+            "--env",
+            "antmaze-umaze",
+            "--pairs",
+            "8",
+            "--workers",
+            "1",
+            "--envs-per-worker",
+            "4",
+            "--worker-timeout",
+            "0.5",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    )
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
     let workers = wait_for_children(&child, 1);
     std::thread::sleep(Duration::from_millis(300));
     // SIGSTOP: alive, but silent.
@@ -181,7 +243,27 @@ fn a_stuck_worker_is_treated_as_dead() {
 fn a_killed_learner_takes_its_workers_down_and_leaves_no_files() {
     let d = domain("learner");
     let out = temp_dir("learner").join("never.json");
-    let mut child = qphil(&d, &["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "64", "--workers", "2", "--envs-per-worker", "4", "--out", out.to_str().unwrap()]).stderr(Stdio::null()).spawn().unwrap();
+    let mut child = qphil(
+        &d,
+        &[
+            "eval",
+            "--policy",
+            "expert",
+            "--env",
+            "antmaze-umaze",
+            "--pairs",
+            "64",
+            "--workers",
+            "2",
+            "--envs-per-worker",
+            "4",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    )
+    .stderr(Stdio::null())
+    .spawn()
+    .unwrap();
     let workers = wait_for_children(&child, 2);
     std::thread::sleep(Duration::from_millis(500));
     assert!(!domain_files(&d).is_empty(), "the run's files exist while it runs");
@@ -208,7 +290,11 @@ fn sigint_writes_partial_results_and_resume_finishes_them() {
     let dir = temp_dir("resume");
     let out = dir.join("resumed.json");
     let args = ["eval", "--policy", "expert", "--env", "pointmaze-medium", "--pairs", "4000", "--envs-per-worker", "2"];
-    let child = qphil(&d, &args).args(["--workers", "1", "--out", out.to_str().unwrap()]).stderr(Stdio::piped()).spawn().unwrap();
+    let child = qphil(&d, &args)
+        .args(["--workers", "1", "--out", out.to_str().unwrap()])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     wait_for_children(&child, 1);
     std::thread::sleep(Duration::from_millis(800));
     unsafe { libc_kill(child.id() as i32, 2) };
@@ -227,9 +313,29 @@ fn sigint_writes_partial_results_and_resume_finishes_them() {
     assert_eq!(episodes(&resumed), episodes(&report(&local)), "resumed = uninterrupted, task for task");
 
     // A results file of another run is not resumed.
-    let out2 = qphil(&d, &["eval", "--policy", "expert", "--env", "pointmaze-large", "--pairs", "4000", "--resume", "--out", out.to_str().unwrap()]).output().unwrap();
+    let out2 = qphil(
+        &d,
+        &[
+            "eval",
+            "--policy",
+            "expert",
+            "--env",
+            "pointmaze-large",
+            "--pairs",
+            "4000",
+            "--resume",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    )
+    .output()
+    .unwrap();
     assert!(!out2.status.success());
-    assert!(String::from_utf8_lossy(&out2.stderr).contains("cannot resume"), "{}", String::from_utf8_lossy(&out2.stderr));
+    assert!(
+        String::from_utf8_lossy(&out2.stderr).contains("cannot resume"),
+        "{}",
+        String::from_utf8_lossy(&out2.stderr)
+    );
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
     forget_domain(&d);
 }
@@ -238,7 +344,26 @@ fn sigint_writes_partial_results_and_resume_finishes_them() {
 fn bad_worker_settings_fail_clearly() {
     let d = domain("bad");
     let out = temp_dir("bad").join("x.json");
-    let o = qphil(&d, &["eval", "--policy", "expert", "--env", "pointmaze-medium", "--pairs", "3", "--workers", "1", "--envs-per-worker", "0", "--out", out.to_str().unwrap()]).output().unwrap();
+    let o = qphil(
+        &d,
+        &[
+            "eval",
+            "--policy",
+            "expert",
+            "--env",
+            "pointmaze-medium",
+            "--pairs",
+            "3",
+            "--workers",
+            "1",
+            "--envs-per-worker",
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    )
+    .output()
+    .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--envs-per-worker must be at least 1"));
     // A worker started by hand without the runtime's arguments says what is missing.

@@ -297,7 +297,11 @@ mod tests {
         let mut words = vec![0u64; action_words(envs, act)];
         {
             let v = ActionsMut::view(&mut words, envs, act).unwrap();
-            v.commands[1] = EnvCommand { kind: command::START, _pad: 0, task: TaskSpec { task_id: 7, seed: 9, start: [1.0, 2.0], goal: [3.0, 4.0], group: 2, _pad: 0 } };
+            v.commands[1] = EnvCommand {
+                kind: command::START,
+                _pad: 0,
+                task: TaskSpec { task_id: 7, seed: 9, start: [1.0, 2.0], goal: [3.0, 4.0], group: 2, _pad: 0 },
+            };
             v.actions[envs * act - 1] = 0.5;
         }
         let v = Actions::view(&words, envs, act).unwrap();
@@ -319,7 +323,16 @@ mod tests {
         ActionsMut::view(&mut words, 2, 2).unwrap().commands[1].kind = 9;
         let e = Actions::view(&words, 2, 2).err().unwrap();
         assert_eq!(e.to_string(), "env 1: unknown command kind 9");
-        let want = StepHeader { kind: message::ACTIONS, worker: 0, generation: 2, seq: 5, envs: 4, obs_dim: 29, act_dim: 8, _pad: 0 };
+        let want = StepHeader {
+            kind: message::ACTIONS,
+            worker: 0,
+            generation: 2,
+            seq: 5,
+            envs: 4,
+            obs_dim: 29,
+            act_dim: 8,
+            _pad: 0,
+        };
         let got = StepHeader { generation: 1, ..want };
         assert_eq!(got.check(&want).unwrap_err().to_string(), "message header field `generation` is 1, expected 2");
         assert!(want.check(&want).is_ok());

@@ -14,7 +14,9 @@ fn main() {
     let x: Vec<f32> = (0..d * batch * len).map(|_| rng.normal() as f32).collect();
     let dy: Vec<f32> = (0..d * batch * len).map(|_| rng.normal() as f32).collect();
     let (mut y, mut dx) = (vec![0.0f32; x.len()], vec![0.0f32; x.len()]);
-    for products in [AttentionProducts::Faer, AttentionProducts::Fused, AttentionProducts::Faer, AttentionProducts::Fused] {
+    for products in
+        [AttentionProducts::Faer, AttentionProducts::Fused, AttentionProducts::Faer, AttentionProducts::Fused]
+    {
         let mut cache = AttentionCache::default();
         let (mut fwd, mut bwd) = (f64::MAX, f64::MAX);
         for _ in 0..reps {

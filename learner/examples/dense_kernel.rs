@@ -39,9 +39,24 @@ fn main() {
             let b: Vec<f32> = (0..k * nn).map(|i| ((i * 3 + 1) % 11) as f32 * 0.011 - 0.05).collect();
             let c0: Vec<f32> = (0..m * nn).map(|i| (i % 5) as f32 * 0.1).collect();
             let faer_product = |c: &mut [f32]| {
-                let am = if ta { MatRef::from_column_major_slice(&a, k, m).transpose() } else { MatRef::from_column_major_slice(&a, m, k) };
-                let bm = if tb { MatRef::from_column_major_slice(&b, nn, k).transpose() } else { MatRef::from_column_major_slice(&b, k, nn) };
-                matmul(MatMut::from_column_major_slice_mut(c, m, nn), if acc { Accum::Add } else { Accum::Replace }, am, bm, 1.0f32, Par::Seq);
+                let am = if ta {
+                    MatRef::from_column_major_slice(&a, k, m).transpose()
+                } else {
+                    MatRef::from_column_major_slice(&a, m, k)
+                };
+                let bm = if tb {
+                    MatRef::from_column_major_slice(&b, nn, k).transpose()
+                } else {
+                    MatRef::from_column_major_slice(&b, k, nn)
+                };
+                matmul(
+                    MatMut::from_column_major_slice_mut(c, m, nn),
+                    if acc { Accum::Add } else { Accum::Replace },
+                    am,
+                    bm,
+                    1.0f32,
+                    Par::Seq,
+                );
             };
             let (mut scratch_32x12, mut scratch_64x6) = (Vec::new(), Vec::new());
             let mut runs: [Run; 3] = [
@@ -53,7 +68,10 @@ fn main() {
             for (run, c) in runs.iter_mut().zip(&mut outputs) {
                 run(c);
             }
-            let differ: usize = outputs[1..].iter().map(|o| o.iter().zip(&outputs[0]).filter(|(x, y)| x.to_bits() != y.to_bits()).count()).sum();
+            let differ: usize = outputs[1..]
+                .iter()
+                .map(|o| o.iter().zip(&outputs[0]).filter(|(x, y)| x.to_bits() != y.to_bits()).count())
+                .sum();
             differ_total += differ;
             let mut best = [f64::MAX; 3];
             for _ in 0..7 {
@@ -97,7 +115,18 @@ fn main() {
 /// `tb`); m a multiple of 16 REGS.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-fn product<const REGS: usize, const COLS: usize>(c: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], ta: bool, b: &[f32], tb: bool, acc: bool, scratch: &mut Vec<f32>) {
+fn product<const REGS: usize, const COLS: usize>(
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    acc: bool,
+    scratch: &mut Vec<f32>,
+) {
     let rows = 16 * REGS;
     assert!(m.is_multiple_of(rows) && c.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
     let chunk = k.min(CHUNK);
@@ -139,7 +168,15 @@ fn product<const REGS: usize, const COLS: usize>(c: &mut [f32], m: usize, n: usi
 /// Rows k0..k0 + kc of A as panels of 16 REGS rows, each `[kc x 16 REGS]`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn pack_a<const REGS: usize>(a: *const f32, m: usize, k: usize, k0: usize, kc: usize, transposed: bool, out: *mut f32) {
+unsafe fn pack_a<const REGS: usize>(
+    a: *const f32,
+    m: usize,
+    k: usize,
+    k0: usize,
+    kc: usize,
+    transposed: bool,
+    out: *mut f32,
+) {
     let rows = 16 * REGS;
     if transposed {
         for i in 0..m {
@@ -152,7 +189,10 @@ unsafe fn pack_a<const REGS: usize>(a: *const f32, m: usize, k: usize, k0: usize
         for p in 0..m / rows {
             for t in 0..kc {
                 for r in 0..REGS {
-                    _mm512_storeu_ps(out.add((p * kc + t) * rows + 16 * r), _mm512_loadu_ps(a.add(p * rows + 16 * r + (k0 + t) * m)));
+                    _mm512_storeu_ps(
+                        out.add((p * kc + t) * rows + 16 * r),
+                        _mm512_loadu_ps(a.add(p * rows + 16 * r + (k0 + t) * m)),
+                    );
                 }
             }
         }
@@ -174,7 +214,16 @@ unsafe fn pack_b_rows(b: *const f32, ld: usize, kc: usize, cols: usize, width: u
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn block<const REGS: usize, const N: usize>(kc: usize, a: *const f32, b: *const f32, rs: usize, cs: usize, c: *mut f32, ldc: usize, replace: bool) {
+unsafe fn block<const REGS: usize, const N: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    rs: usize,
+    cs: usize,
+    c: *mut f32,
+    ldc: usize,
+    replace: bool,
+) {
     let rows = 16 * REGS;
     let mut acc = [[_mm512_setzero_ps(); REGS]; N];
     for t in 0..kc {

@@ -27,8 +27,12 @@ fn main() {
     let per_shape = std::env::args().any(|a| a == "--per-shape");
     let (mut total, mut dense) = (0.0, 0.0);
     for (index, (m, k, n, ta, tb, count)) in shapes().into_iter().enumerate() {
-        let a = Mat::<f32>::from_fn(if ta { k } else { m }, if ta { m } else { k }, |i, j| ((i * 7 + j) % 13) as f32 * 0.01);
-        let b = Mat::<f32>::from_fn(if tb { n } else { k }, if tb { k } else { n }, |i, j| ((i * 3 + j) % 11) as f32 * 0.01);
+        let a = Mat::<f32>::from_fn(if ta { k } else { m }, if ta { m } else { k }, |i, j| {
+            ((i * 7 + j) % 13) as f32 * 0.01
+        });
+        let b = Mat::<f32>::from_fn(if tb { n } else { k }, if tb { k } else { n }, |i, j| {
+            ((i * 3 + j) % 11) as f32 * 0.01
+        });
         let mut c = Mat::<f32>::zeros(m, n);
         let reps = (3000 / count).clamp(3, 20);
         let mut best = f64::MAX;
@@ -46,8 +50,17 @@ fn main() {
             dense += best;
         }
         if per_shape && count == 1 && index < 12 {
-            println!("{m} x {k} x {n}{}: {:.3} ms, {:.1} GFLOP/s", [" (A transposed)", ""][!ta as usize].to_owned() + [" (B transposed)", ""][!tb as usize], best * 1e3, 2.0 * (m * k * n) as f64 / best / 1e9);
+            println!(
+                "{m} x {k} x {n}{}: {:.3} ms, {:.1} GFLOP/s",
+                [" (A transposed)", ""][!ta as usize].to_owned() + [" (B transposed)", ""][!tb as usize],
+                best * 1e3,
+                2.0 * (m * k * n) as f64 / best / 1e9
+            );
         }
     }
-    println!("faer: the GEMMs of one GPT step take {:.1} ms ({:.1} ms without the per-head attention products)", total * 1e3, dense * 1e3);
+    println!(
+        "faer: the GEMMs of one GPT step take {:.1} ms ({:.1} ms without the per-head attention products)",
+        total * 1e3,
+        dense * 1e3
+    );
 }

@@ -12,7 +12,11 @@ fn main() {
     let n: usize = std::env::args().nth(1).map(|a| a.parse().expect("N: a number of calls")).unwrap_or(100_000);
     let mut rng = Rng::new(0);
     let mut params = Params::<f32>::new();
-    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![58, 512, 512, 512, 8], activation: Activation::Gelu, layer_norm: true }, &mut rng);
+    let mlp = Mlp::new(
+        &mut params,
+        MlpConfig { widths: vec![58, 512, 512, 512, 8], activation: Activation::Gelu, layer_norm: true },
+        &mut rng,
+    );
     let mut copy = MlpInt8::new(&mlp, &params.values);
     let x: Vec<f32> = (0..58).map(|_| rng.normal() as f32).collect();
     let mut ts = Vec::with_capacity(200);

@@ -34,7 +34,12 @@ fn main() {
                 sink += unsafe { sweep(std::hint::black_box(&buf)) };
                 best = best.min(t.elapsed().as_secs_f64());
             }
-            println!("{name:>5} weights, {:.2} MB: {:.1} us per read ({:.0} GB/s)  [{sink}]", bytes as f64 / 1e6, best * 1e6, bytes as f64 / best / 1e9);
+            println!(
+                "{name:>5} weights, {:.2} MB: {:.1} us per read ({:.0} GB/s)  [{sink}]",
+                bytes as f64 / 1e6,
+                best * 1e6,
+                bytes as f64 / best / 1e9
+            );
         }
     }
 }

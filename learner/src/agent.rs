@@ -103,23 +103,40 @@ pub struct ActScratch {
 impl Agent {
     /// A new episode toward `goal`.
     pub fn begin(&self, goal: [f64; 2]) -> Episode {
-        Episode { goal: [goal[0] as f32, goal[1] as f32], goal_token: self.landmarks.tokenizer.token(goal), plan: None, at: 0, reached: Vec::new(), replans: 0, in_goal_landmark: false }
+        Episode {
+            goal: [goal[0] as f32, goal[1] as f32],
+            goal_token: self.landmarks.tokenizer.token(goal),
+            plan: None,
+            at: 0,
+            reached: Vec::new(),
+            replans: 0,
+            in_goal_landmark: false,
+        }
     }
 
     fn plan(&self, starts: &[u32], goals: &[u32], replan: bool, rngs: &mut [Rng]) -> Vec<Plan> {
         let edges = &self.landmarks.map.edges;
         let adjacent = |a: u32, b: u32| edges.contains(&(a, b));
-        let allowed: Option<&dyn Fn(u32, u32) -> bool> = if self.config.constrain_plans { Some(&adjacent) } else { None };
+        let allowed: Option<&dyn Fn(u32, u32) -> bool> =
+            if self.config.constrain_plans { Some(&adjacent) } else { None };
         let temperature = self.planner.config.temperature;
         if !replan || self.config.replan != Replan::ShortestOf10 {
             return self.planner.plan_batch_within(starts, goals, allowed, temperature, rngs);
         }
         let mut best: Vec<Option<Plan>> = vec![None; starts.len()];
         for _ in 0..10 {
-            for (b, p) in self.planner.plan_batch_within(starts, goals, allowed, temperature.max(1.0), rngs).into_iter().enumerate() {
+            for (b, p) in self
+                .planner
+                .plan_batch_within(starts, goals, allowed, temperature.max(1.0), rngs)
+                .into_iter()
+                .enumerate()
+            {
                 let better = match &best[b] {
                     None => true,
-                    Some(q) => (p.reaches_goal, std::cmp::Reverse(p.landmarks.len())) > (q.reaches_goal, std::cmp::Reverse(q.landmarks.len())),
+                    Some(q) => {
+                        (p.reaches_goal, std::cmp::Reverse(p.landmarks.len()))
+                            > (q.reaches_goal, std::cmp::Reverse(q.landmarks.len()))
+                    }
                 };
                 if better {
                     best[b] = Some(p);
@@ -132,7 +149,15 @@ impl Agent {
     /// Actions `[act_dim x n]` for the running rows of `obs` `[obs_dim x n]`, one
     /// [`Episode`] and one random stream (for sampled plans) per row. Plans (in one batch)
     /// for rows that have none yet.
-    pub fn act(&self, episodes: &mut [Episode], running: &[bool], obs: &[f32], actions: &mut [f32], rngs: &mut [Rng], s: &mut ActScratch) {
+    pub fn act(
+        &self,
+        episodes: &mut [Episode],
+        running: &[bool],
+        obs: &[f32],
+        actions: &mut [f32],
+        rngs: &mut [Rng],
+        s: &mut ActScratch,
+    ) {
         let n = running.len();
         assert_eq!(rngs.len(), n, "one random stream per row");
         let (od, ad) = (self.goal_policy.obs_dim, self.goal_policy.act_dim);
@@ -149,7 +174,11 @@ impl Agent {
                     let e = &episodes[i];
                     match &e.plan {
                         None => !pass,
-                        Some(p) => pass && self.config.replan != Replan::Off && s.tokens[i] != e.goal_token && !p.landmarks.contains(&s.tokens[i]),
+                        Some(p) => {
+                            pass && self.config.replan != Replan::Off
+                                && s.tokens[i] != e.goal_token
+                                && !p.landmarks.contains(&s.tokens[i])
+                        }
                     }
                 })
                 .collect();

@@ -41,7 +41,16 @@ pub struct IqlConfig {
 
 impl Default for IqlConfig {
     fn default() -> Self {
-        IqlConfig { hidden: vec![256, 256], discount: 0.99, expectile: 0.7, beta: 3.0, polyak: 0.005, lr: 1e-3, batch: 256, steps: 16000 }
+        IqlConfig {
+            hidden: vec![256, 256],
+            discount: 0.99,
+            expectile: 0.7,
+            beta: 3.0,
+            polyak: 0.005,
+            lr: 1e-3,
+            batch: 256,
+            steps: 16000,
+        }
     }
 }
 
@@ -68,7 +77,10 @@ impl Standardizer {
                 sq[d] += (r[d] as f64 - mean[d]).powi(2) / n;
             }
         }
-        Standardizer { mean: mean.iter().map(|&m| m as f32).collect(), std: sq.iter().map(|&v| (v.sqrt() as f32).max(1e-3)).collect() }
+        Standardizer {
+            mean: mean.iter().map(|&m| m as f32).collect(),
+            std: sq.iter().map(|&v| (v.sqrt() as f32).max(1e-3)).collect(),
+        }
     }
 }
 
@@ -108,7 +120,13 @@ pub struct GoalPolicy {
 }
 
 /// Each ensemble member's output on `x` (`[inputs x n]`), copied out of the caches.
-fn members(value: &Ensemble, params: &Params<f32>, x: &[f32], n: usize, caches: &mut Vec<MlpCache<f32>>) -> Vec<Vec<f32>> {
+fn members(
+    value: &Ensemble,
+    params: &Params<f32>,
+    x: &[f32],
+    n: usize,
+    caches: &mut Vec<MlpCache<f32>>,
+) -> Vec<Vec<f32>> {
     value.forward(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
 }
 
@@ -139,11 +157,30 @@ impl GoalPolicy {
         vw.push(1);
         widths.push(act_dim);
         let mut value_params = Params::new();
-        let value = Ensemble::new(&mut value_params, MlpConfig { widths: vw, activation: Activation::Gelu, layer_norm: true }, 2, &mut rng);
+        let value = Ensemble::new(
+            &mut value_params,
+            MlpConfig { widths: vw, activation: Activation::Gelu, layer_norm: true },
+            2,
+            &mut rng,
+        );
         let target_params = value_params.clone();
         let mut actor_params = Params::new();
-        let actor = Mlp::new(&mut actor_params, MlpConfig { widths, activation: Activation::Gelu, layer_norm: false }, &mut rng);
-        GoalPolicy { config: config.clone(), obs_dim, act_dim, norm, value, value_params, target_params, actor, actor_params }
+        let actor = Mlp::new(
+            &mut actor_params,
+            MlpConfig { widths, activation: Activation::Gelu, layer_norm: false },
+            &mut rng,
+        );
+        GoalPolicy {
+            config: config.clone(),
+            obs_dim,
+            act_dim,
+            norm,
+            value,
+            value_params,
+            target_params,
+            actor,
+            actor_params,
+        }
     }
 
     /// Network input `[(obs_dim + 2) x B]`: the standardised state, then the goal position
@@ -216,7 +253,8 @@ impl GoalPolicy {
         s.dmean.resize(mean.len(), 0.0);
         s.dlog_std.resize(self.act_dim, 0.0);
         let log_std = vec![0.0f32; self.act_dim];
-        let actor_loss = weighted_gaussian_nll(&mean, &log_std, &actor_batch.actions, &s.weights, &mut s.dmean, &mut s.dlog_std);
+        let actor_loss =
+            weighted_gaussian_nll(&mean, &log_std, &actor_batch.actions, &s.weights, &mut s.dmean, &mut s.dlog_std);
         let Params { values, grads } = &mut self.actor_params;
         self.actor.backward(values, grads, &s.x, n, &mut s.actor, &s.dmean, None);
         s.optim_value.step(&mut self.value_params);
@@ -248,7 +286,14 @@ impl GoalPolicy {
 
     /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goal positions `[2 x B]`:
     /// the actor's mean clipped to [-1, 1]. `cache` and `input` are reused between calls.
-    pub fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]) {
+    pub fn act(
+        &self,
+        obs: &[f32],
+        goals: &[f32],
+        input: &mut Vec<f32>,
+        cache: &mut MlpCache<f32>,
+        actions: &mut [f32],
+    ) {
         let n = goals.len() / 2;
         self.input(obs, goals, input);
         let mean = self.actor.forward(&self.actor_params.values, input, n, cache);
@@ -281,11 +326,15 @@ impl GoalPolicy {
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<GoalPolicy, CheckpointError> {
         let (tensors, meta) = checkpoint::from_bytes(bytes)?;
         let bad = |m: String| CheckpointError::Config(m);
-        if meta.get("kind").and_then(|k| k.as_str()) != Some("iql") || meta.get("name").and_then(|k| k.as_str()) != Some(name) {
+        if meta.get("kind").and_then(|k| k.as_str()) != Some("iql")
+            || meta.get("name").and_then(|k| k.as_str()) != Some(name)
+        {
             return Err(bad(format!("not a {name} checkpoint (metadata kind/name differ)")));
         }
-        let config: IqlConfig = serde_json::from_value(meta["iql"].clone()).map_err(|e| bad(format!("settings: {e}")))?;
-        let norm: Standardizer = serde_json::from_value(meta["norm"].clone()).map_err(|e| bad(format!("standardizer: {e}")))?;
+        let config: IqlConfig =
+            serde_json::from_value(meta["iql"].clone()).map_err(|e| bad(format!("settings: {e}")))?;
+        let norm: Standardizer =
+            serde_json::from_value(meta["norm"].clone()).map_err(|e| bad(format!("standardizer: {e}")))?;
         let dim = |k: &str| meta[k].as_u64().map(|v| v as usize).ok_or_else(|| bad(format!("no {k}")));
         let (od, ad) = (dim("obs_dim")?, dim("act_dim")?);
         if norm.mean.len() != od || norm.std.len() != od {
@@ -317,7 +366,16 @@ mod tests {
     /// the actor learns to move right everywhere, though half the data moves left.
     #[test]
     fn iql_prefers_the_actions_that_reach_the_goal() {
-        let cfg = IqlConfig { hidden: vec![64, 64], steps: 1500, batch: 128, lr: 1e-3, expectile: 0.9, beta: 3.0, polyak: 0.05, ..Default::default() };
+        let cfg = IqlConfig {
+            hidden: vec![64, 64],
+            steps: 1500,
+            batch: 128,
+            lr: 1e-3,
+            expectile: 0.9,
+            beta: 3.0,
+            polyak: 0.05,
+            ..Default::default()
+        };
         let norm = Standardizer { mean: vec![4.5, 0.0], std: vec![3.0, 1.0] };
         let mut p = GoalPolicy::new(&cfg, 2, 1, norm, 3);
         let mut scratch = p.trainer();

@@ -6,8 +6,8 @@
 //! follow, final approach).
 
 pub mod agent;
-pub mod nn;
 pub mod iql;
+pub mod nn;
 pub mod planner;
 pub mod qphil;
 pub mod quantizer;

@@ -39,7 +39,17 @@ pub struct PlannerConfig {
 
 impl Default for PlannerConfig {
     fn default() -> Self {
-        PlannerConfig { layers: 2, dim: 64, heads: 4, context: 32, steps: 2000, batch: 64, lr: 1e-3, weight_decay: 0.01, temperature: 0.0 }
+        PlannerConfig {
+            layers: 2,
+            dim: 64,
+            heads: 4,
+            context: 32,
+            steps: 2000,
+            batch: 64,
+            lr: 1e-3,
+            weight_decay: 0.01,
+            temperature: 0.0,
+        }
     }
 }
 
@@ -75,10 +85,23 @@ pub struct Planner {
 impl Planner {
     pub fn new(config: &PlannerConfig, landmarks: usize, seed: u64) -> Result<Planner, String> {
         if config.context < 3 || config.dim == 0 || config.heads == 0 || config.dim % config.heads != 0 {
-            return Err(format!("planner: context {} must be at least 3 and dim {} a positive multiple of heads {}", config.context, config.dim, config.heads));
+            return Err(format!(
+                "planner: context {} must be at least 3 and dim {} a positive multiple of heads {}",
+                config.context, config.dim, config.heads
+            ));
         }
         let mut params = Params::<f32>::new();
-        let gpt = Gpt::new(&mut params, GptConfig { vocab: 2 * landmarks + 1, context: config.context, dim: config.dim, heads: config.heads, layers: config.layers }, &mut Rng::new(seed));
+        let gpt = Gpt::new(
+            &mut params,
+            GptConfig {
+                vocab: 2 * landmarks + 1,
+                context: config.context,
+                dim: config.dim,
+                heads: config.heads,
+                layers: config.layers,
+            },
+            &mut Rng::new(seed),
+        );
         Ok(Planner { config: config.clone(), landmarks, gpt, params })
     }
 
@@ -88,7 +111,13 @@ impl Planner {
 
     /// Trains on `sequences` (collapsed landmark sequences; those shorter than 2 are
     /// skipped). Deterministic by `seed`.
-    pub fn train(&mut self, sequences: &[Vec<u32>], seed: u64, report_every: usize, mut progress: impl FnMut(&PlannerProgress)) -> Result<(), String> {
+    pub fn train(
+        &mut self,
+        sequences: &[Vec<u32>],
+        seed: u64,
+        report_every: usize,
+        mut progress: impl FnMut(&PlannerProgress),
+    ) -> Result<(), String> {
         let usable: Vec<&Vec<u32>> = sequences.iter().filter(|s| s.len() >= 2).collect();
         if usable.is_empty() {
             return Err("planner: no landmark sequence has two landmarks".into());
@@ -99,7 +128,15 @@ impl Planner {
         let (c, b, k) = (self.config.context, self.config.batch, self.landmarks);
         let vocab = 2 * k + 1;
         let mut rng = Rng::new(seed);
-        let mut opt = Adam::new(AdamConfig { lr: self.config.lr, weight_decay: self.config.weight_decay, clip_norm: Some(1.0), ..Default::default() }, &self.params);
+        let mut opt = Adam::new(
+            AdamConfig {
+                lr: self.config.lr,
+                weight_decay: self.config.weight_decay,
+                clip_norm: Some(1.0),
+                ..Default::default()
+            },
+            &self.params,
+        );
         let mut tokens = vec![0usize; b * c];
         let mut targets: Vec<Option<usize>> = vec![None; b * c];
         let mut cache = GptCache::default();
@@ -133,7 +170,11 @@ impl Planner {
             acc_sum += acc;
             seen += 1;
             if report_every > 0 && ((step + 1) % report_every == 0 || step + 1 == self.config.steps) {
-                progress(&PlannerProgress { step: step + 1, loss: loss_sum / seen as f64, accuracy: acc_sum / seen as f64 });
+                progress(&PlannerProgress {
+                    step: step + 1,
+                    loss: loss_sum / seen as f64,
+                    accuracy: acc_sum / seen as f64,
+                });
                 (loss_sum, acc_sum, seen) = (0.0, 0.0, 0);
             }
         }
@@ -150,7 +191,14 @@ impl Planner {
     /// [`Planner::plan_batch`] at `temperature` (0: greedy), with each next landmark chosen
     /// only among those `allowed` after the current one when given (graph-constrained
     /// decoding; a landmark with no allowed successor falls back to the unconstrained choice).
-    pub fn plan_batch_within(&self, starts: &[u32], goals: &[u32], allowed: Option<&dyn Fn(u32, u32) -> bool>, temperature: f64, rngs: &mut [Rng]) -> Vec<Plan> {
+    pub fn plan_batch_within(
+        &self,
+        starts: &[u32],
+        goals: &[u32],
+        allowed: Option<&dyn Fn(u32, u32) -> bool>,
+        temperature: f64,
+        rngs: &mut [Rng],
+    ) -> Vec<Plan> {
         assert_eq!(starts.len(), goals.len(), "one goal per start");
         assert_eq!(starts.len(), rngs.len(), "one random stream per start");
         let n = starts.len();
@@ -178,7 +226,11 @@ impl Planner {
                 let last = *plans[b].last().unwrap();
                 let next = match allowed {
                     Some(ok) if (0..k as u32).any(|t| ok(last, t)) => {
-                        let masked: Vec<f32> = col.iter().enumerate().map(|(t, &v)| if ok(last, t as u32) { v } else { f32::NEG_INFINITY }).collect();
+                        let masked: Vec<f32> = col
+                            .iter()
+                            .enumerate()
+                            .map(|(t, &v)| if ok(last, t as u32) { v } else { f32::NEG_INFINITY })
+                            .collect();
                         choose(&masked, temperature, &mut rngs[b]) as u32
                     }
                     _ => choose(col, temperature, &mut rngs[b]) as u32,
@@ -201,7 +253,10 @@ impl Planner {
     }
 
     pub fn to_bytes(&self) -> Vec<u8> {
-        checkpoint::to_bytes(&self.gpt.tensors(&self.params.values, "planner"), &serde_json::json!({"kind": "planner", "planner": serde_json::to_value(&self.config).unwrap(), "landmarks": self.landmarks}))
+        checkpoint::to_bytes(
+            &self.gpt.tensors(&self.params.values, "planner"),
+            &serde_json::json!({"kind": "planner", "planner": serde_json::to_value(&self.config).unwrap(), "landmarks": self.landmarks}),
+        )
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Planner, CheckpointError> {
@@ -210,7 +265,8 @@ impl Planner {
         if meta.get("kind").and_then(|k| k.as_str()) != Some("planner") {
             return Err(bad("not a planner checkpoint (metadata kind is not \"planner\")".into()));
         }
-        let config: PlannerConfig = serde_json::from_value(meta["planner"].clone()).map_err(|e| bad(format!("planner settings: {e}")))?;
+        let config: PlannerConfig =
+            serde_json::from_value(meta["planner"].clone()).map_err(|e| bad(format!("planner settings: {e}")))?;
         let landmarks = meta["landmarks"].as_u64().ok_or_else(|| bad("no landmark count".into()))? as usize;
         let mut p = Planner::new(&config, landmarks, 0).map_err(bad)?;
         let map = checkpoint::expect_tensors(tensors, &p.gpt.tensor_shapes("planner"))?;
@@ -308,7 +364,8 @@ mod tests {
         let up: Vec<u32> = (0..8).collect();
         let down: Vec<u32> = (0..8).rev().collect();
         let seqs = vec![up, down];
-        let cfg = PlannerConfig { dim: 32, heads: 2, context: 12, steps: 400, batch: 32, lr: 3e-3, ..Default::default() };
+        let cfg =
+            PlannerConfig { dim: 32, heads: 2, context: 12, steps: 400, batch: 32, lr: 3e-3, ..Default::default() };
         let mut p = Planner::new(&cfg, 8, 1).unwrap();
         let mut last = None;
         p.train(&seqs, 2, 100, |r| last = Some(*r)).unwrap();

@@ -29,7 +29,9 @@ use sim_workers::rng::Rng;
 use crate::agent::{Agent, AgentConfig};
 use crate::iql::{GoalPolicy, IqlBatch, IqlConfig, Standardizer};
 use crate::planner::{Planner, PlannerConfig};
-use crate::quantizer::{dataset_tokens, Episodes, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer};
+use crate::quantizer::{
+    dataset_tokens, Episodes, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer,
+};
 use crate::sequences::{collapse, landmark_targets, stitch, StitchConfig};
 
 /// Which tokenizer, and its settings.
@@ -121,7 +123,10 @@ impl Stage {
         }
     }
     pub fn parse(s: &str) -> Result<Stage, String> {
-        Stage::ALL.into_iter().find(|st| st.name() == s).ok_or_else(|| format!("stage `{s}`: expected tokenizer, planner, landmark_policy or goal_policy"))
+        Stage::ALL
+            .into_iter()
+            .find(|st| st.name() == s)
+            .ok_or_else(|| format!("stage `{s}`: expected tokenizer, planner, landmark_policy or goal_policy"))
     }
     pub fn file(self) -> String {
         format!("{}.safetensors", self.name())
@@ -178,7 +183,11 @@ impl Metrics {
     fn open(dir: &Path) -> Result<Metrics, String> {
         let path = dir.join("metrics.csv");
         let fresh = !path.exists();
-        let mut file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         if fresh {
             writeln!(file, "stage,step,metric,value").map_err(|e| e.to_string())?;
         }
@@ -211,7 +220,13 @@ fn stamp(dataset: &Dataset, stage: Stage, config: &QphilConfig, seed: u64) -> se
 
 /// A stage's checkpoint, if it exists and was trained from this dataset with these settings
 /// and seed.
-fn existing(dir: &Path, dataset: &Dataset, stage: Stage, config: &QphilConfig, seed: u64) -> Result<Option<Vec<u8>>, String> {
+fn existing(
+    dir: &Path,
+    dataset: &Dataset,
+    stage: Stage,
+    config: &QphilConfig,
+    seed: u64,
+) -> Result<Option<Vec<u8>>, String> {
     let path = dir.join(stage.file());
     let Ok(bytes) = std::fs::read(&path) else { return Ok(None) };
     let stamp_file = dir.join(format!("{}.settings.json", stage.name()));
@@ -220,7 +235,14 @@ fn existing(dir: &Path, dataset: &Dataset, stage: Stage, config: &QphilConfig, s
     Ok(if have.as_ref() == Some(&want) { Some(bytes) } else { None })
 }
 
-fn save_stage(dir: &Path, dataset: &Dataset, stage: Stage, config: &QphilConfig, seed: u64, bytes: &[u8]) -> Result<(), String> {
+fn save_stage(
+    dir: &Path,
+    dataset: &Dataset,
+    stage: Stage,
+    config: &QphilConfig,
+    seed: u64,
+    bytes: &[u8],
+) -> Result<(), String> {
     save_atomically(&dir.join(stage.file()), bytes)?;
     let want = stamp(dataset, stage, config, seed);
     save_atomically(&dir.join(format!("{}.settings.json", stage.name())), want.to_string().as_bytes())
@@ -269,7 +291,11 @@ impl Run<'_> {
         if only.is_some() || self.opts.resume {
             let found = existing(dir, self.dataset, stage, self.config, self.opts.seed)?;
             if found.is_none() && only.is_some_and(|o| o > stage) {
-                return Err(format!("stage {} has no checkpoint trained with these settings in {}: train it first", stage.name(), dir.display()));
+                return Err(format!(
+                    "stage {} has no checkpoint trained with these settings in {}: train it first",
+                    stage.name(),
+                    dir.display()
+                ));
             }
             if found.is_some() {
                 self.note(stage, "kept from an earlier run");
@@ -287,14 +313,22 @@ impl Run<'_> {
 /// Runs the stages (see the module comment): the tokenizer first, then the planner and the
 /// two policies side by side on their own threads (they depend only on the tokenizer).
 /// Returns the trained agent.
-pub fn train(dataset: &Dataset, config: &QphilConfig, opts: &TrainOptions, observer: &mut (dyn TrainObserver + Send)) -> Result<Agent, String> {
+pub fn train(
+    dataset: &Dataset,
+    config: &QphilConfig,
+    opts: &TrainOptions,
+    observer: &mut (dyn TrainObserver + Send),
+) -> Result<Agent, String> {
     if dataset.obs_dim < 2 || dataset.is_empty() {
         return Err("dataset: needs observations with a position (x, y) first".into());
     }
     let dir = &opts.out;
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     if !opts.resume && opts.only.is_none() && Stage::ALL.iter().any(|s| dir.join(s.file()).exists()) {
-        return Err(format!("{} already holds checkpoints: pass --resume to keep them, --stage to rerun one, or choose another --out", dir.display()));
+        return Err(format!(
+            "{} already holds checkpoints: pass --resume to keep them, --stage to rerun one, or choose another --out",
+            dir.display()
+        ));
     }
     save_atomically(&dir.join("config.toml"), config.to_toml().as_bytes())?;
     let mut metrics = Metrics::open(dir)?;
@@ -315,7 +349,13 @@ pub fn train(dataset: &Dataset, config: &QphilConfig, opts: &TrainOptions, obser
     for (stage, rows) in [Stage::Planner, Stage::LandmarkPolicy, Stage::GoalPolicy].into_iter().zip(&r) {
         metrics.write(stage, rows)?;
     }
-    Ok(Agent { landmarks, planner: planner?, landmark_policy: landmark_policy?, goal_policy: goal_policy?, config: config.agent.clone() })
+    Ok(Agent {
+        landmarks,
+        planner: planner?,
+        landmark_policy: landmark_policy?,
+        goal_policy: goal_policy?,
+        config: config.agent.clone(),
+    })
 }
 
 fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<Landmarks, String> {
@@ -329,7 +369,15 @@ fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<Landmarks, String> {
             let total = tc.vq.steps;
             let t = VqTokenizer::train(dataset, &tc.vq, run.seed(stage), (total / 50).max(1), |p| {
                 run.progress(stage, p.step, total, &format!("loss {:.4}  codes used {}", p.losses.total, p.codes_used));
-                for (name, v) in [("loss", p.losses.total), ("reconstruction", p.losses.reconstruction), ("codebook", p.losses.codebook), ("pull", p.losses.pull), ("push", p.losses.push), ("codes_used", p.codes_used as f64), ("codes_reseeded", p.reseeded as f64)] {
+                for (name, v) in [
+                    ("loss", p.losses.total),
+                    ("reconstruction", p.losses.reconstruction),
+                    ("codebook", p.losses.codebook),
+                    ("pull", p.losses.pull),
+                    ("push", p.losses.push),
+                    ("codes_used", p.codes_used as f64),
+                    ("codes_reseeded", p.reseeded as f64),
+                ] {
                     rows.add(p.step, name, v);
                 }
             })?;
@@ -358,9 +406,19 @@ fn planner_stage(run: &Run, tokens: &[u32], landmarks: &Landmarks, rows: &mut Ro
     let before = seqs.len();
     if config.augmentation.enabled {
         let count = (config.augmentation.factor * before as f64).round() as usize;
-        let (more, report) = stitch(&seqs, &StitchConfig { count, tries: config.augmentation.tries, seed: run.seed(stage) ^ 1 });
+        let (more, report) =
+            stitch(&seqs, &StitchConfig { count, tries: config.augmentation.tries, seed: run.seed(stage) ^ 1 });
         seqs.extend(more);
-        run.note(stage, &format!("stitching: {} sequences before, {} made, {} failed, {} after", report.before, report.made, report.failed, seqs.len()));
+        run.note(
+            stage,
+            &format!(
+                "stitching: {} sequences before, {} made, {} failed, {} after",
+                report.before,
+                report.made,
+                report.failed,
+                seqs.len()
+            ),
+        );
         rows.add(0, "sequences_before", report.before as f64);
         rows.add(0, "sequences_after", seqs.len() as f64);
     } else {
@@ -378,7 +436,13 @@ fn planner_stage(run: &Run, tokens: &[u32], landmarks: &Landmarks, rows: &mut Ro
     Ok(p)
 }
 
-fn landmark_stage(run: &Run, tokens: &[u32], landmarks: &Landmarks, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPolicy, String> {
+fn landmark_stage(
+    run: &Run,
+    tokens: &[u32],
+    landmarks: &Landmarks,
+    norm: &Standardizer,
+    rows: &mut Rows,
+) -> Result<GoalPolicy, String> {
     let stage = Stage::LandmarkPolicy;
     if let Some(bytes) = run.reuse(stage)? {
         return GoalPolicy::from_bytes(&bytes, stage.name()).map_err(|e| format!("{}: {e}", stage.file()));
@@ -436,7 +500,12 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
 }
 
 fn report_iql(run: &Run, stage: Stage, step: usize, total: usize, l: &crate::iql::IqlLosses, rows: &mut Rows) {
-    run.progress(stage, step, total, &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value));
+    run.progress(
+        stage,
+        step,
+        total,
+        &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value),
+    );
     rows.add(step, "value_loss", l.value);
     rows.add(step, "actor_loss", l.actor);
     rows.add(step, "mean_value", l.mean_value);
@@ -448,19 +517,26 @@ fn report_iql(run: &Run, stage: Stage, step: usize, total: usize, l: &crate::iql
 pub fn load_agent(dir: &Path) -> Result<Agent, String> {
     let read = |stage: Stage| -> Result<Vec<u8>, String> {
         let path = dir.join(stage.file());
-        std::fs::read(&path).map_err(|e| format!("{}: {e} (is {} a `qphil train qphil` output folder?)", path.display(), dir.display()))
+        std::fs::read(&path)
+            .map_err(|e| format!("{}: {e} (is {} a `qphil train qphil` output folder?)", path.display(), dir.display()))
     };
-    let ctx = |stage: Stage, e: crate::nn::checkpoint::CheckpointError| format!("{}: {e}", dir.join(stage.file()).display());
+    let ctx =
+        |stage: Stage, e: crate::nn::checkpoint::CheckpointError| format!("{}: {e}", dir.join(stage.file()).display());
     let landmarks = Landmarks::from_bytes(&read(Stage::Tokenizer)?).map_err(|e| ctx(Stage::Tokenizer, e))?;
     let planner = Planner::from_bytes(&read(Stage::Planner)?).map_err(|e| ctx(Stage::Planner, e))?;
-    let landmark_policy = GoalPolicy::from_bytes(&read(Stage::LandmarkPolicy)?, Stage::LandmarkPolicy.name()).map_err(|e| ctx(Stage::LandmarkPolicy, e))?;
-    let goal_policy = GoalPolicy::from_bytes(&read(Stage::GoalPolicy)?, Stage::GoalPolicy.name()).map_err(|e| ctx(Stage::GoalPolicy, e))?;
+    let landmark_policy = GoalPolicy::from_bytes(&read(Stage::LandmarkPolicy)?, Stage::LandmarkPolicy.name())
+        .map_err(|e| ctx(Stage::LandmarkPolicy, e))?;
+    let goal_policy = GoalPolicy::from_bytes(&read(Stage::GoalPolicy)?, Stage::GoalPolicy.name())
+        .map_err(|e| ctx(Stage::GoalPolicy, e))?;
     let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
     if planner.landmarks != k {
         return Err(format!("{}: the planner knows {} landmarks, the tokenizer {k}", dir.display(), planner.landmarks));
     }
     if landmark_policy.obs_dim != goal_policy.obs_dim || landmark_policy.act_dim != goal_policy.act_dim {
-        return Err(format!("{}: the landmark and goal policies were trained on different state or action sizes", dir.display()));
+        return Err(format!(
+            "{}: the landmark and goal policies were trained on different state or action sizes",
+            dir.display()
+        ));
     }
     let config = match std::fs::read_to_string(dir.join("config.toml")) {
         Ok(text) => QphilConfig::from_toml(&text)?.agent,
@@ -585,7 +661,8 @@ mod tests {
         save_atomically(&path, b"first").unwrap();
         save_atomically(&path, b"second, longer").unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"second, longer");
-        let names: Vec<String> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let names: Vec<String> =
+            std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         assert_eq!(names, vec!["stage.safetensors".to_string()]);
         let missing = dir.join("no-such-folder").join("stage.safetensors");
         let err = save_atomically(&missing, b"x").unwrap_err();
@@ -619,7 +696,8 @@ mod tests {
         let grid = GridTokenizer { min: [0.0, -1.0], max: [5.0, 1.0], nx: 3, ny: 1 };
         let tokens = dataset_tokens(&d, &grid);
         assert_eq!(tokens, vec![0, 0, 1, 1, 2, 2, 2, 2, 1, 1, 0, 0]);
-        let landmarks = Landmarks { map: LandmarkMap::new(&d, &tokens, grid.tokens()), tokenizer: TrainedTokenizer::Grid(grid) };
+        let landmarks =
+            Landmarks { map: LandmarkMap::new(&d, &tokens, grid.tokens()), tokenizer: TrainedTokenizer::Grid(grid) };
         let s = LandmarkSampler::new(&d, &tokens, &landmarks);
         // Rows with a later landmark and a next row in the episode.
         assert_eq!(s.rows, vec![0, 1, 2, 3, 6, 7, 8, 9]);
@@ -631,7 +709,11 @@ mod tests {
         for i in 0..64 {
             let x = b.obs[2 * i];
             let row = s.rows.iter().position(|&r| d.observation(r)[0] == x && d.actions[r] == b.actions[i]).unwrap();
-            assert_eq!(b.goals[2 * i], landmarks.map.centroids[s.targets[row] as usize][0] as f32, "goal = the target landmark's centroid");
+            assert_eq!(
+                b.goals[2 * i],
+                landmarks.map.centroids[s.targets[row] as usize][0] as f32,
+                "goal = the target landmark's centroid"
+            );
             assert_eq!(b.masks[i], if s.reached[row] { 0.0 } else { 1.0 });
             assert_eq!(b.rewards[i], -1.0);
             assert_eq!(b.next_obs[2 * i], x + b.actions[i], "the next state follows the action");
@@ -650,7 +732,10 @@ mod tests {
         let n = 4000;
         s.fill_value(&d, n, 0.9, &mut Rng::new(1), &mut b);
         let reached = b.rewards.iter().filter(|&&r| r == 0.0).count() as f64 / n as f64;
-        assert!((0.18..0.30).contains(&reached), "about 20% of value goals are the state itself (plus random hits): {reached}");
+        assert!(
+            (0.18..0.30).contains(&reached),
+            "about 20% of value goals are the state itself (plus random hits): {reached}"
+        );
         for i in 0..n {
             let success = b.rewards[i] == 0.0;
             assert_eq!(b.masks[i], if success { 0.0 } else { 1.0 });

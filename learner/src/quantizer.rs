@@ -128,7 +128,17 @@ impl LandmarkMap {
             counts[t as usize] += 1;
         }
         // Rounded to f32, as the checkpoint stores them, so a loaded map equals this one.
-        let centroids = sums.iter().zip(&counts).map(|(s, &c)| if c > 0 { [(s[0] / c as f64) as f32 as f64, (s[1] / c as f64) as f32 as f64] } else { [f64::NAN; 2] }).collect();
+        let centroids =
+            sums.iter()
+                .zip(&counts)
+                .map(|(s, &c)| {
+                    if c > 0 {
+                        [(s[0] / c as f64) as f32 as f64, (s[1] / c as f64) as f32 as f64]
+                    } else {
+                        [f64::NAN; 2]
+                    }
+                })
+                .collect();
         let mut edges = BTreeSet::new();
         for range in dataset.episodes() {
             for w in tokens[range].windows(2) {
@@ -165,7 +175,10 @@ pub fn token_pieces(maze: &sim_workers::maze::Maze, tokenizer: &dyn Tokenizer, s
     let nx = ((hi[0] - lo[0]) / spacing).floor() as usize;
     let ny = ((hi[1] - lo[1]) / spacing).floor() as usize;
     let point = |i: usize, j: usize| [lo[0] + (i as f64 + 0.5) * spacing, lo[1] + (j as f64 + 0.5) * spacing];
-    let free: Vec<bool> = (0..ny).flat_map(|j| (0..nx).map(move |i| (i, j))).map(|(i, j)| maze.cell_of(point(i, j)).is_some_and(|c| maze.is_free(c))).collect();
+    let free: Vec<bool> = (0..ny)
+        .flat_map(|j| (0..nx).map(move |i| (i, j)))
+        .map(|(i, j)| maze.cell_of(point(i, j)).is_some_and(|c| maze.is_free(c)))
+        .collect();
     let xy: Vec<[f64; 2]> = (0..ny).flat_map(|j| (0..nx).map(move |i| point(i, j))).collect();
     let mut tok = vec![0u32; xy.len()];
     tokenizer.tokens_of(&xy, &mut tok);
@@ -181,10 +194,18 @@ pub fn token_pieces(maze: &sim_workers::maze::Maze, tokenizer: &dyn Tokenizer, s
         while let Some(k) = stack.pop() {
             let (i, j) = (k % nx, k / nx);
             let mut near = Vec::with_capacity(4);
-            if i > 0 { near.push(k - 1); }
-            if i + 1 < nx { near.push(k + 1); }
-            if j > 0 { near.push(k - nx); }
-            if j + 1 < ny { near.push(k + nx); }
+            if i > 0 {
+                near.push(k - 1);
+            }
+            if i + 1 < nx {
+                near.push(k + 1);
+            }
+            if j > 0 {
+                near.push(k - nx);
+            }
+            if j + 1 < ny {
+                near.push(k + nx);
+            }
             for n in near {
                 if free[n] && !seen[n] && tok[n] == tok[start] {
                     seen[n] = true;
@@ -220,7 +241,19 @@ pub struct VqConfig {
 
 impl Default for VqConfig {
     fn default() -> Self {
-        VqConfig { codes: 48, latent: 8, hidden: vec![128, 128], commitment: 0.25, contrastive: 10.0, delta: 15, margin: 1.0, steps: 3000, batch: 256, lr: 1e-3, reseed_every: 250 }
+        VqConfig {
+            codes: 48,
+            latent: 8,
+            hidden: vec![128, 128],
+            commitment: 0.25,
+            contrastive: 10.0,
+            delta: 15,
+            margin: 1.0,
+            steps: 3000,
+            batch: 256,
+            lr: 1e-3,
+            reseed_every: 250,
+        }
     }
 }
 
@@ -299,7 +332,8 @@ impl VqNet {
         let mut widths = vec![2];
         widths.extend(&config.hidden);
         widths.push(config.latent);
-        let encoder = Mlp::new(params, MlpConfig { widths: widths.clone(), activation: Activation::Gelu, layer_norm: true }, rng);
+        let encoder =
+            Mlp::new(params, MlpConfig { widths: widths.clone(), activation: Activation::Gelu, layer_norm: true }, rng);
         widths.reverse();
         let decoder = Mlp::new(params, MlpConfig { widths, activation: Activation::Gelu, layer_norm: true }, rng);
         let codebook = params.alloc(config.latent * config.codes);
@@ -311,7 +345,13 @@ impl VqNet {
 
     /// The loss of `batch` and its gradient, accumulated into `params.grads`. The code each
     /// column was assigned is left in `scratch.assigned`.
-    pub fn loss_and_grad<T: Float>(&self, params: &mut Params<T>, batch: &VqBatch<T>, config: &VqConfig, s: &mut VqScratch<T>) -> VqLosses {
+    pub fn loss_and_grad<T: Float>(
+        &self,
+        params: &mut Params<T>,
+        batch: &VqBatch<T>,
+        config: &VqConfig,
+        s: &mut VqScratch<T>,
+    ) -> VqLosses {
         let (l, k) = (self.latent, self.codes);
         let n = batch.x.len() / 2;
         let b = batch.pairs;
@@ -348,7 +388,8 @@ impl VqNet {
                 s.dz[c * l + d] += beta * two * diff * inv_n;
             }
         }
-        let (w, margin, inv_b) = (T::from_f64(config.contrastive), T::from_f64(config.margin), T::from_f64(1.0 / b as f64));
+        let (w, margin, inv_b) =
+            (T::from_f64(config.contrastive), T::from_f64(config.margin), T::from_f64(1.0 / b as f64));
         let (mut pull, mut push) = (T::zero(), T::zero());
         for i in 0..b {
             let (a, p, q) = (i, b + i, 2 * b + i);
@@ -372,7 +413,13 @@ impl VqNet {
         }
         self.encoder.backward(values, grads, &batch.x, n, &mut s.enc, &s.dz, None);
         let total = recon + codebook_loss * (T::one() + beta) + w * (pull + push);
-        VqLosses { reconstruction: recon.to_f64(), codebook: codebook_loss.to_f64(), pull: pull.to_f64(), push: push.to_f64(), total: total.to_f64() }
+        VqLosses {
+            reconstruction: recon.to_f64(),
+            codebook: codebook_loss.to_f64(),
+            pull: pull.to_f64(),
+            push: push.to_f64(),
+            total: total.to_f64(),
+        }
     }
 }
 
@@ -411,7 +458,13 @@ pub struct VqProgress {
 
 impl VqTokenizer {
     /// Trains a VQ-VAE tokenizer on `dataset`'s positions. Deterministic by `seed`.
-    pub fn train(dataset: &Dataset, config: &VqConfig, seed: u64, report_every: usize, mut progress: impl FnMut(&VqProgress)) -> Result<VqTokenizer, String> {
+    pub fn train(
+        dataset: &Dataset,
+        config: &VqConfig,
+        seed: u64,
+        report_every: usize,
+        mut progress: impl FnMut(&VqProgress),
+    ) -> Result<VqTokenizer, String> {
         if config.codes == 0 || config.latent == 0 || config.batch == 0 {
             return Err("tokenizer: codes, latent and batch must be positive".into());
         }
@@ -466,7 +519,8 @@ impl VqTokenizer {
                 let l = config.latent;
                 for k in 0..config.codes {
                     let c = rng.below(3 * b);
-                    params.values[net.codebook + k * l..net.codebook + (k + 1) * l].copy_from_slice(&z[c * l..(c + 1) * l]);
+                    params.values[net.codebook + k * l..net.codebook + (k + 1) * l]
+                        .copy_from_slice(&z[c * l..(c + 1) * l]);
                 }
             }
             params.zero_grad();
@@ -493,11 +547,24 @@ impl VqTokenizer {
                 window.iter_mut().for_each(|w| *w = 0);
             }
             if report_every > 0 && ((step + 1) % report_every == 0 || step + 1 == config.steps) {
-                progress(&VqProgress { step: step + 1, losses, codes_used: used.iter().filter(|&&u| u > 0).count(), reseeded });
+                progress(&VqProgress {
+                    step: step + 1,
+                    losses,
+                    codes_used: used.iter().filter(|&&u| u > 0).count(),
+                    reseeded,
+                });
                 used.iter_mut().for_each(|u| *u = 0);
             }
         }
-        Ok(VqTokenizer { config: config.clone(), min, max, encoder: net.encoder, decoder: net.decoder, codebook: net.codebook, params })
+        Ok(VqTokenizer {
+            config: config.clone(),
+            min,
+            max,
+            encoder: net.encoder,
+            decoder: net.decoder,
+            codebook: net.codebook,
+            params,
+        })
     }
 
     /// Positions scaled to [-1, 1] over the training extent, `[2 x n]`.
@@ -514,7 +581,11 @@ impl VqTokenizer {
     pub fn tensors(&self) -> Vec<Tensor> {
         let mut t = self.encoder.tensors(&self.params.values, "tokenizer.encoder");
         t.extend(self.decoder.tensors(&self.params.values, "tokenizer.decoder"));
-        t.push(Tensor { name: "tokenizer.codebook".into(), shape: vec![self.config.codes, self.config.latent], data: self.params.values[self.codebook..self.codebook + self.config.codes * self.config.latent].to_vec() });
+        t.push(Tensor {
+            name: "tokenizer.codebook".into(),
+            shape: vec![self.config.codes, self.config.latent],
+            data: self.params.values[self.codebook..self.codebook + self.config.codes * self.config.latent].to_vec(),
+        });
         t
     }
 
@@ -535,8 +606,11 @@ impl VqTokenizer {
         if meta.get("kind").and_then(|k| k.as_str()) != Some("vq") {
             return Err(bad("not a VQ tokenizer checkpoint (metadata kind is not \"vq\")"));
         }
-        let config: VqConfig = serde_json::from_value(meta["vq"].clone()).map_err(|e| bad(&format!("tokenizer settings: {e}")))?;
-        let pair = |k: &str| -> Result<[f64; 2], CheckpointError> { serde_json::from_value(meta[k].clone()).map_err(|e| bad(&format!("{k}: {e}"))) };
+        let config: VqConfig =
+            serde_json::from_value(meta["vq"].clone()).map_err(|e| bad(&format!("tokenizer settings: {e}")))?;
+        let pair = |k: &str| -> Result<[f64; 2], CheckpointError> {
+            serde_json::from_value(meta[k].clone()).map_err(|e| bad(&format!("{k}: {e}")))
+        };
         let (min, max) = (pair("min")?, pair("max")?);
         let mut params = Params::<f32>::new();
         let net = VqNet::new(&mut params, &config, &mut Rng::new(0));
@@ -546,7 +620,8 @@ impl VqTokenizer {
         let map = checkpoint::expect_tensors(tensors, &shapes)?;
         net.encoder.load_tensors(&mut params.values, &map, "tokenizer.encoder");
         net.decoder.load_tensors(&mut params.values, &map, "tokenizer.decoder");
-        params.values[net.codebook..net.codebook + config.codes * config.latent].copy_from_slice(&map["tokenizer.codebook"].data);
+        params.values[net.codebook..net.codebook + config.codes * config.latent]
+            .copy_from_slice(&map["tokenizer.codebook"].data);
         Ok(VqTokenizer { config, min, max, encoder: net.encoder, decoder: net.decoder, codebook: net.codebook, params })
     }
 }
@@ -595,7 +670,15 @@ mod tests {
     /// recon(dec(e0 + z - z0)) + |z0 - e|^2 + beta |z - e0|^2 + w (pull(z) + push(z)).
     #[test]
     fn vq_gradient_matches_finite_differences() {
-        let config = VqConfig { codes: 4, latent: 3, hidden: vec![6], commitment: 0.25, contrastive: 2.0, margin: 3.0, ..Default::default() };
+        let config = VqConfig {
+            codes: 4,
+            latent: 3,
+            hidden: vec![6],
+            commitment: 0.25,
+            contrastive: 2.0,
+            margin: 3.0,
+            ..Default::default()
+        };
         let mut rng = Rng::new(11);
         let mut params = Params::<f64>::new();
         let net = VqNet::new(&mut params, &config, &mut rng);
@@ -610,7 +693,8 @@ mod tests {
         let base = params.values.clone();
         let encode = |v: &[f64]| net.encoder.forward(v, &batch.x, n, &mut MlpCache::default()).to_vec();
         let z0 = encode(&base);
-        let e0: Vec<f64> = assigned.iter().flat_map(|&j| base[net.codebook + j * l..net.codebook + (j + 1) * l].to_vec()).collect();
+        let e0: Vec<f64> =
+            assigned.iter().flat_map(|&j| base[net.codebook + j * l..net.codebook + (j + 1) * l].to_vec()).collect();
         let surrogate = |v: &[f64]| -> f64 {
             let z = encode(v);
             let input: Vec<f64> = (0..l * n).map(|i| e0[i] + z[i] - z0[i]).collect();
@@ -621,7 +705,8 @@ mod tests {
                 let j = assigned[c];
                 for d in 0..l {
                     let e = v[net.codebook + j * l + d];
-                    loss += (z0[c * l + d] - e).powi(2) / n as f64 + config.commitment * (z[c * l + d] - e0[c * l + d]).powi(2) / n as f64;
+                    loss += (z0[c * l + d] - e).powi(2) / n as f64
+                        + config.commitment * (z[c * l + d] - e0[c * l + d]).powi(2) / n as f64;
                 }
             }
             for i in 0..b {
@@ -686,10 +771,20 @@ impl Landmarks {
         let k = self.map.centroids.len();
         let (mut tensors, tok_meta) = match &self.tokenizer {
             TrainedTokenizer::Vq(v) => (v.tensors(), v.meta()),
-            TrainedTokenizer::Grid(g) => (Vec::new(), serde_json::json!({"kind": "grid", "min": g.min, "max": g.max, "nx": g.nx, "ny": g.ny})),
+            TrainedTokenizer::Grid(g) => {
+                (Vec::new(), serde_json::json!({"kind": "grid", "min": g.min, "max": g.max, "nx": g.nx, "ny": g.ny}))
+            }
         };
-        tensors.push(Tensor { name: "landmarks.centroids".into(), shape: vec![k, 2], data: self.map.centroids.iter().flat_map(|c| [c[0] as f32, c[1] as f32]).collect() });
-        tensors.push(Tensor { name: "landmarks.counts".into(), shape: vec![k], data: self.map.counts.iter().map(|&c| c as f32).collect() });
+        tensors.push(Tensor {
+            name: "landmarks.centroids".into(),
+            shape: vec![k, 2],
+            data: self.map.centroids.iter().flat_map(|c| [c[0] as f32, c[1] as f32]).collect(),
+        });
+        tensors.push(Tensor {
+            name: "landmarks.counts".into(),
+            shape: vec![k],
+            data: self.map.counts.iter().map(|&c| c as f32).collect(),
+        });
         let edges: Vec<[u32; 2]> = self.map.edges.iter().map(|&(a, b)| [a, b]).collect();
         checkpoint::to_bytes(&tensors, &serde_json::json!({"kind": "landmarks", "tokenizer": tok_meta, "edges": edges}))
     }
@@ -702,14 +797,22 @@ impl Landmarks {
             return Err(bad("not a tokenizer checkpoint (metadata kind is not \"landmarks\")".into()));
         }
         let tm = &meta["tokenizer"];
-        let (tokenizer_tensors, landmark_tensors): (Vec<Tensor>, Vec<Tensor>) = tensors.into_iter().partition(|t| t.name.starts_with("tokenizer."));
+        let (tokenizer_tensors, landmark_tensors): (Vec<Tensor>, Vec<Tensor>) =
+            tensors.into_iter().partition(|t| t.name.starts_with("tokenizer."));
         let tokenizer = match tm.get("kind").and_then(|k| k.as_str()) {
             Some("vq") => TrainedTokenizer::Vq(VqTokenizer::from_parts(tokenizer_tensors, tm)?),
             Some("grid") => {
                 checkpoint::expect_tensors(tokenizer_tensors, &[])?;
                 let g: Result<GridTokenizer, String> = (|| {
-                    let pair = |k: &str| serde_json::from_value::<[f64; 2]>(tm[k].clone()).map_err(|e| format!("{k}: {e}"));
-                    let n = |k: &str| tm[k].as_u64().filter(|&v| v > 0).map(|v| v as usize).ok_or(format!("{k}: not a positive count"));
+                    let pair =
+                        |k: &str| serde_json::from_value::<[f64; 2]>(tm[k].clone()).map_err(|e| format!("{k}: {e}"));
+                    let n = |k: &str| {
+                        tm[k]
+                            .as_u64()
+                            .filter(|&v| v > 0)
+                            .map(|v| v as usize)
+                            .ok_or(format!("{k}: not a positive count"))
+                    };
                     Ok(GridTokenizer { min: pair("min")?, max: pair("max")?, nx: n("nx")?, ny: n("ny")? })
                 })();
                 TrainedTokenizer::Grid(g.map_err(|e| bad(format!("grid tokenizer: {e}")))?)
@@ -717,9 +820,13 @@ impl Landmarks {
             other => return Err(bad(format!("unknown tokenizer kind {other:?}"))),
         };
         let k = tokenizer.tokens();
-        let mut lm = checkpoint::expect_tensors(landmark_tensors, &[("landmarks.centroids".into(), vec![k, 2]), ("landmarks.counts".into(), vec![k])])?;
+        let mut lm = checkpoint::expect_tensors(
+            landmark_tensors,
+            &[("landmarks.centroids".into(), vec![k, 2]), ("landmarks.counts".into(), vec![k])],
+        )?;
         let (c, n) = (lm.remove("landmarks.centroids").unwrap(), lm.remove("landmarks.counts").unwrap());
-        let edges: Vec<[u32; 2]> = serde_json::from_value(meta["edges"].clone()).map_err(|e| bad(format!("edges: {e}")))?;
+        let edges: Vec<[u32; 2]> =
+            serde_json::from_value(meta["edges"].clone()).map_err(|e| bad(format!("edges: {e}")))?;
         if let Some(e) = edges.iter().find(|e| e[0] as usize >= k || e[1] as usize >= k) {
             return Err(bad(format!("edge {e:?} names a token beyond {k}")));
         }

@@ -158,6 +158,9 @@ mod tests {
         let ends = vec![vec![1, 2], vec![5, 2, 6]];
         let (ext, _) = stitch(&ends, &StitchConfig { count: 8, tries: 20, seed: 3 });
         assert!(ext.contains(&vec![1, 2, 6]), "{ext:?}");
-        assert!(ext.iter().all(|s| s == &vec![1, 2, 6]), "b = 5 2 6 cut at its last landmark gives nothing new: {ext:?}");
+        assert!(
+            ext.iter().all(|s| s == &vec![1, 2, 6]),
+            "b = 5 2 6 cut at its last landmark gives nothing new: {ext:?}"
+        );
     }
 }

@@ -30,7 +30,11 @@ static GLOBAL: Counting = Counting;
 fn inference_allocates_nothing_once_warm() {
     let mut rng = Rng::new(0);
     let mut params = Params::<f32>::new();
-    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![58, 64, 64, 8], activation: Activation::Gelu, layer_norm: true }, &mut rng);
+    let mlp = Mlp::new(
+        &mut params,
+        MlpConfig { widths: vec![58, 64, 64, 8], activation: Activation::Gelu, layer_norm: true },
+        &mut rng,
+    );
     let x = vec![0.3f32; 58];
     let mut cache = MlpCache::default();
     mlp.forward(&params.values, &x, 1, &mut cache);

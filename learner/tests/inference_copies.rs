@@ -9,9 +9,15 @@ use sim_workers::rng::Rng;
 
 /// Worst absolute error of `approx` against the f32 MLP over 20 random inputs, and the
 /// largest f32 output.
-fn worst_error(widths: &[usize], ln: bool, rng: &mut Rng, mut approx: impl FnMut(&Mlp, &[f32], &[f32]) -> Vec<f32>) -> (f32, f32) {
+fn worst_error(
+    widths: &[usize],
+    ln: bool,
+    rng: &mut Rng,
+    mut approx: impl FnMut(&Mlp, &[f32], &[f32]) -> Vec<f32>,
+) -> (f32, f32) {
     let mut params = Params::<f32>::new();
-    let mlp = Mlp::new(&mut params, MlpConfig { widths: widths.to_vec(), activation: Activation::Gelu, layer_norm: ln }, rng);
+    let mlp =
+        Mlp::new(&mut params, MlpConfig { widths: widths.to_vec(), activation: Activation::Gelu, layer_norm: ln }, rng);
     let mut cache = MlpCache::default();
     let (mut worst, mut scale) = (0.0f32, 0.0f32);
     for _ in 0..20 {
@@ -53,7 +59,11 @@ fn int8_copy_matches_the_f32_mlp() {
 fn int8_copy_propagates_a_non_finite_input() {
     let mut rng = Rng::new(6);
     let mut params = Params::<f32>::new();
-    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![5, 16, 2], activation: Activation::Gelu, layer_norm: true }, &mut rng);
+    let mlp = Mlp::new(
+        &mut params,
+        MlpConfig { widths: vec![5, 16, 2], activation: Activation::Gelu, layer_norm: true },
+        &mut rng,
+    );
     let mut copy = MlpInt8::new(&mlp, &params.values);
     let mut x = vec![0.5f32; 5];
     assert!(copy.forward(&x).iter().all(|v| v.is_finite()));

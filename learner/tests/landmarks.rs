@@ -27,7 +27,8 @@ fn grid_sequences_of_a_collected_dataset_are_walkable_and_stitch() {
     }
     // Per-step targets of the first episode walk its sequence in order.
     let range = data.episodes()[0].clone();
-    let tokens: Vec<u32> = range.map(|r| grid.token([data.observation(r)[0] as f64, data.observation(r)[1] as f64])).collect();
+    let tokens: Vec<u32> =
+        range.map(|r| grid.token([data.observation(r)[0] as f64, data.observation(r)[1] as f64])).collect();
     let targets: Vec<u32> = collapse(&landmark_targets(&tokens).into_iter().flatten().collect::<Vec<_>>());
     assert_eq!(targets, seqs[0][1..].to_vec());
 

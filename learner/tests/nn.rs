@@ -71,7 +71,14 @@ fn linear_gradients() {
     let batch = 4;
     let mut x = randn(5 * batch, &mut rng);
     let l = lin.clone();
-    check(&mut params, &mut x, 3 * batch, &|p, x, y| l.forward(p, x, batch, y), &|p, g, x, dy, dx| lin.backward(p, g, x, dy, batch, Some(dx)), "linear");
+    check(
+        &mut params,
+        &mut x,
+        3 * batch,
+        &|p, x, y| l.forward(p, x, batch, y),
+        &|p, g, x, dy, dx| lin.backward(p, g, x, dy, batch, Some(dx)),
+        "linear",
+    );
 }
 
 #[test]
@@ -79,9 +86,17 @@ fn activation_gradients() {
     let mut rng = Rng::new(2);
     for act in [Activation::Gelu, Activation::Relu] {
         // Keep ReLU inputs away from its kink.
-        let mut x: Vec<f64> = randn(12, &mut rng).into_iter().map(|v| if v.abs() < 0.05 { v + 0.2 } else { v }).collect();
+        let mut x: Vec<f64> =
+            randn(12, &mut rng).into_iter().map(|v| if v.abs() < 0.05 { v + 0.2 } else { v }).collect();
         let mut params = Params::<f64>::new();
-        check(&mut params, &mut x, 12, &|_, x, y| act.forward(x, y), &|_, _, x, dy, dx| act.backward(x, dy, dx), &format!("{act:?}"));
+        check(
+            &mut params,
+            &mut x,
+            12,
+            &|_, x, y| act.forward(x, y),
+            &|_, _, x, dy, dx| act.backward(x, dy, dx),
+            &format!("{act:?}"),
+        );
     }
 }
 
@@ -97,7 +112,14 @@ fn layer_norm_gradients() {
     let batch = 3;
     let mut x = randn(6 * batch, &mut rng);
     let l = ln.clone();
-    check(&mut params, &mut x, 6 * batch, &|p, x, y| l.forward(p, x, batch, y), &|p, g, x, dy, dx| ln.backward(p, g, x, dy, batch, dx), "layer norm");
+    check(
+        &mut params,
+        &mut x,
+        6 * batch,
+        &|p, x, y| l.forward(p, x, batch, y),
+        &|p, g, x, dy, dx| ln.backward(p, g, x, dy, batch, dx),
+        "layer norm",
+    );
 }
 
 #[test]
@@ -129,7 +151,8 @@ fn mlp_gradients() {
     for (act, ln) in [(Activation::Gelu, true), (Activation::Relu, false), (Activation::Gelu, false)] {
         let mut rng = Rng::new(5);
         let mut params = Params::<f64>::new();
-        let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![4, 7, 6, 3], activation: act, layer_norm: ln }, &mut rng);
+        let mlp =
+            Mlp::new(&mut params, MlpConfig { widths: vec![4, 7, 6, 3], activation: act, layer_norm: ln }, &mut rng);
         assert_eq!(mlp.num_params(), params.len());
         let batch = 5;
         let mut x = randn(4 * batch, &mut rng);
@@ -172,7 +195,11 @@ fn regression_data(n: usize, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
 fn train(seed: u64, steps: usize) -> (Params<f32>, f32) {
     let mut rng = Rng::new(seed);
     let mut params = Params::<f32>::new();
-    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![2, 64, 64, 1], activation: Activation::Gelu, layer_norm: true }, &mut rng);
+    let mlp = Mlp::new(
+        &mut params,
+        MlpConfig { widths: vec![2, 64, 64, 1], activation: Activation::Gelu, layer_norm: true },
+        &mut rng,
+    );
     let mut opt = Adam::new(AdamConfig { lr: 3e-3, ..Default::default() }, &params);
     let (x, y) = regression_data(256, &mut rng);
     let mut cache = MlpCache::default();
@@ -281,14 +308,23 @@ fn checkpoints_round_trip_and_refuse_mismatches() {
 #[test]
 fn safetensors_reads_qphil_checkpoints() {
     let python = std::env::var("QPHIL_PYTHON").unwrap_or_else(|_| "python3".into());
-    let ok = std::process::Command::new(&python).args(["-c", "import safetensors.numpy"]).output().map(|o| o.status.success()).unwrap_or(false);
+    let ok = std::process::Command::new(&python)
+        .args(["-c", "import safetensors.numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
     if !ok {
         eprintln!("safetensors_reads_qphil_checkpoints: no safetensors in `{python}`, skipped (set QPHIL_PYTHON)");
         return;
     }
     let mut params = Params::<f32>::new();
-    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![3, 4, 2], activation: Activation::Relu, layer_norm: true }, &mut Rng::new(1));
-    let bytes = learner::nn::checkpoint::to_bytes(&mlp.tensors(&params.values, "m"), &serde_json::json!({"widths": [3, 4, 2]}));
+    let mlp = Mlp::new(
+        &mut params,
+        MlpConfig { widths: vec![3, 4, 2], activation: Activation::Relu, layer_norm: true },
+        &mut Rng::new(1),
+    );
+    let bytes =
+        learner::nn::checkpoint::to_bytes(&mlp.tensors(&params.values, "m"), &serde_json::json!({"widths": [3, 4, 2]}));
     let f = std::env::temp_dir().join(format!("qphil-st-{}.safetensors", std::process::id()));
     std::fs::write(&f, &bytes).unwrap();
     let script = r#"

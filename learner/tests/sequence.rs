@@ -1,11 +1,11 @@
 //! Attention, the GPT and the remaining losses: gradient checks in f64, the GPT learning a
 //! sequence, and key/value-cache decoding against the full forward pass.
 
+use learner::nn::adam::{Adam, AdamConfig};
 use learner::nn::attention::{AttentionCache, AttentionProducts, CausalSelfAttention};
 use learner::nn::fused_attention;
 use learner::nn::gpt::{Gpt, GptCache, GptConfig};
 use learner::nn::loss::{cross_entropy, expectile, l2_normalize, l2_normalize_backward, weighted_gaussian_nll};
-use learner::nn::adam::{Adam, AdamConfig};
 use learner::nn::Params;
 use sim_workers::rng::Rng;
 
@@ -23,7 +23,11 @@ fn rel(a: f64, n: f64) -> f64 {
 /// gradient: softmax ignores a shift of all scores).
 fn worst_scaled(analytic: &[f64], numeric: &[f64]) -> f64 {
     let scale = 1e-3 * numeric.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    analytic.iter().zip(numeric).map(|(&a, &n)| (a - n).abs() / (a.abs() + n.abs()).max(scale).max(1e-12)).fold(0.0, f64::max)
+    analytic
+        .iter()
+        .zip(numeric)
+        .map(|(&a, &n)| (a - n).abs() / (a.abs() + n.abs()).max(scale).max(1e-12))
+        .fold(0.0, f64::max)
 }
 
 /// Central-difference derivative of `f` along coordinate i of `v`.
@@ -85,7 +89,9 @@ fn fused_attention_matches_faer_bit_for_bit() {
         eprintln!("skipped: this CPU has no AVX-512F, so the fused attention loops never run here");
         return;
     }
-    for (dim, heads, batch, len) in [(128, 4, 3, 32), (64, 4, 2, 32), (32, 2, 2, 13), (64, 2, 2, 64), (32, 1, 1, 5), (32, 2, 1, 1), (64, 2, 2, 41)] {
+    for (dim, heads, batch, len) in
+        [(128, 4, 3, 32), (64, 4, 2, 32), (32, 2, 2, 13), (64, 2, 2, 64), (32, 1, 1, 5), (32, 2, 1, 1), (64, 2, 2, 41)]
+    {
         let mut rng = Rng::new(dim as u64 + len as u64);
         let mut params = Params::<f32>::new();
         let attn = CausalSelfAttention::new(&mut params, dim, heads, &mut rng);
@@ -190,12 +196,16 @@ fn loss_gradients() {
     assert!((value - by_hand).abs() < 1e-12);
     for i in 0..mean.len() {
         let ls = log_std.clone();
-        let n = numeric(&mut mean, i, &mut |m| weighted_gaussian_nll(m, &ls, &actions, &weights, &mut vec![0.0; dims * batch], &mut vec![0.0; dims]));
+        let n = numeric(&mut mean, i, &mut |m| {
+            weighted_gaussian_nll(m, &ls, &actions, &weights, &mut vec![0.0; dims * batch], &mut vec![0.0; dims])
+        });
         assert!(rel(gm[i], n) < 1e-6, "gaussian mean {i}");
     }
     for i in 0..dims {
         let m = mean.clone();
-        let n = numeric(&mut log_std, i, &mut |s| weighted_gaussian_nll(&m, s, &actions, &weights, &mut vec![0.0; dims * batch], &mut vec![0.0; dims]));
+        let n = numeric(&mut log_std, i, &mut |s| {
+            weighted_gaussian_nll(&m, s, &actions, &weights, &mut vec![0.0; dims * batch], &mut vec![0.0; dims])
+        });
         assert!(rel(gs[i], n) < 1e-6, "gaussian log_std {i}");
     }
     // L2 normalisation to radius sqrt(10).
@@ -271,7 +281,11 @@ fn gpt_checkpoints_round_trip() {
     let mut a = Params::<f32>::new();
     let gpt = Gpt::new(&mut a, cfg.clone(), &mut Rng::new(1));
     let tensors = gpt.tensors(&a.values, "planner");
-    assert_eq!(tensors.iter().map(|t| t.data.len()).sum::<usize>(), a.len(), "every parameter is in the checkpoint once");
+    assert_eq!(
+        tensors.iter().map(|t| t.data.len()).sum::<usize>(),
+        a.len(),
+        "every parameter is in the checkpoint once"
+    );
     let bytes = to_bytes(&tensors, &serde_json::json!({"vocab": 7}));
     let mut b = Params::<f32>::new();
     let gpt2 = Gpt::new(&mut b, cfg, &mut Rng::new(2));

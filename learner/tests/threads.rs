@@ -13,7 +13,11 @@ fn run(threads: usize) -> Vec<f32> {
     let mut rng = Rng::new(3);
     let mut params = Params::<f32>::new();
     // 512 x 512 at batch 1024: 268M multiply-adds per product, above the threshold.
-    let mlp = Mlp::new(&mut params, MlpConfig { widths: vec![58, 512, 512, 8], activation: Activation::Gelu, layer_norm: true }, &mut rng);
+    let mlp = Mlp::new(
+        &mut params,
+        MlpConfig { widths: vec![58, 512, 512, 8], activation: Activation::Gelu, layer_norm: true },
+        &mut rng,
+    );
     let mut opt = Adam::new(AdamConfig::default(), &params);
     let x: Vec<f32> = (0..58 * 1024).map(|_| rng.normal() as f32).collect();
     let y: Vec<f32> = (0..8 * 1024).map(|_| rng.normal() as f32).collect();

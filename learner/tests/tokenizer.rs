@@ -1,7 +1,9 @@
 //! The VQ-VAE tokenizer on a collected point-maze dataset: landmarks are connected zones of
 //! free space, training is deterministic by seed, and checkpoints round-trip.
 
-use learner::quantizer::{dataset_tokens, token_pieces, LandmarkMap, Landmarks, TrainedTokenizer, Tokenizer, VqConfig, VqTokenizer};
+use learner::quantizer::{
+    dataset_tokens, token_pieces, LandmarkMap, Landmarks, Tokenizer, TrainedTokenizer, VqConfig, VqTokenizer,
+};
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::EnvSpec;
 
@@ -15,7 +17,13 @@ fn connected_share(spec: &EnvSpec, tok: &dyn Tokenizer) -> f64 {
 #[test]
 fn vq_landmarks_are_connected_zones() {
     let spec = EnvSpec::parse("pointmaze-umaze", None, None).unwrap();
-    let data = collect(&spec, &CollectConfig { style: Style::Diverse, episodes: 40, steps: 500, noise: 0.2, seed: 3 }, 2, &|_, _| {}).unwrap();
+    let data = collect(
+        &spec,
+        &CollectConfig { style: Style::Diverse, episodes: 40, steps: 500, noise: 0.2, seed: 3 },
+        2,
+        &|_, _| {},
+    )
+    .unwrap();
     let config = VqConfig { codes: 16, steps: 1500, ..Default::default() };
     let mut last = None;
     let tok = VqTokenizer::train(&data, &config, 7, 100, |p| last = Some(*p)).unwrap();

@@ -40,7 +40,9 @@ impl WorkerProcess {
                 Ok(())
             });
         }
-        let child = cmd.spawn().map_err(|e| RuntimeError::Worker(format!("cannot start worker `{}`: {e}", command.program.display())))?;
+        let child = cmd
+            .spawn()
+            .map_err(|e| RuntimeError::Worker(format!("cannot start worker `{}`: {e}", command.program.display())))?;
         // SAFETY: plain syscall; the pid is our unreaped child, so it cannot be recycled.
         let pidfd = unsafe { libc::syscall(libc::SYS_pidfd_open, child.id() as libc::pid_t, 0) } as i32;
         if pidfd < 0 {
@@ -110,7 +112,8 @@ pub fn watch(fd: i32) -> libc::pollfd {
 /// whether its descriptor is ready. An interrupting signal returns early with none ready.
 pub fn poll_readable(fds: &mut [libc::pollfd], timeout: Duration) -> Result<(), RuntimeError> {
     fds.iter_mut().for_each(|p| p.revents = 0);
-    let ts = libc::timespec { tv_sec: timeout.as_secs() as libc::time_t, tv_nsec: timeout.subsec_nanos() as libc::c_long };
+    let ts =
+        libc::timespec { tv_sec: timeout.as_secs() as libc::time_t, tv_nsec: timeout.subsec_nanos() as libc::c_long };
     // SAFETY: fds is a valid array of fds.len() entries.
     let n = unsafe { libc::ppoll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, &ts, std::ptr::null()) };
     if n < 0 {

@@ -31,7 +31,9 @@ pub fn default_spin(workers: usize) -> Duration {
     }
 }
 
-use crate::process::{install_termination_handler, poll_readable, termination_requested, watch, WorkerCommand, WorkerProcess};
+use crate::process::{
+    install_termination_handler, poll_readable, termination_requested, watch, WorkerCommand, WorkerProcess,
+};
 use crate::schedule::Schedule;
 use crate::transport::{node, Ipc, Port, RunId, Shape};
 use crate::worker::WorkerArgs;
@@ -185,7 +187,8 @@ pub fn run_episodes(
         // 2. Deaths, wake-ups and deadlines: a quick look after progress, else block until
         // an answer, a death, or the earliest deadline.
         fds.clear();
-        let mut wait = if served || failed.iter().any(Option::is_some) { Duration::ZERO } else { Duration::from_millis(200) };
+        let mut wait =
+            if served || failed.iter().any(Option::is_some) { Duration::ZERO } else { Duration::from_millis(200) };
         for w in &workers {
             fds.push(watch(w.port.wakeup_fd()));
             fds.push(watch(w.process.pidfd()));
@@ -201,7 +204,11 @@ pub fn run_episodes(
             let result = if let Some(e) = failed[k].take() {
                 Err(e)
             } else if died || late {
-                let why = if died { "died".to_string() } else { format!("did not answer within {:.1}s", deadline.unwrap_or_default().as_secs_f64()) };
+                let why = if died {
+                    "died".to_string()
+                } else {
+                    format!("did not answer within {:.1}s", deadline.unwrap_or_default().as_secs_f64())
+                };
                 Err(RuntimeError::Worker(why))
             } else if fds[2 * k].revents != 0 {
                 workers[k].port.drain_wakeups()
@@ -218,9 +225,16 @@ pub fn run_episodes(
                     Some(s) if died => format!("{e} ({s})"),
                     _ => e.to_string(),
                 };
-                eprintln!("worker {k} (pid {}, generation {}): {what}; re-queued {} tasks", w.process.pid(), w.generation, in_flight.len());
+                eprintln!(
+                    "worker {k} (pid {}, generation {}): {what}; re-queued {} tasks",
+                    w.process.pid(),
+                    w.generation,
+                    in_flight.len()
+                );
                 if failures >= config.max_failures {
-                    return Err(RuntimeError::Worker(format!("worker {k} failed {failures} times in a row without completing a step; last: {what}")));
+                    return Err(RuntimeError::Worker(format!(
+                        "worker {k} failed {failures} times in a row without completing a step; last: {what}"
+                    )));
                 }
                 node.try_cleanup_dead_nodes();
                 let generation = w.generation + 1;
@@ -252,17 +266,49 @@ pub fn run_episodes(
     Ok(RunSummary { complete, outcomes: schedule.into_results(), progress })
 }
 
-fn start_worker(node: &iceoryx2::prelude::Node<Ipc>, run: &RunId, command: &WorkerCommand, index: u32, generation: u64, shape: Shape, spin: Duration) -> Result<Worker, RuntimeError> {
+fn start_worker(
+    node: &iceoryx2::prelude::Node<Ipc>,
+    run: &RunId,
+    command: &WorkerCommand,
+    index: u32,
+    generation: u64,
+    shape: Shape,
+    spin: Duration,
+) -> Result<Worker, RuntimeError> {
     // The services and the learner's ports exist before the worker does.
     let port = Port::learner(node, run, index, generation, shape, spin)?;
-    let args = WorkerArgs { run: run.clone(), worker: index, generation, envs: shape.envs, learner_pid: std::process::id(), spin_us: spin.as_micros() as u64 };
+    let args = WorkerArgs {
+        run: run.clone(),
+        worker: index,
+        generation,
+        envs: shape.envs,
+        learner_pid: std::process::id(),
+        spin_us: spin.as_micros() as u64,
+    };
     let process = WorkerProcess::spawn(command, &args.to_args())?;
-    Ok(Worker { index, generation, port, process, phase: Phase::Starting, since: Instant::now(), tasks: vec![None; shape.envs], running: vec![false; shape.envs], failures_in_a_row: 0 })
+    Ok(Worker {
+        index,
+        generation,
+        port,
+        process,
+        phase: Phase::Starting,
+        since: Instant::now(),
+        tasks: vec![None; shape.envs],
+        running: vec![false; shape.envs],
+        failures_in_a_row: 0,
+    })
 }
 
 /// Serves every worker's messages that have arrived; records a worker's error in `failed`.
 /// True if any message was served.
-fn serve_arrived(workers: &mut [Worker], failed: &mut [Option<RuntimeError>], shape: Shape, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller, progress: &mut RunProgress) -> bool {
+fn serve_arrived(
+    workers: &mut [Worker],
+    failed: &mut [Option<RuntimeError>],
+    shape: Shape,
+    schedule: &mut Schedule<Outcome>,
+    controller: &mut dyn Controller,
+    progress: &mut RunProgress,
+) -> bool {
     let mut served = false;
     for (w, f) in workers.iter_mut().zip(failed.iter_mut()) {
         if f.is_some() || matches!(w.phase, Phase::Idle { .. }) {
@@ -277,14 +323,22 @@ fn serve_arrived(workers: &mut [Worker], failed: &mut [Option<RuntimeError>], sh
 }
 
 /// Handles every message the worker has sent since the last call; returns how many.
-fn serve_worker(w: &mut Worker, shape: Shape, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller, progress: &mut RunProgress) -> Result<usize, RuntimeError> {
+fn serve_worker(
+    w: &mut Worker,
+    shape: Shape,
+    schedule: &mut Schedule<Outcome>,
+    controller: &mut dyn Controller,
+    progress: &mut RunProgress,
+) -> Result<usize, RuntimeError> {
     let mut n = 0;
     while let Some(msg) = w.port.receive()? {
         n += 1;
         let (kind, seq) = match w.phase {
             Phase::Starting => (message::HELLO, 0),
             Phase::Waiting { seq } => (message::OBSERVATIONS, seq),
-            Phase::Idle { .. } => return Err(RuntimeError::Protocol(format!("worker {} sent a message while idle", w.index))),
+            Phase::Idle { .. } => {
+                return Err(RuntimeError::Protocol(format!("worker {} sent a message while idle", w.index)))
+            }
         };
         let bad = |e: String| RuntimeError::Protocol(format!("bad message from worker {}: {e}", w.index));
         msg.header().check(&shape.header(kind, w.index, w.generation, seq)).map_err(|e| bad(e.to_string()))?;
@@ -312,10 +366,16 @@ fn serve_worker(w: &mut Worker, shape: Shape, schedule: &mut Schedule<Outcome>, 
     Ok(n)
 }
 
-
 /// Writes and sends action message `seq`: new tasks into free envs, the controller's actions
 /// for running ones. With no task running or left, the worker goes idle instead.
-fn send_actions(w: &mut Worker, shape: Shape, seq: u64, view: Option<&Observations>, schedule: &mut Schedule<Outcome>, controller: &mut dyn Controller) -> Result<(), RuntimeError> {
+fn send_actions(
+    w: &mut Worker,
+    shape: Shape,
+    seq: u64,
+    view: Option<&Observations>,
+    schedule: &mut Schedule<Outcome>,
+    controller: &mut dyn Controller,
+) -> Result<(), RuntimeError> {
     let base = w.index as usize * shape.envs;
     for i in 0..shape.envs {
         if w.tasks[i].is_none() {
@@ -327,7 +387,8 @@ fn send_actions(w: &mut Worker, shape: Shape, seq: u64, view: Option<&Observatio
         return Ok(());
     }
     let mut out = w.port.loan(message::ACTIONS, seq)?;
-    let msg = ipc_schemas::ActionsMut::view(out.words(), shape.envs, shape.act_dim).map_err(|e| RuntimeError::Protocol(e.to_string()))?;
+    let msg = ipc_schemas::ActionsMut::view(out.words(), shape.envs, shape.act_dim)
+        .map_err(|e| RuntimeError::Protocol(e.to_string()))?;
     for i in 0..shape.envs {
         let cmd = &mut msg.commands[i];
         w.running[i] = false;

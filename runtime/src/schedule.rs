@@ -25,7 +25,13 @@ impl<R> Schedule<R> {
                 return Err(format!("task id {} appears twice in the task list", t.task_id));
             }
         }
-        Ok(Schedule { order, pending: tasks.iter().copied().collect(), in_flight: HashMap::new(), results: HashMap::new(), total: tasks.len() })
+        Ok(Schedule {
+            order,
+            pending: tasks.iter().copied().collect(),
+            in_flight: HashMap::new(),
+            results: HashMap::new(),
+            total: tasks.len(),
+        })
     }
 
     /// The next task to start, now in flight.

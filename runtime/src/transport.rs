@@ -36,7 +36,10 @@ pub struct RunId(String);
 impl RunId {
     /// A fresh id for this process.
     pub fn new() -> RunId {
-        let micros = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() % 1_000_000_000_000).unwrap_or(0);
+        let micros = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros() % 1_000_000_000_000)
+            .unwrap_or(0);
         RunId(format!("q{}t{micros}", std::process::id()))
     }
 
@@ -56,7 +59,8 @@ impl RunId {
     /// prefix ([`domain_prefix`]).
     pub fn config(&self) -> Result<Config, RuntimeError> {
         let mut config = Config::default();
-        config.global.prefix = FileName::new(domain_prefix()?.as_bytes()).map_err(|e| RuntimeError::transport("file prefix", e))?;
+        config.global.prefix =
+            FileName::new(domain_prefix()?.as_bytes()).map_err(|e| RuntimeError::transport("file prefix", e))?;
         Ok(config)
     }
 
@@ -70,7 +74,9 @@ impl RunId {
 pub fn domain_prefix() -> Result<String, RuntimeError> {
     let domain = std::env::var("QPHIL_IPC_DOMAIN").unwrap_or_else(|_| "qphil".into());
     if domain.is_empty() || domain.len() > 40 || !domain.bytes().all(|b| b.is_ascii_alphanumeric()) {
-        return Err(RuntimeError::Arguments(format!("QPHIL_IPC_DOMAIN `{domain}`: expected 1-40 ASCII letters and digits")));
+        return Err(RuntimeError::Arguments(format!(
+            "QPHIL_IPC_DOMAIN `{domain}`: expected 1-40 ASCII letters and digits"
+        )));
     }
     Ok(format!("iox2_{domain}_"))
 }
@@ -86,7 +92,12 @@ impl Default for RunId {
 pub fn node(run: &RunId, name: &str) -> Result<Node<Ipc>, RuntimeError> {
     let config = run.config()?;
     let name = NodeName::new(name).map_err(|e| RuntimeError::transport("node name", e))?;
-    NodeBuilder::new().config(&config).name(&name).signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>().map_err(|e| RuntimeError::transport("create node", e))
+    NodeBuilder::new()
+        .config(&config)
+        .name(&name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| RuntimeError::transport("create node", e))
 }
 
 /// The shape of one worker's batch: fixed for its lifetime.
@@ -100,7 +111,16 @@ pub struct Shape {
 impl Shape {
     /// The header a message of `kind` between the learner and `worker` must carry.
     pub fn header(&self, kind: u32, worker: u32, generation: u64, seq: u64) -> StepHeader {
-        StepHeader { kind, worker, generation, seq, envs: self.envs as u32, obs_dim: self.obs_dim as u32, act_dim: self.act_dim as u32, _pad: 0 }
+        StepHeader {
+            kind,
+            worker,
+            generation,
+            seq,
+            envs: self.envs as u32,
+            obs_dim: self.obs_dim as u32,
+            act_dim: self.act_dim as u32,
+            _pad: 0,
+        }
     }
 }
 
@@ -116,7 +136,13 @@ struct Services {
 /// How long opening a service the peer is still creating or cleaning up may be retried.
 const OPEN_RETRY: Duration = Duration::from_secs(2);
 
-fn services(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, create: bool) -> Result<Services, RuntimeError> {
+fn services(
+    node: &Node<Ipc>,
+    run: &RunId,
+    worker: u32,
+    generation: u64,
+    create: bool,
+) -> Result<Services, RuntimeError> {
     let pubsub = |what: &str| -> Result<_, RuntimeError> {
         let name = run.service(worker, generation, what)?;
         let builder = || {
@@ -129,14 +155,31 @@ fn services(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, create:
                 .history_size(0)
                 .enable_safe_overflow(true)
         };
-        retry(what, || if create { builder().create().map_err(|e| format!("{e:?}")) } else { builder().open().map_err(|e| format!("{e:?}")) })
+        retry(what, || {
+            if create {
+                builder().create().map_err(|e| format!("{e:?}"))
+            } else {
+                builder().open().map_err(|e| format!("{e:?}"))
+            }
+        })
     };
     let event = |what: &str| -> Result<_, RuntimeError> {
         let name = run.service(worker, generation, what)?;
         let builder = || node.service_builder(&name).event().max_notifiers(1).max_listeners(1);
-        retry(what, || if create { builder().create().map_err(|e| format!("{e:?}")) } else { builder().open().map_err(|e| format!("{e:?}")) })
+        retry(what, || {
+            if create {
+                builder().create().map_err(|e| format!("{e:?}"))
+            } else {
+                builder().open().map_err(|e| format!("{e:?}"))
+            }
+        })
     };
-    Ok(Services { actions: pubsub("actions")?, observations: pubsub("observations")?, actions_ready: event("actions-ready")?, observations_ready: event("observations-ready")? })
+    Ok(Services {
+        actions: pubsub("actions")?,
+        observations: pubsub("observations")?,
+        actions_ready: event("actions-ready")?,
+        observations_ready: event("observations-ready")?,
+    })
 }
 
 /// Retries `f` while it fails, for up to [`OPEN_RETRY`] (a peer may still be creating the
@@ -146,7 +189,9 @@ fn retry<T>(what: &str, mut f: impl FnMut() -> Result<T, String>) -> Result<T, R
     loop {
         match f() {
             Ok(v) => return Ok(v),
-            Err(e) if t0.elapsed() > OPEN_RETRY => return Err(RuntimeError::Transport(format!("service `{what}`: {e}"))),
+            Err(e) if t0.elapsed() > OPEN_RETRY => {
+                return Err(RuntimeError::Transport(format!("service `{what}`: {e}")))
+            }
             Err(_) => std::thread::sleep(Duration::from_millis(2)),
         }
     }
@@ -258,28 +303,74 @@ pub struct Port {
 impl Port {
     /// The learner's end: creates the services of `worker`'s `generation` and the learner's
     /// ports, before the worker process is spawned.
-    pub fn learner(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<Port, RuntimeError> {
+    pub fn learner(
+        node: &Node<Ipc>,
+        run: &RunId,
+        worker: u32,
+        generation: u64,
+        shape: Shape,
+        spin: Duration,
+    ) -> Result<Port, RuntimeError> {
         Port::new(node, run, worker, generation, shape, spin, true)
     }
 
     /// The worker's end: opens the services the learner created and creates its ports.
-    pub fn worker(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration) -> Result<Port, RuntimeError> {
+    pub fn worker(
+        node: &Node<Ipc>,
+        run: &RunId,
+        worker: u32,
+        generation: u64,
+        shape: Shape,
+        spin: Duration,
+    ) -> Result<Port, RuntimeError> {
         Port::new(node, run, worker, generation, shape, spin, false)
     }
 
     /// The receiving ports are made before the sending ones.
-    fn new(node: &Node<Ipc>, run: &RunId, worker: u32, generation: u64, shape: Shape, spin: Duration, learner: bool) -> Result<Port, RuntimeError> {
+    fn new(
+        node: &Node<Ipc>,
+        run: &RunId,
+        worker: u32,
+        generation: u64,
+        shape: Shape,
+        spin: Duration,
+        learner: bool,
+    ) -> Result<Port, RuntimeError> {
         let s = services(node, run, worker, generation, learner)?;
         let (out_data, out_event, in_data, in_event, words) = if learner {
-            (&s.actions, &s.actions_ready, &s.observations, &s.observations_ready, action_words(shape.envs, shape.act_dim))
+            (
+                &s.actions,
+                &s.actions_ready,
+                &s.observations,
+                &s.observations_ready,
+                action_words(shape.envs, shape.act_dim),
+            )
         } else {
-            (&s.observations, &s.observations_ready, &s.actions, &s.actions_ready, observation_words(shape.envs, shape.obs_dim))
+            (
+                &s.observations,
+                &s.observations_ready,
+                &s.actions,
+                &s.actions_ready,
+                observation_words(shape.envs, shape.obs_dim),
+            )
         };
         let subscriber = in_data.subscriber_builder().create().map_err(|e| RuntimeError::transport("subscriber", e))?;
         let listener = in_event.listener_builder().create().map_err(|e| RuntimeError::transport("listener", e))?;
-        let publisher = out_data.publisher_builder().initial_max_slice_len(words).allocation_strategy(AllocationStrategy::Static).create().map_err(|e| RuntimeError::transport("publisher", e))?;
+        let publisher = out_data
+            .publisher_builder()
+            .initial_max_slice_len(words)
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| RuntimeError::transport("publisher", e))?;
         let notifier = out_event.notifier_builder().create().map_err(|e| RuntimeError::transport("notifier", e))?;
-        Ok(Port { outbox: Outbox { publisher, notifier, words }, inbox: Inbox { subscriber, listener, spin }, _services: s, worker, generation, shape })
+        Ok(Port {
+            outbox: Outbox { publisher, notifier, words },
+            inbox: Inbox { subscriber, listener, spin },
+            _services: s,
+            worker,
+            generation,
+            shape,
+        })
     }
 
     /// A message of `kind` with sequence number `seq`, to fill in place (the learner sends

@@ -48,7 +48,8 @@ impl WorkerArgs {
     /// Takes the runtime's arguments out of `args`; returns them and the rest.
     pub fn take(args: &[String]) -> Result<(WorkerArgs, Vec<String>), RuntimeError> {
         let mut rest = Vec::new();
-        let (mut run, mut worker, mut generation, mut envs, mut learner, mut spin) = (None, None, None, None, None, None);
+        let (mut run, mut worker, mut generation, mut envs, mut learner, mut spin) =
+            (None, None, None, None, None, None);
         let mut it = args.iter();
         while let Some(a) = it.next() {
             let slot = match a.as_str() {
@@ -100,7 +101,11 @@ const CHECK_EVERY: Duration = Duration::from_millis(100);
 /// (`None` for the hello, when every env is idle) and writes statuses and observations in
 /// place. A message of the wrong shape, worker, generation or sequence number ends the worker
 /// with an error naming the field.
-pub fn serve(args: &WorkerArgs, shape: Shape, mut step: impl FnMut(Option<&Actions>, &mut ObservationsMut)) -> Result<ServeEnd, RuntimeError> {
+pub fn serve(
+    args: &WorkerArgs,
+    shape: Shape,
+    mut step: impl FnMut(Option<&Actions>, &mut ObservationsMut),
+) -> Result<ServeEnd, RuntimeError> {
     install_termination_handler();
     if args.learner_pid != 0 {
         // SAFETY: plain syscall; repeats the spawn's setting for a worker started by hand.
@@ -112,7 +117,8 @@ pub fn serve(args: &WorkerArgs, shape: Shape, mut step: impl FnMut(Option<&Actio
     }
     let node = node(&args.run, &format!("worker{}", args.worker))?;
     let end = {
-        let port = Port::worker(&node, &args.run, args.worker, args.generation, shape, Duration::from_micros(args.spin_us))?;
+        let port =
+            Port::worker(&node, &args.run, args.worker, args.generation, shape, Duration::from_micros(args.spin_us))?;
         let mut hello = port.loan(message::HELLO, 0)?;
         step(None, &mut ObservationsMut::view(hello.words(), shape.envs, shape.obs_dim)?);
         port.send(hello)?;
@@ -125,8 +131,12 @@ pub fn serve(args: &WorkerArgs, shape: Shape, mut step: impl FnMut(Option<&Actio
                 break ServeEnd::LearnerGone;
             }
             let Some(msg) = port.wait(CHECK_EVERY)? else { continue };
-            msg.header().check(&shape.header(message::ACTIONS, args.worker, args.generation, seq)).map_err(|e| RuntimeError::Protocol(format!("worker {} received a bad action message: {e}", args.worker)))?;
-            let actions = Actions::view(msg.words(), shape.envs, shape.act_dim).map_err(|e| RuntimeError::Protocol(format!("worker {} received a bad action message: {e}", args.worker)))?;
+            msg.header().check(&shape.header(message::ACTIONS, args.worker, args.generation, seq)).map_err(|e| {
+                RuntimeError::Protocol(format!("worker {} received a bad action message: {e}", args.worker))
+            })?;
+            let actions = Actions::view(msg.words(), shape.envs, shape.act_dim).map_err(|e| {
+                RuntimeError::Protocol(format!("worker {} received a bad action message: {e}", args.worker))
+            })?;
             let mut out = port.loan(message::OBSERVATIONS, seq)?;
             step(Some(&actions), &mut ObservationsMut::view(out.words(), shape.envs, shape.obs_dim)?);
             drop(msg);

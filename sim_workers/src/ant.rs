@@ -123,8 +123,7 @@ const LEGS: [Leg; 4] = [
 const HIP_RANGE: [f32; 2] = [-30.0, 30.0];
 
 /// Hinge names in qpos order.
-pub const HINGE_NAMES: [&str; 8] =
-    ["hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3", "hip_4", "ankle_4"];
+pub const HINGE_NAMES: [&str; 8] = ["hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3", "hip_4", "ankle_4"];
 
 /// Actuator k drives hinge `ACTUATOR_HINGE[k]` (qpos order). MuJoCo's actuator order is
 /// `[hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3]`.
@@ -241,16 +240,10 @@ impl Ant {
         let q = &state.qpos;
         let root_rot = Rotation::from_xyzw(q[4], q[5], q[6], q[3]).normalize();
         let root_pos = Vector::new(q[0], q[1], q[2]);
-        let torso = world.insert_body(
-            RigidBodyBuilder::dynamic()
-                .pose(Pose::from_parts(root_pos, root_rot))
-                .can_sleep(false),
-        );
+        let torso =
+            world.insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(root_pos, root_rot)).can_sleep(false));
         world.insert_collider(
-            ColliderBuilder::ball(TORSO_RADIUS)
-                .density(DENSITY)
-                .friction(FRICTION)
-                .collision_groups(ant_groups()),
+            ColliderBuilder::ball(TORSO_RADIUS).density(DENSITY).friction(FRICTION).collision_groups(ant_groups()),
             Some(torso),
         );
 
@@ -264,18 +257,12 @@ impl Ant {
             // Thigh, at the stub's end; shin at the thigh's end. Placed at rest; forward
             // kinematics puts them where the state says below.
             let thigh_pos = root_pos + root_rot * (0.2 * d);
-            let thigh = world.insert_body(
-                RigidBodyBuilder::dynamic()
-                    .pose(Pose::from_parts(thigh_pos, root_rot))
-                    .can_sleep(false),
-            );
+            let thigh = world
+                .insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(thigh_pos, root_rot)).can_sleep(false));
             world.insert_collider(limb(Vector::ZERO, 0.2 * d), Some(thigh));
             let shin_pos = thigh_pos + root_rot * (0.2 * d);
-            let shin = world.insert_body(
-                RigidBodyBuilder::dynamic()
-                    .pose(Pose::from_parts(shin_pos, root_rot))
-                    .can_sleep(false),
-            );
+            let shin = world
+                .insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(shin_pos, root_rot)).can_sleep(false));
             world.insert_collider(limb(Vector::ZERO, 0.4 * d), Some(shin));
 
             let hip_k = 2 * l;
@@ -387,8 +374,6 @@ impl Ant {
             bodies[child].set_angvel(pw + w_rel, false);
         }
     }
-
-
 
     /// Applies `action` (8 values in [-1, 1], MuJoCo actuator order; the caller has checked
     /// they are finite and clipped them) for one env step of `frame_skip` physics steps.

@@ -62,12 +62,19 @@ impl EnvBatch {
     }
 
     /// Steps every env with its row of `actions`; idle envs do not move.
-    pub fn step(&mut self, actions: &[f32], obs: &mut [f32], statuses: &mut [EnvStatus]) -> Result<(), BufferSizeError> {
+    pub fn step(
+        &mut self,
+        actions: &[f32],
+        obs: &mut [f32],
+        statuses: &mut [EnvStatus],
+    ) -> Result<(), BufferSizeError> {
         let (a, d) = (self.spec.act_dim(), self.spec.obs_dim());
         self.check("action", actions.len(), a)?;
         self.check("observation", obs.len(), d)?;
         self.check("status", statuses.len(), 1)?;
-        for (((env, act), o), s) in self.envs.iter_mut().zip(actions.chunks_exact(a)).zip(obs.chunks_exact_mut(d)).zip(statuses.iter_mut()) {
+        for (((env, act), o), s) in
+            self.envs.iter_mut().zip(actions.chunks_exact(a)).zip(obs.chunks_exact_mut(d)).zip(statuses.iter_mut())
+        {
             *s = env.step(act, o);
         }
         Ok(())

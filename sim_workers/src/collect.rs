@@ -90,12 +90,26 @@ struct EpisodeData {
 /// Checks that `style` can run on `maze`.
 pub fn check_style(style: Style, maze: &Maze) -> Result<(), String> {
     match style {
-        Style::Play if maze.goal_cells().is_empty() => Err(format!("maze `{}` has no goal cells 'g', which the play style draws goals from", maze.name())),
-        Style::Navigate if maze.vertex_cells().len() < 2 => Err(format!("maze `{}` has fewer than 2 vertex cells for navigate goals", maze.name())),
-        Style::Stitch if !maze.free_cells().iter().any(|&c| maze.distances_from(c).iter().any(|d| *d == Some(STITCH_DISTANCE))) => {
-            Err(format!("maze `{}` has no two cells {STITCH_DISTANCE} BFS steps apart, which stitch needs", maze.name()))
+        Style::Play if maze.goal_cells().is_empty() => {
+            Err(format!("maze `{}` has no goal cells 'g', which the play style draws goals from", maze.name()))
         }
-        Style::Diverse if maze.free_cells().len() < 2 => Err(format!("maze `{}` needs at least 2 free cells", maze.name())),
+        Style::Navigate if maze.vertex_cells().len() < 2 => {
+            Err(format!("maze `{}` has fewer than 2 vertex cells for navigate goals", maze.name()))
+        }
+        Style::Stitch
+            if !maze
+                .free_cells()
+                .iter()
+                .any(|&c| maze.distances_from(c).iter().any(|d| *d == Some(STITCH_DISTANCE))) =>
+        {
+            Err(format!(
+                "maze `{}` has no two cells {STITCH_DISTANCE} BFS steps apart, which stitch needs",
+                maze.name()
+            ))
+        }
+        Style::Diverse if maze.free_cells().len() < 2 => {
+            Err(format!("maze `{}` needs at least 2 free cells", maze.name()))
+        }
         _ => Ok(()),
     }
 }
@@ -113,7 +127,8 @@ fn goal_cell(style: Style, maze: &Maze, from: Cell, rng: &mut Rng) -> Option<Cel
         Style::Navigate => pick(maze.vertex_cells(), rng),
         Style::Stitch => {
             let d = maze.distances_from(from);
-            let at4: Vec<Cell> = maze.free_cells().into_iter().filter(|c| d[c.0 * maze.cols() + c.1] == Some(STITCH_DISTANCE)).collect();
+            let at4: Vec<Cell> =
+                maze.free_cells().into_iter().filter(|c| d[c.0 * maze.cols() + c.1] == Some(STITCH_DISTANCE)).collect();
             (!at4.is_empty()).then(|| at4[rng.below(at4.len())])
         }
     }
@@ -171,7 +186,12 @@ fn collect_episode(spec: &Arc<EnvSpec>, cfg: &CollectConfig, index: usize) -> Ep
 
 /// Collects `cfg.episodes` episodes on `jobs` threads. `on_episode(done, total)` is called
 /// after each episode (from worker threads).
-pub fn collect(spec: &EnvSpec, cfg: &CollectConfig, jobs: usize, on_episode: &(dyn Fn(usize, usize) + Sync)) -> Result<Dataset, String> {
+pub fn collect(
+    spec: &EnvSpec,
+    cfg: &CollectConfig,
+    jobs: usize,
+    on_episode: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Dataset, String> {
     check_style(cfg.style, &spec.maze)?;
     if cfg.episodes == 0 || cfg.steps == 0 {
         return Err("episodes and steps must be at least 1".into());

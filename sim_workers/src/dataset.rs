@@ -121,7 +121,10 @@ impl Dataset {
                 }
             }
             if let Some(bad) = v.iter().position(|x| !x.is_finite()) {
-                return Err(key_err(key, format!("{} at row {}, column {}", v[bad], bad / a.shape[1].max(1), bad % a.shape[1].max(1))));
+                return Err(key_err(
+                    key,
+                    format!("{} at row {}, column {}", v[bad], bad / a.shape[1].max(1), bad % a.shape[1].max(1)),
+                ));
             }
             Ok(Some((a.shape[0], a.shape[1], v.clone())))
         };
@@ -157,13 +160,19 @@ impl Dataset {
             }
         }
         if qpos.is_some() != qvel.is_some() {
-            return Err(key_err(if qpos.is_some() { "qvel" } else { "qpos" }, "missing (qpos and qvel come together)".into()));
+            return Err(key_err(
+                if qpos.is_some() { "qvel" } else { "qpos" },
+                "missing (qpos and qvel come together)".into(),
+            ));
         }
         if n == 0 {
             return Err(key_err("observations", "no rows".into()));
         }
         if terminals[n - 1] != 1.0 {
-            return Err(key_err("terminals", format!("the last row ({}) is not terminal: the last episode is cut short", n - 1)));
+            return Err(key_err(
+                "terminals",
+                format!("the last row ({}) is not terminal: the last episode is cut short", n - 1),
+            ));
         }
         let metadata = match get("metadata") {
             None => serde_json::Value::Null,
@@ -171,7 +180,12 @@ impl Dataset {
                 NpyData::Str { values, .. } if values.len() == 1 => {
                     serde_json::from_str(&values[0]).map_err(|e| key_err("metadata", format!("not JSON: {e}")))?
                 }
-                other => return Err(key_err("metadata", format!("expected one unicode string, found {} of shape {:?}", other.dtype(), a.shape))),
+                other => {
+                    return Err(key_err(
+                        "metadata",
+                        format!("expected one unicode string, found {} of shape {:?}", other.dtype(), a.shape),
+                    ))
+                }
             },
         };
         Ok(Dataset {

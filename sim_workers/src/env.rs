@@ -71,7 +71,8 @@ impl EnvSpec {
             ("custom", Some(path)) => Maze::from_file(path).map_err(|e| e.to_string())?,
             ("custom", None) => return Err(format!("`{env}` needs --maze-file PATH")),
             (_, Some(_)) => return Err(format!("--maze-file goes with {}-custom, not `{env}`", embodiment.prefix())),
-            (name, None) => Maze::named(name).ok_or_else(|| format!("unknown maze `{name}` in `{env}`: built-in mazes are {}", builtin_names()))?,
+            (name, None) => Maze::named(name)
+                .ok_or_else(|| format!("unknown maze `{name}` in `{env}`: built-in mazes are {}", builtin_names()))?,
         };
         Ok(EnvSpec::new(embodiment, maze, AntConfig::new(physics.unwrap_or(Physics::D4rl))))
     }
@@ -79,7 +80,15 @@ impl EnvSpec {
     /// A spec for `maze` with the maze's episode limit.
     pub fn new(embodiment: Embodiment, maze: Maze, ant: AntConfig) -> EnvSpec {
         let name = format!("{}-{}", embodiment.prefix(), if maze.builtin().is_some() { maze.name() } else { "custom" });
-        EnvSpec { name, embodiment, episode_limit: maze.episode_limit(), maze: Arc::new(maze), ant, success_radius: SUCCESS_RADIUS, end_on_success: true }
+        EnvSpec {
+            name,
+            embodiment,
+            episode_limit: maze.episode_limit(),
+            maze: Arc::new(maze),
+            ant,
+            success_radius: SUCCESS_RADIUS,
+            end_on_success: true,
+        }
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -142,7 +151,9 @@ impl Env {
         let cell = spec.maze.start_cell().unwrap_or(spec.maze.free_cells()[0]);
         let [x, y] = Maze::cell_center(cell);
         let body = match spec.embodiment {
-            Embodiment::Ant => Body::Ant(Box::new(Ant::new(&spec.maze, &spec.ant, &AntState::rest(x as f32, y as f32)))),
+            Embodiment::Ant => {
+                Body::Ant(Box::new(Ant::new(&spec.maze, &spec.ant, &AntState::rest(x as f32, y as f32))))
+            }
             Embodiment::Point => Body::Point(PointMass::at(x, y)),
         };
         Env { spec, body, task: None, rng: Rng::new(0), status: EnvStatus::default() }
@@ -190,7 +201,11 @@ impl Env {
     fn rebuild_body(&mut self) {
         let [x, y] = self.task.as_ref().map(|t| t.start).unwrap_or([0.0, 0.0]);
         self.body = match self.spec.embodiment {
-            Embodiment::Ant => Body::Ant(Box::new(Ant::new(&self.spec.maze, &self.spec.ant, &AntState::d4rl_reset(x as f32, y as f32, &mut self.rng)))),
+            Embodiment::Ant => Body::Ant(Box::new(Ant::new(
+                &self.spec.maze,
+                &self.spec.ant,
+                &AntState::d4rl_reset(x as f32, y as f32, &mut self.rng),
+            ))),
             Embodiment::Point => Body::Point(PointMass::reset(&self.spec.maze, x, y, &mut self.rng)),
         };
     }
@@ -201,7 +216,13 @@ impl Env {
         self.rng = Rng::new(task.seed);
         self.task = Some(task);
         self.rebuild_body();
-        self.status = EnvStatus { task_id: task.id, steps: 0, flags: status::ACTIVE, goal_distance: self.goal_distance() as f32, _pad: 0 };
+        self.status = EnvStatus {
+            task_id: task.id,
+            steps: 0,
+            flags: status::ACTIVE,
+            goal_distance: self.goal_distance() as f32,
+            _pad: 0,
+        };
         self.observe(obs);
     }
 

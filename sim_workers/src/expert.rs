@@ -164,7 +164,9 @@ impl AntTrot {
             let tangent = [-phi.sin(), phi.cos()];
             let theta = 2.0 * PI * p.frequency * t + if leg % 2 == 1 { PI } else { 0.0 };
             let hip_lim = 30f64.to_radians();
-            let hip = (p.hip_amplitude.to_radians() * (ub[0] * tangent[0] + ub[1] * tangent[1])).clamp(-hip_lim, hip_lim) * theta.cos();
+            let hip = (p.hip_amplitude.to_radians() * (ub[0] * tangent[0] + ub[1] * tangent[1]))
+                .clamp(-hip_lim, hip_lim)
+                * theta.cos();
             let swing = (-theta.sin()).max(0.0);
             let ankle = (p.stance + (p.swing - p.stance) * swing).to_radians();
             let sign = if hinge_range(2 * leg + 1)[0] > 0.0 { 1.0 } else { -1.0 };

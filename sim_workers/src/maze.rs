@@ -111,7 +111,13 @@ pub const BUILTIN_MAZES: &[BuiltinMaze] = &[
         name: "giant",
         text: include_str!("../mazes/giant.txt"),
         d4rl_goal: None,
-        ogbench_tasks: &[((1, 1), (10, 14)), ((1, 14), (10, 1)), ((8, 14), (1, 1)), ((8, 3), (5, 12)), ((5, 9), (3, 8))],
+        ogbench_tasks: &[
+            ((1, 1), (10, 14)),
+            ((1, 14), (10, 1)),
+            ((8, 14), (1, 1)),
+            ((8, 3), (5, 12)),
+            ((5, 9), (3, 8)),
+        ],
         episode_limit: 3100,
         origin: "OGBench antmaze-giant",
     },
@@ -151,8 +157,7 @@ impl Maze {
     pub fn parse(name: &str, text: &str) -> Result<Maze, MazeError> {
         let name_s = name.to_string();
         // Keep 1-based line numbers; drop leading and trailing blank lines only.
-        let lines: Vec<(usize, &str)> =
-            text.lines().enumerate().map(|(k, l)| (k + 1, l.trim_end())).collect();
+        let lines: Vec<(usize, &str)> = text.lines().enumerate().map(|(k, l)| (k + 1, l.trim_end())).collect();
         let first = lines.iter().position(|(_, l)| !l.is_empty());
         let last = lines.iter().rposition(|(_, l)| !l.is_empty());
         let (first, last) = match (first, last) {
@@ -180,7 +185,13 @@ impl Maze {
                     '.' => walls.push(false),
                     'r' => {
                         if let Some((_, other_line, other_column)) = start {
-                            return Err(MazeError::MultipleStarts { name: name_s, line: other_line, column: other_column, other_line: line, other_column: column });
+                            return Err(MazeError::MultipleStarts {
+                                name: name_s,
+                                line: other_line,
+                                column: other_column,
+                                other_line: line,
+                                other_column: column,
+                            });
                         }
                         start = Some(((i, j), line, column));
                         walls.push(false);
@@ -218,17 +229,16 @@ impl Maze {
 
     /// Reads and validates a maze file.
     pub fn from_file(path: &Path) -> Result<Maze, MazeError> {
-        let text = std::fs::read_to_string(path).map_err(|e| MazeError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| MazeError::Io { path: path.display().to_string(), message: e.to_string() })?;
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "custom".into());
         Maze::parse(&name, &text)
     }
 
     /// A built-in maze by name.
     pub fn named(name: &str) -> Option<Maze> {
-        builtin_info(name).map(|b| Maze { builtin: Some(b), ..Maze::parse(b.name, b.text).expect("built-in maze is valid") })
+        builtin_info(name)
+            .map(|b| Maze { builtin: Some(b), ..Maze::parse(b.name, b.text).expect("built-in maze is valid") })
     }
 
     /// The benchmark facts of a built-in maze; `None` for a user's map.
@@ -249,7 +259,9 @@ impl Maze {
     pub fn d4rl_cells(&self) -> Result<(Cell, Cell), String> {
         let start = self.start.ok_or_else(|| format!("maze `{}` has no start cell 'r', so no D4RL task", self.name))?;
         if let Some(b) = self.builtin {
-            return b.d4rl_goal.map(|g| (start, g)).ok_or_else(|| format!("maze `{}` has no D4RL task ({}); use the OGBench tasks or random pairs", self.name, b.origin));
+            return b.d4rl_goal.map(|g| (start, g)).ok_or_else(|| {
+                format!("maze `{}` has no D4RL task ({}); use the OGBench tasks or random pairs", self.name, b.origin)
+            });
         }
         let dist = self.distances_from(start);
         self.goals
@@ -289,10 +301,7 @@ impl Maze {
 
     /// Free cells in row-major order.
     pub fn free_cells(&self) -> Vec<Cell> {
-        (0..self.rows)
-            .flat_map(|i| (0..self.cols).map(move |j| (i, j)))
-            .filter(|&c| self.is_free(c))
-            .collect()
+        (0..self.rows).flat_map(|i| (0..self.cols).map(move |j| (i, j))).filter(|&c| self.is_free(c)).collect()
     }
 
     /// World (x, y) of a cell's centre.

@@ -18,7 +18,10 @@ pub enum NpyData {
     U8(Vec<u8>),
     Bool(Vec<bool>),
     /// Unicode strings of at most `width` characters (NumPy `<U{width}`).
-    Str { width: usize, values: Vec<String> },
+    Str {
+        width: usize,
+        values: Vec<String>,
+    },
 }
 
 impl NpyData {
@@ -90,7 +93,8 @@ fn shape_text(shape: &[usize]) -> String {
 /// Serialises one array in NPY format 1.0.
 pub fn npy_bytes(a: &NpyArray) -> Vec<u8> {
     assert_eq!(a.shape.iter().product::<usize>(), a.data.len(), "shape and value count differ");
-    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", a.data.dtype(), shape_text(&a.shape));
+    let mut header =
+        format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", a.data.dtype(), shape_text(&a.shape));
     // magic (6) + version (2) + header length (2) + header, padded with spaces to 64 bytes, '\n' last.
     let total = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - total % 64) % 64));
@@ -131,7 +135,10 @@ pub fn write_npz(w: &mut impl Write, arrays: &[(&str, &NpyArray)]) -> std::io::R
         let data = npy_bytes(array);
         let fname = format!("{name}.npy");
         if data.len() as u64 >= u32::MAX as u64 || offset >= u32::MAX as u64 {
-            return Err(std::io::Error::other(format!("entry {fname} too large for a zip without zip64 ({} bytes)", data.len())));
+            return Err(std::io::Error::other(format!(
+                "entry {fname} too large for a zip without zip64 ({} bytes)",
+                data.len()
+            )));
         }
         let crc = crc32fast::hash(&data);
         let mut local = Vec::with_capacity(30 + fname.len());
@@ -206,7 +213,10 @@ pub fn read_npz(bytes: &[u8]) -> Result<Vec<(String, NpyArray)>, NpzError> {
     let mut cd_offset = u32_at(bytes, eocd + 16).ok_or_else(|| corrupt("short end record"))? as u64;
     if cd_offset == u32::MAX as u64 || entries == u16::MAX as u64 {
         // zip64 end record, located by the locator just before the end record.
-        let loc = eocd.checked_sub(20).filter(|&l| u32_at(bytes, l) == Some(0x0706_4b50)).ok_or_else(|| corrupt("zip64 locator missing"))?;
+        let loc = eocd
+            .checked_sub(20)
+            .filter(|&l| u32_at(bytes, l) == Some(0x0706_4b50))
+            .ok_or_else(|| corrupt("zip64 locator missing"))?;
         let rec = u64_at(bytes, loc + 8).ok_or_else(|| corrupt("zip64 locator short"))? as usize;
         if u32_at(bytes, rec) != Some(0x0606_4b50) {
             return Err(corrupt("zip64 end record missing"));
@@ -254,17 +264,28 @@ pub fn read_npz(bytes: &[u8]) -> Result<Vec<(String, NpyArray)>, NpzError> {
         if u32_at(bytes, lh) != Some(0x0403_4b50) {
             return Err(entry_err(&name, "local header missing"));
         }
-        let data_at = lh + 30 + u16_at(bytes, lh + 26).unwrap_or(0) as usize + u16_at(bytes, lh + 28).unwrap_or(0) as usize;
-        let raw = bytes
-            .get(data_at..data_at + csize as usize)
-            .ok_or_else(|| entry_err(&name, format!("its {csize} bytes run past the end of the file ({} bytes): the file is truncated", bytes.len())))?;
+        let data_at =
+            lh + 30 + u16_at(bytes, lh + 26).unwrap_or(0) as usize + u16_at(bytes, lh + 28).unwrap_or(0) as usize;
+        let raw = bytes.get(data_at..data_at + csize as usize).ok_or_else(|| {
+            entry_err(
+                &name,
+                format!(
+                    "its {csize} bytes run past the end of the file ({} bytes): the file is truncated",
+                    bytes.len()
+                ),
+            )
+        })?;
         let data = match method {
             0 => raw.to_vec(),
-            8 => miniz_oxide::inflate::decompress_to_vec(raw).map_err(|e| entry_err(&name, format!("deflate data is corrupt: {e:?}")))?,
+            8 => miniz_oxide::inflate::decompress_to_vec(raw)
+                .map_err(|e| entry_err(&name, format!("deflate data is corrupt: {e:?}")))?,
             m => return Err(entry_err(&name, format!("unsupported zip compression method {m}"))),
         };
         if data.len() as u64 != usize_ {
-            return Err(entry_err(&name, format!("{} bytes after decompression, the directory says {usize_}", data.len())));
+            return Err(entry_err(
+                &name,
+                format!("{} bytes after decompression, the directory says {usize_}", data.len()),
+            ));
         }
         if crc32fast::hash(&data) != crc {
             return Err(entry_err(&name, "checksum mismatch: the data is corrupt"));
@@ -286,7 +307,8 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
         2 | 3 => (u32_at(b, 8).ok_or("header cut short")? as usize, 12),
         v => return Err(format!("unsupported .npy version {v}")),
     };
-    let header = std::str::from_utf8(b.get(hstart..hstart + hlen).ok_or("header cut short")?).map_err(|_| "header is not text")?;
+    let header = std::str::from_utf8(b.get(hstart..hstart + hlen).ok_or("header cut short")?)
+        .map_err(|_| "header is not text")?;
     let value_of = |key: &str| -> Result<&str, String> {
         let k = format!("'{key}':");
         let at = header.find(&k).ok_or(format!("header has no '{key}'"))? + k.len();
@@ -308,7 +330,12 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
     let n: usize = shape.iter().product();
     let body = &b[hstart + hlen..];
     let need = |size: usize| -> Result<&[u8], String> {
-        body.get(..n * size).ok_or(format!("{} bytes of data, shape {} of {descr} needs {}", body.len(), shape_text(&shape), n * size))
+        body.get(..n * size).ok_or(format!(
+            "{} bytes of data, shape {} of {descr} needs {}",
+            body.len(),
+            shape_text(&shape),
+            n * size
+        ))
     };
     let data = match descr {
         "<f4" => NpyData::F32(need(4)?.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()),
@@ -322,7 +349,13 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
             let raw = need(4 * width)?;
             let values = raw
                 .chunks_exact(4 * width.max(1))
-                .map(|s| s.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap())).take_while(|&c| c != 0).filter_map(char::from_u32).collect())
+                .map(|s| {
+                    s.chunks_exact(4)
+                        .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
+                        .take_while(|&c| c != 0)
+                        .filter_map(char::from_u32)
+                        .collect()
+                })
                 .collect();
             NpyData::Str { width, values }
         }

@@ -46,7 +46,10 @@ impl PointMass {
     /// The reset at (x, y) with the ant's D4RL-style noise; the position is then pushed out
     /// of any wall it overlaps.
     pub fn reset(maze: &Maze, x: f64, y: f64, rng: &mut Rng) -> PointMass {
-        let mut p = PointMass::at(x + rng.uniform(-RESET_POS_NOISE, RESET_POS_NOISE), y + rng.uniform(-RESET_POS_NOISE, RESET_POS_NOISE));
+        let mut p = PointMass::at(
+            x + rng.uniform(-RESET_POS_NOISE, RESET_POS_NOISE),
+            y + rng.uniform(-RESET_POS_NOISE, RESET_POS_NOISE),
+        );
         p.vel = [RESET_VEL_NOISE * rng.normal(), RESET_VEL_NOISE * rng.normal()];
         p.resolve_walls(maze);
         p
@@ -85,10 +88,7 @@ impl PointMass {
                     }
                     let c = Maze::cell_center((i, j));
                     let h = CELL_SIZE / 2.0;
-                    let closest = [
-                        self.pos[0].clamp(c[0] - h, c[0] + h),
-                        self.pos[1].clamp(c[1] - h, c[1] + h),
-                    ];
+                    let closest = [self.pos[0].clamp(c[0] - h, c[0] + h), self.pos[1].clamp(c[1] - h, c[1] + h)];
                     let d = [self.pos[0] - closest[0], self.pos[1] - closest[1]];
                     let dist = (d[0] * d[0] + d[1] * d[1]).sqrt();
                     if dist >= RADIUS {

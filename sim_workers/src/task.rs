@@ -57,11 +57,12 @@ pub fn sample_tasks(maze: &Maze, set: TaskSet, seed: u64) -> Result<Vec<Task>, S
                 .collect())
         }
         TaskSet::Ogbench { episodes } => {
-            let tasks = maze
-                .builtin()
-                .map(|b| b.ogbench_tasks)
-                .filter(|t| !t.is_empty())
-                .ok_or_else(|| format!("maze `{}` has no OGBench evaluation tasks (OGBench defines them for medium, large and giant)", maze.name()))?;
+            let tasks = maze.builtin().map(|b| b.ogbench_tasks).filter(|t| !t.is_empty()).ok_or_else(|| {
+                format!(
+                    "maze `{}` has no OGBench evaluation tasks (OGBench defines them for medium, large and giant)",
+                    maze.name()
+                )
+            })?;
             let mut out = Vec::with_capacity(tasks.len() * episodes);
             for (t, &(s, g)) in tasks.iter().enumerate() {
                 for e in 0..episodes {

@@ -87,7 +87,8 @@ pub fn main_with_args(args: &[String]) -> i32 {
         let spec = Arc::new(parse_env(&rest)?);
         let shape = Shape { envs: wargs.envs, obs_dim: spec.obs_dim(), act_dim: spec.act_dim() };
         let mut envs: Vec<Env> = (0..wargs.envs).map(|_| Env::new(spec.clone())).collect();
-        serve(&wargs, shape, |msg, out| apply(&mut envs, msg, out, shape.obs_dim, shape.act_dim)).map_err(|e| e.to_string())
+        serve(&wargs, shape, |msg, out| apply(&mut envs, msg, out, shape.obs_dim, shape.act_dim))
+            .map_err(|e| e.to_string())
     };
     match run() {
         Ok(_) => 0,

@@ -13,7 +13,8 @@ fn bad_command_lines_are_named() {
     let (code, err) = worker(&["--env", "pointmaze-medium"]);
     assert_eq!(code, Some(2));
     assert!(err.contains("missing --run"), "{err}");
-    let runtime = ["--run", "abc", "--worker", "0", "--generation", "1", "--envs", "2", "--learner-pid", "0", "--spin-us", "0"];
+    let runtime =
+        ["--run", "abc", "--worker", "0", "--generation", "1", "--envs", "2", "--learner-pid", "0", "--spin-us", "0"];
     let (code, err) = worker(&[&runtime[..], &["--env", "pointmaze-nowhere"]].concat());
     assert_eq!(code, Some(2));
     assert!(err.contains("unknown maze `nowhere`"), "{err}");

@@ -10,7 +10,10 @@ use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::time::{Duration, Instant};
 
-use ipc_schemas::{action_words, command, message, observation_words, status, Actions, ActionsMut, EnvStatus, Observations, ObservationsMut, StepHeader};
+use ipc_schemas::{
+    action_words, command, message, observation_words, status, Actions, ActionsMut, EnvStatus, Observations,
+    ObservationsMut, StepHeader,
+};
 use runtime::process::WorkerProcess;
 use runtime::transport::{node, Port};
 use runtime::{RunId, Shape, WorkerArgs, WorkerCommand};
@@ -49,7 +52,14 @@ fn stats(mut us: Vec<f64>, envs: usize) -> RoundTrips {
     let mean = us.iter().sum::<f64>() / us.len() as f64;
     us.sort_by(f64::total_cmp);
     let q = |p: f64| us[((us.len() as f64 * p) as usize).min(us.len() - 1)];
-    RoundTrips { round_trips: us.len(), p50_us: q(0.5), p99_us: q(0.99), p999_us: q(0.999), mean_us: mean, per_env_step_us: mean / envs as f64 }
+    RoundTrips {
+        round_trips: us.len(),
+        p50_us: q(0.5),
+        p99_us: q(0.99),
+        p999_us: q(0.999),
+        mean_us: mean,
+        per_env_step_us: mean / envs as f64,
+    }
 }
 
 /// The trivial env step of the echo worker.
@@ -95,8 +105,16 @@ pub fn iceoryx2_round_trips(envs: usize, warmup: usize, n: usize, spin: Duration
     let run = RunId::new();
     let node = node(&run, "bench").map_err(|e| e.to_string())?;
     let port = Port::learner(&node, &run, 0, 1, shape, spin).map_err(|e| e.to_string())?;
-    let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs, learner_pid: std::process::id(), spin_us: spin.as_micros() as u64 };
-    let mut worker = WorkerProcess::spawn(&echo_command("iceoryx2", &[])?, &args.to_args()).map_err(|e| e.to_string())?;
+    let args = WorkerArgs {
+        run: run.clone(),
+        worker: 0,
+        generation: 1,
+        envs,
+        learner_pid: std::process::id(),
+        spin_us: spin.as_micros() as u64,
+    };
+    let mut worker =
+        WorkerProcess::spawn(&echo_command("iceoryx2", &[])?, &args.to_args()).map_err(|e| e.to_string())?;
     let timeout = Duration::from_secs(10);
     let hello = port.wait(timeout).map_err(|e| e.to_string())?.ok_or("the echo worker did not say hello")?;
     hello.header().check(&shape.header(message::HELLO, 0, 1, 0)).map_err(|e| e.to_string())?;
@@ -141,7 +159,8 @@ fn header_to_words(h: &StepHeader, words: &mut [u64]) {
 fn header_of_words(words: &[u64]) -> StepHeader {
     let mut h = StepHeader::default();
     // SAFETY: as above; every bit pattern is a valid StepHeader.
-    let bytes: &mut [u8] = unsafe { std::slice::from_raw_parts_mut(&mut h as *mut StepHeader as *mut u8, HEADER_WORDS * 8) };
+    let bytes: &mut [u8] =
+        unsafe { std::slice::from_raw_parts_mut(&mut h as *mut StepHeader as *mut u8, HEADER_WORDS * 8) };
     for (b, w) in bytes.chunks_exact_mut(8).zip(words) {
         b.copy_from_slice(&w.to_ne_bytes());
     }
@@ -164,9 +183,11 @@ pub fn unix_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTri
     let path = std::env::temp_dir().join(format!("qphil-bench-ipc-{}-{envs}.sock", std::process::id()));
     let _ = std::fs::remove_file(&path);
     let listener = UnixListener::bind(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let args = WorkerArgs { run: RunId::new(), worker: 0, generation: 1, envs, learner_pid: std::process::id(), spin_us: 0 };
+    let args =
+        WorkerArgs { run: RunId::new(), worker: 0, generation: 1, envs, learner_pid: std::process::id(), spin_us: 0 };
     let socket = path.display().to_string();
-    let mut worker = WorkerProcess::spawn(&echo_command("unix", &["--socket", &socket])?, &args.to_args()).map_err(|e| e.to_string())?;
+    let mut worker = WorkerProcess::spawn(&echo_command("unix", &["--socket", &socket])?, &args.to_args())
+        .map_err(|e| e.to_string())?;
     let (mut stream, _) = listener.accept().map_err(|e| e.to_string())?;
     let _ = std::fs::remove_file(&path);
     let mut send = vec![0u64; HEADER_WORDS + action_words(envs, ACT_DIM)];
@@ -182,7 +203,11 @@ pub fn unix_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTri
         stream.write_all(as_bytes(&send)).map_err(|e| e.to_string())?;
         stream.read_exact(as_bytes_mut(&mut recv)).map_err(|e| e.to_string())?;
         header_of_words(&recv).check(&shape.header(message::OBSERVATIONS, 0, 1, seq)).map_err(|e| e.to_string())?;
-        read_observations(&Observations::view(&recv[HEADER_WORDS..], envs, OBS_DIM).map_err(|e| e.to_string())?, k, shape)?;
+        read_observations(
+            &Observations::view(&recv[HEADER_WORDS..], envs, OBS_DIM).map_err(|e| e.to_string())?,
+            k,
+            shape,
+        )?;
         if k >= warmup {
             us.push(t0.elapsed().as_secs_f64() * 1e6);
         }
@@ -214,23 +239,38 @@ pub fn echo_worker(args: &[String]) -> i32 {
         let shape = Shape { envs: wargs.envs, obs_dim: OBS_DIM, act_dim: ACT_DIM };
         let flag = |name: &str| rest.iter().position(|a| a == name).and_then(|i| rest.get(i + 1)).cloned();
         match flag("--transport").as_deref() {
-            Some("iceoryx2") => runtime::serve(&wargs, shape, |msg, out| echo_step(msg, out, shape)).map(|_| ()).map_err(|e| e.to_string()),
+            Some("iceoryx2") => runtime::serve(&wargs, shape, |msg, out| echo_step(msg, out, shape))
+                .map(|_| ())
+                .map_err(|e| e.to_string()),
             Some("unix") => {
                 let path = flag("--socket").ok_or("--transport unix needs --socket PATH")?;
                 let mut stream = UnixStream::connect(&path).map_err(|e| format!("{path}: {e}"))?;
                 let mut recv = vec![0u64; HEADER_WORDS + action_words(shape.envs, ACT_DIM)];
                 let mut send = vec![0u64; HEADER_WORDS + observation_words(shape.envs, OBS_DIM)];
                 header_to_words(&shape.header(message::HELLO, 0, 1, 0), &mut send[..HEADER_WORDS]);
-                echo_step(None, &mut ObservationsMut::view(&mut send[HEADER_WORDS..], shape.envs, OBS_DIM).map_err(|e| e.to_string())?, shape);
+                echo_step(
+                    None,
+                    &mut ObservationsMut::view(&mut send[HEADER_WORDS..], shape.envs, OBS_DIM)
+                        .map_err(|e| e.to_string())?,
+                    shape,
+                );
                 stream.write_all(as_bytes(&send)).map_err(|e| e.to_string())?;
                 for seq in 1u64.. {
                     if stream.read_exact(as_bytes_mut(&mut recv)).is_err() {
                         return Ok(()); // the learner closed the socket
                     }
-                    header_of_words(&recv).check(&shape.header(message::ACTIONS, 0, 1, seq)).map_err(|e| e.to_string())?;
-                    let actions = Actions::view(&recv[HEADER_WORDS..], shape.envs, ACT_DIM).map_err(|e| e.to_string())?;
+                    header_of_words(&recv)
+                        .check(&shape.header(message::ACTIONS, 0, 1, seq))
+                        .map_err(|e| e.to_string())?;
+                    let actions =
+                        Actions::view(&recv[HEADER_WORDS..], shape.envs, ACT_DIM).map_err(|e| e.to_string())?;
                     header_to_words(&shape.header(message::OBSERVATIONS, 0, 1, seq), &mut send[..HEADER_WORDS]);
-                    echo_step(Some(&actions), &mut ObservationsMut::view(&mut send[HEADER_WORDS..], shape.envs, OBS_DIM).map_err(|e| e.to_string())?, shape);
+                    echo_step(
+                        Some(&actions),
+                        &mut ObservationsMut::view(&mut send[HEADER_WORDS..], shape.envs, OBS_DIM)
+                            .map_err(|e| e.to_string())?,
+                        shape,
+                    );
                     stream.write_all(as_bytes(&send)).map_err(|e| e.to_string())?;
                 }
                 Ok(())

@@ -70,80 +70,82 @@ pub enum BenchCommand {
 pub fn run(command: BenchCommand) -> Result<()> {
     match command {
         BenchCommand::Nn { json: as_json, large_gpt, gpt_only, threads } => {
-
-        use qphil::bench::nn;
-        learner::nn::set_threads(threads);
-        let mut r = serde_json::Map::new();
-        r.insert("threads".into(), json!(learner::nn::threads()));
-        if !gpt_only {
-            r.insert("mlp_512x3_b1024_train_ms".into(), json!(nn::mlp_train_ms(512, 1024)));
-            r.insert("mlp_256x3_b256_train_ms".into(), json!(nn::mlp_train_ms(256, 256)));
-            r.insert("mlp_512x3_b1_infer_us".into(), json!(nn::mlp_infer_us(1)));
-            r.insert("mlp_512x3_b1_infer_bf16_us".into(), json!(nn::mlp_infer_copy_us("bf16")));
-            r.insert("mlp_512x3_b1_infer_int8_us".into(), json!(nn::mlp_infer_copy_us("int8")));
-            r.insert("mlp_512x3_b64_infer_us".into(), json!(nn::mlp_infer_us(64)));
-        }
-        r.insert("gpt_2l_d128_b64_ctx32_train_ms".into(), json!(nn::gpt_train_ms(64, 32)));
-        // (--gpt-only and --large-gpt exclude each other.)
-        if large_gpt {
-            r.insert("gpt_2l_d128_b256_ctx64_train_ms".into(), json!(nn::gpt_train_ms(256, 64)));
-        }
-        if as_json {
-            println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(r))?);
-        } else {
-            for (k, v) in r {
-                println!("{k:<34} {v}");
+            use qphil::bench::nn;
+            learner::nn::set_threads(threads);
+            let mut r = serde_json::Map::new();
+            r.insert("threads".into(), json!(learner::nn::threads()));
+            if !gpt_only {
+                r.insert("mlp_512x3_b1024_train_ms".into(), json!(nn::mlp_train_ms(512, 1024)));
+                r.insert("mlp_256x3_b256_train_ms".into(), json!(nn::mlp_train_ms(256, 256)));
+                r.insert("mlp_512x3_b1_infer_us".into(), json!(nn::mlp_infer_us(1)));
+                r.insert("mlp_512x3_b1_infer_bf16_us".into(), json!(nn::mlp_infer_copy_us("bf16")));
+                r.insert("mlp_512x3_b1_infer_int8_us".into(), json!(nn::mlp_infer_copy_us("int8")));
+                r.insert("mlp_512x3_b64_infer_us".into(), json!(nn::mlp_infer_us(64)));
             }
-        }
-        Ok(())
+            r.insert("gpt_2l_d128_b64_ctx32_train_ms".into(), json!(nn::gpt_train_ms(64, 32)));
+            // (--gpt-only and --large-gpt exclude each other.)
+            if large_gpt {
+                r.insert("gpt_2l_d128_b256_ctx64_train_ms".into(), json!(nn::gpt_train_ms(256, 64)));
+            }
+            if as_json {
+                println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(r))?);
+            } else {
+                for (k, v) in r {
+                    println!("{k:<34} {v}");
+                }
+            }
+            Ok(())
         }
         BenchCommand::Sim { env, envs, steps, solver_iterations, no_merge_walls, seed, json } => {
-
-        let mut spec = env.spec()?;
-        if let Some(n) = solver_iterations {
-            if n == 0 {
-                bail!("--solver-iterations must be at least 1");
+            let mut spec = env.spec()?;
+            if let Some(n) = solver_iterations {
+                if n == 0 {
+                    bail!("--solver-iterations must be at least 1");
+                }
+                spec.ant.solver_iterations = n;
             }
-            spec.ant.solver_iterations = n;
-        }
-        spec.ant.merge_walls = !no_merge_walls;
-        if envs == 0 || steps == 0 {
-            bail!("--envs and --steps must be at least 1");
-        }
-        let r = qphil::bench::sim(Arc::new(spec), envs, steps, seed).map_err(anyhow::Error::msg)?;
-        if json {
-            println!("{}", serde_json::to_string_pretty(&r)?);
-        } else {
-            println!(
+            spec.ant.merge_walls = !no_merge_walls;
+            if envs == 0 || steps == 0 {
+                bail!("--envs and --steps must be at least 1");
+            }
+            let r = qphil::bench::sim(Arc::new(spec), envs, steps, seed).map_err(anyhow::Error::msg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
                 "{} ({}, {} envs x {} steps): {:.0} env steps/s, {:.1} us per env step, {:.0} physics steps/s, {} episodes reset, {} physics errors",
                 r.env, r.physics, r.envs, r.steps_per_env, r.env_steps_per_s, r.us_per_env_step, r.physics_steps_per_s, r.episodes_reset, r.physics_errors
             );
-        }
-        Ok(())
+            }
+            Ok(())
         }
         BenchCommand::Ipc { envs, round_trips, spin_us, json: as_json } => {
-
-        if envs.contains(&0) || round_trips == 0 {
-            bail!("--envs and --round-trips must be at least 1");
-        }
-        let mut all = Vec::new();
-        for m in envs {
-            let r = qphil::bench::ipc::ipc(m, round_trips, Duration::from_micros(spin_us)).map_err(anyhow::Error::msg)?;
-            if !as_json {
-                let spin_name = format!("iceoryx2, poll {spin_us} us then block");
-                for (name, t) in [("iceoryx2, blocking", &r.iceoryx2_blocking), (spin_name.as_str(), &r.iceoryx2_spin), ("unix socket, blocking", &r.unix_socket)] {
-                    println!(
+            if envs.contains(&0) || round_trips == 0 {
+                bail!("--envs and --round-trips must be at least 1");
+            }
+            let mut all = Vec::new();
+            for m in envs {
+                let r = qphil::bench::ipc::ipc(m, round_trips, Duration::from_micros(spin_us))
+                    .map_err(anyhow::Error::msg)?;
+                if !as_json {
+                    let spin_name = format!("iceoryx2, poll {spin_us} us then block");
+                    for (name, t) in [
+                        ("iceoryx2, blocking", &r.iceoryx2_blocking),
+                        (spin_name.as_str(), &r.iceoryx2_spin),
+                        ("unix socket, blocking", &r.unix_socket),
+                    ] {
+                        println!(
                         "{m:>4} envs, {name:<32}: round trip p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, mean {:.1} us = {:.2} us per env step ({} + {} bytes)",
                         t.p50_us, t.p99_us, t.p999_us, t.mean_us, t.per_env_step_us, r.action_bytes, r.observation_bytes
                     );
+                    }
                 }
+                all.push(r);
             }
-            all.push(r);
-        }
-        if as_json {
-            println!("{}", serde_json::to_string_pretty(&all)?);
-        }
-        Ok(())
+            if as_json {
+                println!("{}", serde_json::to_string_pretty(&all)?);
+            }
+            Ok(())
         }
     }
 }

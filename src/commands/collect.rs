@@ -59,7 +59,15 @@ pub fn run(a: CollectArgs) -> Result<()> {
     let (de, ds) = style.default_size(spec.maze.name());
     let cfg = CollectConfig { style, episodes: episodes.unwrap_or(de), steps: steps.unwrap_or(ds), noise, seed };
     let jobs = jobs.unwrap_or_else(default_jobs);
-    eprintln!("{} {}: {} episodes x {} steps, noise {}, seed {}, {jobs} threads", spec.name, style.name(), cfg.episodes, cfg.steps, noise, seed);
+    eprintln!(
+        "{} {}: {} episodes x {} steps, noise {}, seed {}, {jobs} threads",
+        spec.name,
+        style.name(),
+        cfg.episodes,
+        cfg.steps,
+        noise,
+        seed
+    );
     let line = qphil::progress::ProgressLine::new();
     let data = collect(&spec, &cfg, jobs, &|done, total| {
         let rate = (done * cfg.steps) as f64 / line.elapsed().max(1e-9);
@@ -67,6 +75,13 @@ pub fn run(a: CollectArgs) -> Result<()> {
     })
     .map_err(anyhow::Error::msg)?;
     let bytes = save_dataset(&data, &out)?;
-    println!("wrote {} ({} transitions, {} episodes, {:.1} MB) in {:.0}s", out.display(), data.len(), cfg.episodes, bytes as f64 / 1e6, line.elapsed());
+    println!(
+        "wrote {} ({} transitions, {} episodes, {:.1} MB) in {:.0}s",
+        out.display(),
+        data.len(),
+        cfg.episodes,
+        bytes as f64 / 1e6,
+        line.elapsed()
+    );
     Ok(())
 }

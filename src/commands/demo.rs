@@ -6,9 +6,9 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use learner::qphil::{QphilConfig, TrainOptions};
 use qphil::eval::Execution;
 use qphil::render::Picture;
-use learner::qphil::{QphilConfig, TrainOptions};
 use serde_json::json;
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::{EnvSpec, TaskSet};
@@ -46,7 +46,13 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     pic.heat_map(&point.maze, data.positions());
     let coverage = out.join("pointmaze-medium-coverage.png");
     pic.save(&coverage)?;
-    println!("collected {} transitions ({} episodes, noise 0.2) into {}; coverage in {}", data.len(), cfg.episodes, npz.display(), coverage.display());
+    println!(
+        "collected {} transitions ({} episodes, noise 0.2) into {}; coverage in {}",
+        data.len(),
+        cfg.episodes,
+        npz.display(),
+        coverage.display()
+    );
 
     // QPHIL with its default settings.
     let agent_dir = out.join("qphil-pointmaze-medium");
@@ -62,12 +68,35 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let token_png = out.join("pointmaze-medium-tokens.png");
     pic.save(&token_png)?;
 
-    let mut summary = vec![json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string(), "tokens": token_png.display().to_string(), "train_seconds": train_s})];
+    let mut summary = vec![
+        json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string(), "tokens": token_png.display().to_string(), "train_seconds": train_s}),
+    ];
     let spec = Arc::new(point.clone());
     let set = TaskSet::Random { count: 1000 };
-    let workers = || Execution::workers(2, 16, sim_workers::worker::env_args(env, None, None), Duration::from_secs(30), runtime::rollout::default_spin(2));
-    let qphil_report = qphil::agent::evaluate_checkpoint(spec.clone(), &agent_dir, None, false, None, set, &set_name(set), seed, &workers()?, None, false)?;
-    let expert_report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &workers()?, None, false)?;
+    let workers = || {
+        Execution::workers(
+            2,
+            16,
+            sim_workers::worker::env_args(env, None, None),
+            Duration::from_secs(30),
+            runtime::rollout::default_spin(2),
+        )
+    };
+    let qphil_report = qphil::agent::evaluate_checkpoint(
+        spec.clone(),
+        &agent_dir,
+        None,
+        false,
+        None,
+        set,
+        &set_name(set),
+        seed,
+        &workers()?,
+        None,
+        false,
+    )?;
+    let expert_report =
+        qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &workers()?, None, false)?;
     for (name, report) in [("qphil", &qphil_report), ("expert", &expert_report)] {
         if !report.complete {
             bail!("interrupted");
@@ -88,7 +117,13 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let ant = "antmaze-medium";
     let spec = Arc::new(EnvSpec::parse(ant, None, None).map_err(anyhow::Error::msg)?);
     let set = TaskSet::Ogbench { episodes: 2 };
-    let execution = Execution::workers(2, 16, sim_workers::worker::env_args(ant, None, None), Duration::from_secs(30), runtime::rollout::default_spin(2))?;
+    let execution = Execution::workers(
+        2,
+        16,
+        sim_workers::worker::env_args(ant, None, None),
+        Duration::from_secs(30),
+        runtime::rollout::default_spin(2),
+    )?;
     let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &execution, None, false)?;
     if !report.complete {
         bail!("interrupted");

@@ -92,7 +92,27 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
-    let EvalArgs { policy, checkpoint, replan, constrain_plans, keep_goal_policy, env, maze_file, physics, pairs, tasks, episodes, seed, jobs, workers, envs_per_worker, worker_timeout, spin_us, resume, out } = a;
+    let EvalArgs {
+        policy,
+        checkpoint,
+        replan,
+        constrain_plans,
+        keep_goal_policy,
+        env,
+        maze_file,
+        physics,
+        pairs,
+        tasks,
+        episodes,
+        seed,
+        jobs,
+        workers,
+        envs_per_worker,
+        worker_timeout,
+        spin_us,
+        resume,
+        out,
+    } = a;
 
     let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
     let set = match (pairs, tasks) {
@@ -114,7 +134,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
         Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
     } else {
         let env_args = sim_workers::worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
-        Execution::workers(workers, envs_per_worker, env_args, Duration::from_secs_f64(worker_timeout), spin_us.map(Duration::from_micros).unwrap_or_else(|| runtime::rollout::default_spin(workers)))?
+        Execution::workers(
+            workers,
+            envs_per_worker,
+            env_args,
+            Duration::from_secs_f64(worker_timeout),
+            spin_us.map(Duration::from_micros).unwrap_or_else(|| runtime::rollout::default_spin(workers)),
+        )?
     };
     let previous = if resume {
         if !out.exists() {
@@ -129,7 +155,19 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
             eprintln!("{}: {}, QPHIL agent of {}, {}", spec.name, set_name(set), dir.display(), execution.describe());
-            qphil::agent::evaluate_checkpoint(spec, &dir, replan, constrain_plans, keep_goal_policy, set, &set_name(set), seed, &execution, previous, true)?
+            qphil::agent::evaluate_checkpoint(
+                spec,
+                &dir,
+                replan,
+                constrain_plans,
+                keep_goal_policy,
+                set,
+                &set_name(set),
+                seed,
+                &execution,
+                previous,
+                true,
+            )?
         }
         (Some(PolicyArg::Expert), None) => {
             eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());

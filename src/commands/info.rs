@@ -62,7 +62,13 @@ fn dataset_info(file: &Path, as_json: bool) -> Result<()> {
     let d = Dataset::read(file)?;
     let episodes = d.episodes();
     let lengths: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
-    let maze = d.metadata.get("maze_grid").and_then(|g| g.as_str()).map(|g| Maze::parse("dataset", g)).transpose().map_err(|e| anyhow::anyhow!("metadata maze_grid: {e}"))?;
+    let maze = d
+        .metadata
+        .get("maze_grid")
+        .and_then(|g| g.as_str())
+        .map(|g| Maze::parse("dataset", g))
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("metadata maze_grid: {e}"))?;
     let coverage = maze.as_ref().map(|m| {
         let mut counts = vec![0usize; m.rows() * m.cols()];
         for (i, j) in d.positions().filter_map(|p| m.cell_of(p)) {
@@ -94,14 +100,30 @@ fn dataset_info(file: &Path, as_json: bool) -> Result<()> {
     }
     println!("file          {}", file.display());
     println!("transitions   {}", d.len());
-    println!("episodes      {} (lengths {}-{})", episodes.len(), lengths.iter().min().unwrap_or(&0), lengths.iter().max().unwrap_or(&0));
-    println!("obs_dim       {}  act_dim {}  qpos/qvel {}", d.obs_dim, d.act_dim, if d.qpos.is_some() { "yes" } else { "no" });
+    println!(
+        "episodes      {} (lengths {}-{})",
+        episodes.len(),
+        lengths.iter().min().unwrap_or(&0),
+        lengths.iter().max().unwrap_or(&0)
+    );
+    println!(
+        "obs_dim       {}  act_dim {}  qpos/qvel {}",
+        d.obs_dim,
+        d.act_dim,
+        if d.qpos.is_some() { "yes" } else { "no" }
+    );
     println!("metadata      {}", serde_json::to_string(&without_grid(&d.metadata))?);
     if let (Some(m), Some(c)) = (&maze, &coverage) {
         println!("coverage      {} of {} free cells visited; transitions per cell in 1000s (grid rows as in the maze file, row 0 first):", visited.unwrap_or(0), m.free_cells().len());
         for i in 0..m.rows() {
             let row: Vec<String> = (0..m.cols())
-                .map(|j| if m.is_wall((i, j)) { "    #".to_string() } else { format!("{:5.1}", c[i * m.cols() + j] as f64 / 1000.0) })
+                .map(|j| {
+                    if m.is_wall((i, j)) {
+                        "    #".to_string()
+                    } else {
+                        format!("{:5.1}", c[i * m.cols() + j] as f64 / 1000.0)
+                    }
+                })
                 .collect();
             println!("  {}", row.join(""));
         }
@@ -184,8 +206,26 @@ fn env_info(spec: &EnvSpec, as_json: bool) -> Result<()> {
         return Ok(());
     }
     let keys = [
-        "env", "obs_dim", "act_dim", "maze", "rows", "cols", "maze_size_m", "free_cells", "vertex_cells", "longest_shortest_path_cells",
-        "independent_cycles", "episode_limit", "success_radius", "physics", "timestep", "frame_skip", "control_dt", "max_torque", "solver_iterations", "origin",
+        "env",
+        "obs_dim",
+        "act_dim",
+        "maze",
+        "rows",
+        "cols",
+        "maze_size_m",
+        "free_cells",
+        "vertex_cells",
+        "longest_shortest_path_cells",
+        "independent_cycles",
+        "episode_limit",
+        "success_radius",
+        "physics",
+        "timestep",
+        "frame_skip",
+        "control_dt",
+        "max_torque",
+        "solver_iterations",
+        "origin",
     ];
     for k in keys {
         let v = &info[k];

@@ -72,4 +72,3 @@ pub fn set_name(set: TaskSet) -> String {
         TaskSet::Random { count } => format!("random pairs x {count}"),
     }
 }
-

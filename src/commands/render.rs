@@ -42,7 +42,15 @@ pub fn run(a: RenderArgs) -> Result<()> {
         Some(p) => Some(load_landmarks(p)?),
         None => None,
     };
-    render(&a.env.spec()?, &a.out, &a.trajectory, a.dataset.as_deref(), a.results.as_deref(), landmarks.as_ref(), a.plans)
+    render(
+        &a.env.spec()?,
+        &a.out,
+        &a.trajectory,
+        a.dataset.as_deref(),
+        a.results.as_deref(),
+        landmarks.as_ref(),
+        a.plans,
+    )
 }
 
 /// The landmarks of a tokenizer checkpoint file, or of the one in a training folder.
@@ -52,7 +60,15 @@ pub fn load_landmarks(path: &Path) -> Result<learner::quantizer::Landmarks> {
     learner::quantizer::Landmarks::from_bytes(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))
 }
 
-fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<&Path>, results: Option<&Path>, landmarks: Option<&learner::quantizer::Landmarks>, plans: usize) -> Result<()> {
+fn render(
+    spec: &EnvSpec,
+    out: &Path,
+    trajectories: &[PathBuf],
+    dataset: Option<&Path>,
+    results: Option<&Path>,
+    landmarks: Option<&learner::quantizer::Landmarks>,
+    plans: usize,
+) -> Result<()> {
     let mut pic = Picture::of_maze(&spec.maze);
     if let Some(l) = landmarks {
         pic.tokens(&spec.maze, l);
@@ -61,7 +77,11 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<
         let d = Dataset::read(f)?;
         if let Some(grid) = d.metadata.get("maze_grid").and_then(|g| g.as_str()) {
             if grid != spec.maze.to_text() {
-                bail!("{} was collected on another maze than {} (its metadata's maze_grid differs)", f.display(), spec.name);
+                bail!(
+                    "{} was collected on another maze than {} (its metadata's maze_grid differs)",
+                    f.display(),
+                    spec.name
+                );
             }
         }
         pic.heat_map(&spec.maze, d.positions());
@@ -91,6 +111,10 @@ fn render(spec: &EnvSpec, out: &Path, trajectories: &[PathBuf], dataset: Option<
     pic.save(out)?;
     let (w, h) = pic.size();
     let tokens = landmarks.map(|l| format!(", {} landmarks", l.map.used())).unwrap_or_default();
-    println!("wrote {} ({w} x {h} px, {k} trajectories{}{episodes}{tokens})", out.display(), if dataset.is_some() { ", dataset coverage" } else { "" });
+    println!(
+        "wrote {} ({w} x {h} px, {k} trajectories{}{episodes}{tokens})",
+        out.display(),
+        if dataset.is_some() { ", dataset coverage" } else { "" }
+    );
     Ok(())
 }

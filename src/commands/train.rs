@@ -80,10 +80,21 @@ fn train_qphil(a: QphilArgs) -> Result<()> {
     }
     let only = a.stage.as_deref().map(Stage::parse).transpose().map_err(anyhow::Error::msg)?;
     let dataset = Dataset::read(&a.dataset)?;
-    println!("{}: {} transitions, {} episodes, {}-d states, {}-d actions", a.dataset.display(), dataset.len(), dataset.episodes().len(), dataset.obs_dim, dataset.act_dim);
+    println!(
+        "{}: {} transitions, {} episodes, {}-d states, {}-d actions",
+        a.dataset.display(),
+        dataset.len(),
+        dataset.episodes().len(),
+        dataset.obs_dim,
+        dataset.act_dim
+    );
     let t0 = std::time::Instant::now();
     let opts = TrainOptions { out: a.out.clone(), seed: a.seed, resume: a.resume, only };
     learner::qphil::train(&dataset, &config, &opts, &mut Console::default()).map_err(anyhow::Error::msg)?;
-    println!("trained in {:.0} s; checkpoints, config.toml and metrics.csv in {}", t0.elapsed().as_secs_f64(), a.out.display());
+    println!(
+        "trained in {:.0} s; checkpoints, config.toml and metrics.csv in {}",
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
     Ok(())
 }

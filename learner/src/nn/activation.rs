@@ -37,22 +37,34 @@ fn gelu_grad_from_tanh<T: Float>(x: T, t: T, dy: T) -> T {
 impl Activation {
     /// y = f(x), element-wise.
     pub fn forward<T: Float>(self, x: &[T], y: &mut [T]) {
-        super::simd::dispatch(#[inline(always)] || match self {
-            Activation::Relu => x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = if a > T::zero() { a } else { T::zero() }),
-            Activation::Gelu => {
-                x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = gelu_from_tanh(a, gelu_tanh(a)))
-            }
-        })
+        super::simd::dispatch(
+            #[inline(always)]
+            || match self {
+                Activation::Relu => {
+                    x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = if a > T::zero() { a } else { T::zero() })
+                }
+                Activation::Gelu => x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = gelu_from_tanh(a, gelu_tanh(a))),
+            },
+        )
     }
 
     /// dx = f'(x) dy, element-wise (written, not accumulated).
     pub fn backward<T: Float>(self, x: &[T], dy: &[T], dx: &mut [T]) {
-        super::simd::dispatch(#[inline(always)] || match self {
-            Activation::Relu => x.iter().zip(dy).zip(dx.iter_mut()).for_each(|((&a, &g), d)| *d = if a > T::zero() { g } else { T::zero() }),
-            Activation::Gelu => {
-                x.iter().zip(dy).zip(dx.iter_mut()).for_each(|((&a, &g), d)| *d = gelu_grad_from_tanh(a, gelu_tanh(a), g))
-            }
-        })
+        super::simd::dispatch(
+            #[inline(always)]
+            || match self {
+                Activation::Relu => x
+                    .iter()
+                    .zip(dy)
+                    .zip(dx.iter_mut())
+                    .for_each(|((&a, &g), d)| *d = if a > T::zero() { g } else { T::zero() }),
+                Activation::Gelu => x
+                    .iter()
+                    .zip(dy)
+                    .zip(dx.iter_mut())
+                    .for_each(|((&a, &g), d)| *d = gelu_grad_from_tanh(a, gelu_tanh(a), g)),
+            },
+        )
     }
 }
 
@@ -62,25 +74,39 @@ impl Activation {
 /// as `Linear::forward` then [`Activation::forward`], so the same bits.
 pub fn gelu_forward_with_bias<T: Float>(pre: &mut [T], bias: &[T], y: &mut [T], tanh: &mut [T]) {
     let f = bias.len();
-    assert!(pre.len() % f == 0 && y.len() == pre.len() && tanh.len() == pre.len(), "GELU: buffers of {} and {} values for {f} features", pre.len(), y.len());
-    super::simd::dispatch(#[inline(always)] || {
-        for ((p, y), t) in pre.chunks_exact_mut(f).zip(y.chunks_exact_mut(f)).zip(tanh.chunks_exact_mut(f)) {
-            for (((a, &b), y), t) in p.iter_mut().zip(bias).zip(y.iter_mut()).zip(t.iter_mut()) {
-                *a += b;
-                *t = gelu_tanh(*a);
-                *y = gelu_from_tanh(*a, *t);
+    assert!(
+        pre.len() % f == 0 && y.len() == pre.len() && tanh.len() == pre.len(),
+        "GELU: buffers of {} and {} values for {f} features",
+        pre.len(),
+        y.len()
+    );
+    super::simd::dispatch(
+        #[inline(always)]
+        || {
+            for ((p, y), t) in pre.chunks_exact_mut(f).zip(y.chunks_exact_mut(f)).zip(tanh.chunks_exact_mut(f)) {
+                for (((a, &b), y), t) in p.iter_mut().zip(bias).zip(y.iter_mut()).zip(t.iter_mut()) {
+                    *a += b;
+                    *t = gelu_tanh(*a);
+                    *y = gelu_from_tanh(*a, *t);
+                }
             }
-        }
-    })
+        },
+    )
 }
 
 /// GELU's backward pass from the tanh values [`gelu_forward_with_bias`] kept: the same
 /// operations as [`Activation::backward`] without computing tanh again, so the same bits.
 pub fn gelu_backward_from_tanh<T: Float>(x: &[T], tanh: &[T], dy: &[T], dx: &mut [T]) {
-    assert!(tanh.len() == x.len() && dy.len() == x.len() && dx.len() == x.len(), "GELU backward: buffers differ in length");
-    super::simd::dispatch(#[inline(always)] || {
-        for (((&a, &t), &g), d) in x.iter().zip(tanh).zip(dy).zip(dx.iter_mut()) {
-            *d = gelu_grad_from_tanh(a, t, g);
-        }
-    })
+    assert!(
+        tanh.len() == x.len() && dy.len() == x.len() && dx.len() == x.len(),
+        "GELU backward: buffers differ in length"
+    );
+    super::simd::dispatch(
+        #[inline(always)]
+        || {
+            for (((&a, &t), &g), d) in x.iter().zip(tanh).zip(dy).zip(dx.iter_mut()) {
+                *d = gelu_grad_from_tanh(a, t, g);
+            }
+        },
+    )
 }

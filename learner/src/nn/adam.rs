@@ -46,7 +46,11 @@ impl<T: Float> Adam<T> {
         let scale = match c.clip_norm {
             Some(max) => {
                 let norm = params.grad_norm().to_f64();
-                if norm > max { max / norm } else { 1.0 }
+                if norm > max {
+                    max / norm
+                } else {
+                    1.0
+                }
             }
             None => 1.0,
         };
@@ -58,13 +62,16 @@ impl<T: Float> Adam<T> {
         let (eps, decay, scale) = (T::from_f64(c.eps), T::from_f64(1.0 - c.lr * c.weight_decay), T::from_f64(scale));
         let Params { values, grads } = params;
         let (m, v) = (&mut self.m, &mut self.v);
-        super::simd::dispatch(#[inline(always)] || {
-            for (((p, &g), m), v) in values.iter_mut().zip(grads.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
-                let g = g * scale;
-                *m = b1 * *m + (T::one() - b1) * g;
-                *v = b2 * *v + (T::one() - b2) * g * g;
-                *p = *p * decay - step * *m / (v.sqrt() * rbc2 + eps);
-            }
-        });
+        super::simd::dispatch(
+            #[inline(always)]
+            || {
+                for (((p, &g), m), v) in values.iter_mut().zip(grads.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    let g = g * scale;
+                    *m = b1 * *m + (T::one() - b1) * g;
+                    *v = b2 * *v + (T::one() - b2) * g * g;
+                    *p = *p * decay - step * *m / (v.sqrt() * rbc2 + eps);
+                }
+            },
+        );
     }
 }

@@ -147,7 +147,12 @@ pub struct KvCache<T> {
 impl CausalSelfAttention {
     pub fn new<T: Float>(params: &mut Params<T>, dim: usize, heads: usize, rng: &mut Rng) -> CausalSelfAttention {
         assert!(dim % heads == 0, "model width {dim} is not a multiple of {heads} heads");
-        CausalSelfAttention { dim, heads, qkv: Linear::new(params, dim, 3 * dim, rng), proj: Linear::new(params, dim, dim, rng) }
+        CausalSelfAttention {
+            dim,
+            heads,
+            qkv: Linear::new(params, dim, 3 * dim, rng),
+            proj: Linear::new(params, dim, dim, rng),
+        }
     }
 
     fn head_dim(&self) -> usize {
@@ -155,12 +160,29 @@ impl CausalSelfAttention {
     }
 
     /// y `[d x (B T)]` = attention of x over its own causal prefix, per sequence.
-    pub fn forward<T: Float>(&self, params: &[T], x: &[T], batch: usize, len: usize, cache: &mut AttentionCache<T>, y: &mut [T]) {
+    pub fn forward<T: Float>(
+        &self,
+        params: &[T],
+        x: &[T],
+        batch: usize,
+        len: usize,
+        cache: &mut AttentionCache<T>,
+        y: &mut [T],
+    ) {
         self.forward_with(AttentionProducts::best::<T>(self.head_dim()), params, x, batch, len, cache, y);
     }
 
     /// `forward` through the given products (the tests compare the two).
-    pub fn forward_with<T: Float>(&self, products: AttentionProducts, params: &[T], x: &[T], batch: usize, len: usize, cache: &mut AttentionCache<T>, y: &mut [T]) {
+    pub fn forward_with<T: Float>(
+        &self,
+        products: AttentionProducts,
+        params: &[T],
+        x: &[T],
+        batch: usize,
+        len: usize,
+        cache: &mut AttentionCache<T>,
+        y: &mut [T],
+    ) {
         let (d, h, dh) = (self.dim, self.heads, self.head_dim());
         let n = batch * len;
         cache.qkv.resize(3 * d * n, T::zero());
@@ -170,42 +192,83 @@ impl CausalSelfAttention {
         self.qkv.forward(params, x, n, &mut cache.qkv);
         let scale = T::from_f64(1.0 / (dh as f64).sqrt());
         let AttentionCache { qkv, probs, mixed, packed, .. } = cache;
-        simd::dispatch(#[inline(always)] || for b in 0..batch {
-            for hd in 0..h {
-                // Per sequence and head: St = K^T Q (scores, column t over keys s), a causal
-                // softmax down each column, then O = V St.
-                let st = &mut probs[(b * h + hd) * len * len..][..len * len];
-                match products {
-                    AttentionProducts::Faer => {
-                        let q = block(qkv, 3 * d, hd * dh, dh, b * len, len);
-                        let k = block(qkv, 3 * d, d + hd * dh, dh, b * len, len);
-                        let v = block(qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len);
-                        matmul(mat_mut(st, len, len), Accum::Replace, k.transpose(), q, scale, Par::Seq);
-                        causal_softmax_columns(st, len);
-                        matmul(block_mut(mixed, d, hd * dh, dh, b * len, len), Accum::Replace, v, mat(st, len, len), T::one(), Par::Seq);
-                    }
-                    AttentionProducts::Fused => {
-                        let (qkv, st, packed) = (f32s(qkv), f32s_mut(st), f32s_mut(packed));
-                        let col = b * len * 3 * d + hd * dh;
-                        fused::pack_transposed(&qkv[col + d..], 3 * d, dh, len, packed);
-                        fused::scores(packed, &qkv[col..], 3 * d, dh, len, scale.to_f64() as f32, st);
-                        fused::softmax_columns(st, len);
-                        fused::mix(&qkv[col + 2 * d..], 3 * d, st, dh, len, &mut f32s_mut(mixed)[b * len * d + hd * dh..], d);
+        simd::dispatch(
+            #[inline(always)]
+            || {
+                for b in 0..batch {
+                    for hd in 0..h {
+                        // Per sequence and head: St = K^T Q (scores, column t over keys s), a causal
+                        // softmax down each column, then O = V St.
+                        let st = &mut probs[(b * h + hd) * len * len..][..len * len];
+                        match products {
+                            AttentionProducts::Faer => {
+                                let q = block(qkv, 3 * d, hd * dh, dh, b * len, len);
+                                let k = block(qkv, 3 * d, d + hd * dh, dh, b * len, len);
+                                let v = block(qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len);
+                                matmul(mat_mut(st, len, len), Accum::Replace, k.transpose(), q, scale, Par::Seq);
+                                causal_softmax_columns(st, len);
+                                matmul(
+                                    block_mut(mixed, d, hd * dh, dh, b * len, len),
+                                    Accum::Replace,
+                                    v,
+                                    mat(st, len, len),
+                                    T::one(),
+                                    Par::Seq,
+                                );
+                            }
+                            AttentionProducts::Fused => {
+                                let (qkv, st, packed) = (f32s(qkv), f32s_mut(st), f32s_mut(packed));
+                                let col = b * len * 3 * d + hd * dh;
+                                fused::pack_transposed(&qkv[col + d..], 3 * d, dh, len, packed);
+                                fused::scores(packed, &qkv[col..], 3 * d, dh, len, scale.to_f64() as f32, st);
+                                fused::softmax_columns(st, len);
+                                fused::mix(
+                                    &qkv[col + 2 * d..],
+                                    3 * d,
+                                    st,
+                                    dh,
+                                    len,
+                                    &mut f32s_mut(mixed)[b * len * d + hd * dh..],
+                                    d,
+                                );
+                            }
+                        }
                     }
                 }
-            }
-        });
+            },
+        );
         self.proj.forward(params, &cache.mixed, n, y);
     }
 
     /// Backward pass after `forward` with the same x and cache; accumulates parameter
     /// gradients, writes dx.
-    pub fn backward<T: Float>(&self, params: &[T], grads: &mut [T], x: &[T], batch: usize, len: usize, cache: &mut AttentionCache<T>, dy: &[T], dx: &mut [T]) {
+    pub fn backward<T: Float>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        x: &[T],
+        batch: usize,
+        len: usize,
+        cache: &mut AttentionCache<T>,
+        dy: &[T],
+        dx: &mut [T],
+    ) {
         self.backward_with(AttentionProducts::best::<T>(self.head_dim()), params, grads, x, batch, len, cache, dy, dx);
     }
 
     /// `backward` through the given products.
-    pub fn backward_with<T: Float>(&self, products: AttentionProducts, params: &[T], grads: &mut [T], x: &[T], batch: usize, len: usize, cache: &mut AttentionCache<T>, dy: &[T], dx: &mut [T]) {
+    pub fn backward_with<T: Float>(
+        &self,
+        products: AttentionProducts,
+        params: &[T],
+        grads: &mut [T],
+        x: &[T],
+        batch: usize,
+        len: usize,
+        cache: &mut AttentionCache<T>,
+        dy: &[T],
+        dx: &mut [T],
+    ) {
         let (d, h, dh) = (self.dim, self.heads, self.head_dim());
         let n = batch * len;
         cache.d_mixed.resize(d * n, T::zero());
@@ -215,62 +278,111 @@ impl CausalSelfAttention {
         let scale = T::from_f64(1.0 / (dh as f64).sqrt());
         let AttentionCache { qkv, probs, d_mixed, d_qkv, d_scores, packed, .. } = cache;
         d_scores.resize(len * len, T::zero());
-        simd::dispatch(#[inline(always)] || for b in 0..batch {
-            for hd in 0..h {
-                let p = &probs[(b * h + hd) * len * len..][..len * len];
-                let col = b * len * 3 * d + hd * dh;
-                let dcol = b * len * d + hd * dh;
-                // dP = V^T dO; dV = dO P^T.
-                match products {
-                    AttentionProducts::Faer => {
-                        let v = block(qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len);
-                        let dout = block(d_mixed, d, hd * dh, dh, b * len, len);
-                        matmul(mat_mut(d_scores, len, len), Accum::Replace, v.transpose(), dout, T::one(), Par::Seq);
-                        matmul(block_mut(d_qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len), Accum::Replace, dout, mat(p, len, len).transpose(), T::one(), Par::Seq);
-                    }
-                    AttentionProducts::Fused => {
-                        let (qkv, dout, packed) = (f32s(qkv), &f32s(d_mixed)[dcol..], f32s_mut(packed));
-                        fused::pack_transposed(&qkv[col + 2 * d..], 3 * d, dh, len, packed);
-                        fused::scores(packed, dout, d, dh, len, 1.0, f32s_mut(d_scores));
-                        fused::mix_transposed(dout, d, f32s(p), dh, len, &mut f32s_mut(d_qkv)[col + 2 * d..], 3 * d);
-                    }
-                }
-                // Softmax backward down each column, scaled: dS = P (dP - sum(P dP)) / sqrt(dh).
-                match products {
-                    AttentionProducts::Faer => {
-                        for t in 0..len {
-                            let (pc, dc) = (&p[t * len..(t + 1) * len], &mut d_scores[t * len..(t + 1) * len]);
-                            let dot = simd::dot(&pc[..=t], &dc[..=t]);
-                            for s in 0..=t {
-                                dc[s] = pc[s] * (dc[s] - dot) * scale;
+        simd::dispatch(
+            #[inline(always)]
+            || {
+                for b in 0..batch {
+                    for hd in 0..h {
+                        let p = &probs[(b * h + hd) * len * len..][..len * len];
+                        let col = b * len * 3 * d + hd * dh;
+                        let dcol = b * len * d + hd * dh;
+                        // dP = V^T dO; dV = dO P^T.
+                        match products {
+                            AttentionProducts::Faer => {
+                                let v = block(qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len);
+                                let dout = block(d_mixed, d, hd * dh, dh, b * len, len);
+                                matmul(
+                                    mat_mut(d_scores, len, len),
+                                    Accum::Replace,
+                                    v.transpose(),
+                                    dout,
+                                    T::one(),
+                                    Par::Seq,
+                                );
+                                matmul(
+                                    block_mut(d_qkv, 3 * d, 2 * d + hd * dh, dh, b * len, len),
+                                    Accum::Replace,
+                                    dout,
+                                    mat(p, len, len).transpose(),
+                                    T::one(),
+                                    Par::Seq,
+                                );
                             }
-                            dc[t + 1..].iter_mut().for_each(|v| *v = T::zero());
+                            AttentionProducts::Fused => {
+                                let (qkv, dout, packed) = (f32s(qkv), &f32s(d_mixed)[dcol..], f32s_mut(packed));
+                                fused::pack_transposed(&qkv[col + 2 * d..], 3 * d, dh, len, packed);
+                                fused::scores(packed, dout, d, dh, len, 1.0, f32s_mut(d_scores));
+                                fused::mix_transposed(
+                                    dout,
+                                    d,
+                                    f32s(p),
+                                    dh,
+                                    len,
+                                    &mut f32s_mut(d_qkv)[col + 2 * d..],
+                                    3 * d,
+                                );
+                            }
+                        }
+                        // Softmax backward down each column, scaled: dS = P (dP - sum(P dP)) / sqrt(dh).
+                        match products {
+                            AttentionProducts::Faer => {
+                                for t in 0..len {
+                                    let (pc, dc) = (&p[t * len..(t + 1) * len], &mut d_scores[t * len..(t + 1) * len]);
+                                    let dot = simd::dot(&pc[..=t], &dc[..=t]);
+                                    for s in 0..=t {
+                                        dc[s] = pc[s] * (dc[s] - dot) * scale;
+                                    }
+                                    dc[t + 1..].iter_mut().for_each(|v| *v = T::zero());
+                                }
+                            }
+                            AttentionProducts::Fused => {
+                                fused::softmax_backward_columns(f32s(p), f32s_mut(d_scores), len, scale.to_f64() as f32)
+                            }
+                        }
+                        // St = K^T Q: dQ = K dSt, dK = Q dSt^T.
+                        match products {
+                            AttentionProducts::Faer => {
+                                let q = block(qkv, 3 * d, hd * dh, dh, b * len, len);
+                                let k = block(qkv, 3 * d, d + hd * dh, dh, b * len, len);
+                                matmul(
+                                    block_mut(d_qkv, 3 * d, hd * dh, dh, b * len, len),
+                                    Accum::Replace,
+                                    k,
+                                    mat(d_scores, len, len),
+                                    T::one(),
+                                    Par::Seq,
+                                );
+                                matmul(
+                                    block_mut(d_qkv, 3 * d, d + hd * dh, dh, b * len, len),
+                                    Accum::Replace,
+                                    q,
+                                    mat(d_scores, len, len).transpose(),
+                                    T::one(),
+                                    Par::Seq,
+                                );
+                            }
+                            AttentionProducts::Fused => {
+                                let (qkv, ds, d_qkv) = (f32s(qkv), f32s(d_scores), f32s_mut(d_qkv));
+                                fused::mix(&qkv[col + d..], 3 * d, ds, dh, len, &mut d_qkv[col..], 3 * d);
+                                fused::mix_transposed(&qkv[col..], 3 * d, ds, dh, len, &mut d_qkv[col + d..], 3 * d);
+                            }
                         }
                     }
-                    AttentionProducts::Fused => fused::softmax_backward_columns(f32s(p), f32s_mut(d_scores), len, scale.to_f64() as f32),
                 }
-                // St = K^T Q: dQ = K dSt, dK = Q dSt^T.
-                match products {
-                    AttentionProducts::Faer => {
-                        let q = block(qkv, 3 * d, hd * dh, dh, b * len, len);
-                        let k = block(qkv, 3 * d, d + hd * dh, dh, b * len, len);
-                        matmul(block_mut(d_qkv, 3 * d, hd * dh, dh, b * len, len), Accum::Replace, k, mat(d_scores, len, len), T::one(), Par::Seq);
-                        matmul(block_mut(d_qkv, 3 * d, d + hd * dh, dh, b * len, len), Accum::Replace, q, mat(d_scores, len, len).transpose(), T::one(), Par::Seq);
-                    }
-                    AttentionProducts::Fused => {
-                        let (qkv, ds, d_qkv) = (f32s(qkv), f32s(d_scores), f32s_mut(d_qkv));
-                        fused::mix(&qkv[col + d..], 3 * d, ds, dh, len, &mut d_qkv[col..], 3 * d);
-                        fused::mix_transposed(&qkv[col..], 3 * d, ds, dh, len, &mut d_qkv[col + d..], 3 * d);
-                    }
-                }
-            }
-        });
+            },
+        );
         self.qkv.backward(params, grads, x, &cache.d_qkv, n, Some(dx));
     }
 
     /// A key/value cache for `batch` sequences of up to `max_len` positions.
     pub fn kv_cache<T: Float>(&self, batch: usize, max_len: usize) -> KvCache<T> {
-        KvCache { keys: vec![T::zero(); self.dim * batch * max_len], values: vec![T::zero(); self.dim * batch * max_len], max_len, batch, len: 0 }
+        KvCache {
+            keys: vec![T::zero(); self.dim * batch * max_len],
+            values: vec![T::zero(); self.dim * batch * max_len],
+            max_len,
+            batch,
+            len: 0,
+        }
     }
 
     /// One decoding step: x `[d x B]` is each sequence's newest position (at `kv.len`); its

@@ -60,7 +60,15 @@ impl MlpBf16 {
             .collect();
         let (norms, norm_params) = mlp.norms_copied(params);
         let widest = mlp.config.widths.iter().copied().max().unwrap_or(0);
-        MlpBf16 { activation: mlp.config.activation, layers, norms, norm_params, a: vec![0.0; widest], b: vec![0.0; widest], xp: vec![0; widest.div_ceil(2)] }
+        MlpBf16 {
+            activation: mlp.config.activation,
+            layers,
+            norms,
+            norm_params,
+            a: vec![0.0; widest],
+            b: vec![0.0; widest],
+            xp: vec![0; widest.div_ceil(2)],
+        }
     }
 
     /// The output for one input; allocates nothing.
@@ -109,14 +117,17 @@ fn panels(w: &[f32], inputs: usize, outputs: usize) -> Vec<u16> {
 
 /// Packs x into bf16 pairs: low half x[2p], high half x[2p + 1].
 fn pair_inputs(x: &[f32], xp: &mut [u32]) {
-    simd::dispatch(#[inline(always)] || {
-        for (v, pair) in xp.iter_mut().zip(x.chunks_exact(2)) {
-            *v = to_bf16(pair[0]) as u32 | ((to_bf16(pair[1]) as u32) << 16);
-        }
-        if x.len() % 2 == 1 {
-            xp[x.len() / 2] = to_bf16(x[x.len() - 1]) as u32;
-        }
-    })
+    simd::dispatch(
+        #[inline(always)]
+        || {
+            for (v, pair) in xp.iter_mut().zip(x.chunks_exact(2)) {
+                *v = to_bf16(pair[0]) as u32 | ((to_bf16(pair[1]) as u32) << 16);
+            }
+            if x.len() % 2 == 1 {
+                xp[x.len() / 2] = to_bf16(x[x.len() - 1]) as u32;
+            }
+        },
+    )
 }
 
 /// y = W x + b over the [`panels`] layout with x in bf16 pairs `xp`: `vdpbf16ps` (two
@@ -133,22 +144,25 @@ fn matvec(w: &[u16], bias: &[f32], xp: &[u32], y: &mut [f32]) {
 
 fn matvec_portable(w: &[u16], bias: &[f32], xp: &[u32], y: &mut [f32]) {
     let pairs = xp.len();
-    simd::dispatch(#[inline(always)] || {
-        for (r0, panel) in (0..y.len()).step_by(BLOCK).zip(w.chunks_exact(pairs * 2 * BLOCK)) {
-            let mut acc = [0.0f32; BLOCK];
-            for (&xv, wp) in xp.iter().zip(panel.chunks_exact(2 * BLOCK)) {
-                let (x0, x1) = (from_bf16(xv as u16), from_bf16((xv >> 16) as u16));
-                let wp: &[u16; 2 * BLOCK] = wp.try_into().unwrap();
-                for o in 0..BLOCK {
-                    acc[o] += from_bf16(wp[2 * o]) * x0 + from_bf16(wp[2 * o + 1]) * x1;
+    simd::dispatch(
+        #[inline(always)]
+        || {
+            for (r0, panel) in (0..y.len()).step_by(BLOCK).zip(w.chunks_exact(pairs * 2 * BLOCK)) {
+                let mut acc = [0.0f32; BLOCK];
+                for (&xv, wp) in xp.iter().zip(panel.chunks_exact(2 * BLOCK)) {
+                    let (x0, x1) = (from_bf16(xv as u16), from_bf16((xv >> 16) as u16));
+                    let wp: &[u16; 2 * BLOCK] = wp.try_into().unwrap();
+                    for o in 0..BLOCK {
+                        acc[o] += from_bf16(wp[2 * o]) * x0 + from_bf16(wp[2 * o + 1]) * x1;
+                    }
+                }
+                let n = BLOCK.min(y.len() - r0);
+                for o in 0..n {
+                    y[r0 + o] = bias[r0 + o] + acc[o];
                 }
             }
-            let n = BLOCK.min(y.len() - r0);
-            for o in 0..n {
-                y[r0 + o] = bias[r0 + o] + acc[o];
-            }
-        }
-    })
+        },
+    )
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -162,7 +176,8 @@ unsafe fn matvec_avx512bf16(w: &[u16], bias: &[f32], xp: &[u32], y: &mut [f32]) 
         // SAFETY: i + 32 <= w.len(): each panel holds pairs x 128 values, read 32 at a time.
         unsafe { std::mem::transmute::<__m512, __m512bh>(_mm512_loadu_ps(w.as_ptr().add(i) as *const f32)) }
     };
-    let broadcast = |v: u32| -> __m512bh { unsafe { std::mem::transmute::<__m512i, __m512bh>(_mm512_set1_epi32(v as i32)) } };
+    let broadcast =
+        |v: u32| -> __m512bh { unsafe { std::mem::transmute::<__m512i, __m512bh>(_mm512_set1_epi32(v as i32)) } };
     for (panel, r0) in (0..out).step_by(BLOCK).enumerate() {
         let base = panel * pairs * 2 * BLOCK;
         // Two pairs at a time into two sets of four registers: eight independent chains.
@@ -224,8 +239,18 @@ mod tests {
             }
             // And both are W x + b with the rounded operands.
             for o in 0..outputs {
-                let exact: f32 = b[o] + (0..inputs).map(|j| super::from_bf16(super::to_bf16(w[j * outputs + o])) * super::from_bf16(super::to_bf16(x[j]))).sum::<f32>();
-                assert!((y2[o] - exact).abs() <= 1e-4 * (1.0 + exact.abs()), "{inputs}x{outputs} output {o}: {} vs {exact}", y2[o]);
+                let exact: f32 = b[o]
+                    + (0..inputs)
+                        .map(|j| {
+                            super::from_bf16(super::to_bf16(w[j * outputs + o]))
+                                * super::from_bf16(super::to_bf16(x[j]))
+                        })
+                        .sum::<f32>();
+                assert!(
+                    (y2[o] - exact).abs() <= 1e-4 * (1.0 + exact.abs()),
+                    "{inputs}x{outputs} output {o}: {} vs {exact}",
+                    y2[o]
+                );
             }
         }
     }

@@ -59,7 +59,9 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Vec<Tensor>, Value), CheckpointError>
         return Err(corrupt(format!("{} bytes, shorter than the 8-byte header length", bytes.len())));
     }
     let hlen = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header = bytes.get(8..8 + hlen).ok_or_else(|| corrupt(format!("the header claims {hlen} bytes, the file has {}", bytes.len())))?;
+    let header = bytes
+        .get(8..8 + hlen)
+        .ok_or_else(|| corrupt(format!("the header claims {hlen} bytes, the file has {}", bytes.len())))?;
     let header: Value = serde_json::from_slice(header).map_err(|e| corrupt(format!("header is not JSON: {e}")))?;
     let obj = header.as_object().ok_or_else(|| corrupt("header is not a JSON object".into()))?;
     let data = &bytes[8 + hlen..];
@@ -90,7 +92,9 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Vec<Tensor>, Value), CheckpointError>
         if e - b != 4 * n {
             return Err(terr(format!("{} bytes for shape {shape:?} of F32 ({} needed)", e - b, 4 * n)));
         }
-        let raw = data.get(b..e).ok_or_else(|| corrupt(format!("tensor `{name}` runs past the end of the file (bytes {b}..{e} of {})", data.len())))?;
+        let raw = data.get(b..e).ok_or_else(|| {
+            corrupt(format!("tensor `{name}` runs past the end of the file (bytes {b}..{e} of {})", data.len()))
+        })?;
         let values = raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
         tensors.push((b, Tensor { name: name.clone(), shape, data: values }));
     }
@@ -99,13 +103,21 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Vec<Tensor>, Value), CheckpointError>
 }
 
 /// Checks that `tensors` are exactly `expected` (name -> shape) and returns them by name.
-pub fn expect_tensors(tensors: Vec<Tensor>, expected: &[(String, Vec<usize>)]) -> Result<BTreeMap<String, Tensor>, CheckpointError> {
+pub fn expect_tensors(
+    tensors: Vec<Tensor>,
+    expected: &[(String, Vec<usize>)],
+) -> Result<BTreeMap<String, Tensor>, CheckpointError> {
     let mut by_name: BTreeMap<String, Tensor> = tensors.into_iter().map(|t| (t.name.clone(), t)).collect();
     let mut out = BTreeMap::new();
     for (name, shape) in expected {
-        let t = by_name.remove(name).ok_or_else(|| CheckpointError::Tensor { name: name.clone(), message: "missing".into() })?;
+        let t = by_name
+            .remove(name)
+            .ok_or_else(|| CheckpointError::Tensor { name: name.clone(), message: "missing".into() })?;
         if &t.shape != shape {
-            return Err(CheckpointError::Tensor { name: name.clone(), message: format!("shape {:?}, the model expects {shape:?}", t.shape) });
+            return Err(CheckpointError::Tensor {
+                name: name.clone(),
+                message: format!("shape {:?}, the model expects {shape:?}", t.shape),
+            });
         }
         out.insert(name.clone(), t);
     }

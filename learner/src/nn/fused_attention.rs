@@ -54,7 +54,15 @@ pub fn pack_transposed(x: &[f32], ld: usize, dh: usize, len: usize, xt: &mut [f3
             // SAFETY: AVX-512F is present (check); the tile reads columns s0.. of x that
             // exist (fewer than 16 at the end) and writes 16 rows of xt, all in range
             // (asserted).
-            unsafe { transpose_tile(x.as_ptr().add(s0 * ld + j0), ld, (len - s0).min(LANES), xt.as_mut_ptr().add(j0 * lp + s0), lp) };
+            unsafe {
+                transpose_tile(
+                    x.as_ptr().add(s0 * ld + j0),
+                    ld,
+                    (len - s0).min(LANES),
+                    xt.as_mut_ptr().add(j0 * lp + s0),
+                    lp,
+                )
+            };
         }
     }
 }
@@ -82,8 +90,10 @@ unsafe fn transpose_tile(x: *const f32, ld: usize, cols: usize, xt: *mut f32, lp
     // Gather the four 128-bit lanes of each element: element 4L + k from u[k], u[4 + k],
     // u[8 + k], u[12 + k], lane L of each.
     for k in 0..4 {
-        let (a_even, a_odd) = (_mm512_shuffle_f32x4::<0x88>(u[k], u[4 + k]), _mm512_shuffle_f32x4::<0xdd>(u[k], u[4 + k]));
-        let (b_even, b_odd) = (_mm512_shuffle_f32x4::<0x88>(u[8 + k], u[12 + k]), _mm512_shuffle_f32x4::<0xdd>(u[8 + k], u[12 + k]));
+        let (a_even, a_odd) =
+            (_mm512_shuffle_f32x4::<0x88>(u[k], u[4 + k]), _mm512_shuffle_f32x4::<0xdd>(u[k], u[4 + k]));
+        let (b_even, b_odd) =
+            (_mm512_shuffle_f32x4::<0x88>(u[8 + k], u[12 + k]), _mm512_shuffle_f32x4::<0xdd>(u[8 + k], u[12 + k]));
         _mm512_storeu_ps(xt.add(k * lp), _mm512_shuffle_f32x4::<0x88>(a_even, b_even));
         _mm512_storeu_ps(xt.add((8 + k) * lp), _mm512_shuffle_f32x4::<0xdd>(a_even, b_even));
         _mm512_storeu_ps(xt.add((4 + k) * lp), _mm512_shuffle_f32x4::<0x88>(a_odd, b_odd));
@@ -102,7 +112,10 @@ pub fn padded(len: usize) -> usize {
 pub fn scores(xt: &[f32], y: &[f32], ld: usize, dh: usize, len: usize, alpha: f32, out: &mut [f32]) {
     check(dh);
     let lp = padded(len);
-    assert!(len > 0 && xt.len() >= dh * lp && y.len() >= (len - 1) * ld + dh && out.len() >= len * len, "scores: operands out of range");
+    assert!(
+        len > 0 && xt.len() >= dh * lp && y.len() >= (len - 1) * ld + dh && out.len() >= len * len,
+        "scores: operands out of range"
+    );
     #[cfg(target_arch = "x86_64")]
     {
         let mut t0 = 0;
@@ -121,7 +134,17 @@ pub fn scores(xt: &[f32], y: &[f32], ld: usize, dh: usize, len: usize, alpha: f3
 /// Queries t0..t0 + N of `scores`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn scores_block<const N: usize>(xt: *const f32, lp: usize, y: *const f32, ld: usize, dh: usize, len: usize, alpha: f32, t0: usize, out: *mut f32) {
+unsafe fn scores_block<const N: usize>(
+    xt: *const f32,
+    lp: usize,
+    y: *const f32,
+    ld: usize,
+    dh: usize,
+    len: usize,
+    alpha: f32,
+    t0: usize,
+    out: *mut f32,
+) {
     let chunks = (t0 + N - 1) / LANES + 1;
     let scale = _mm512_set1_ps(alpha);
     for c in 0..chunks {
@@ -143,13 +166,18 @@ unsafe fn scores_block<const N: usize>(xt: *const f32, lp: usize, y: *const f32,
 /// the columns of x by its weights, which must be zero past t in each column.
 pub fn mix(x: &[f32], ld: usize, w: &[f32], dh: usize, len: usize, out: &mut [f32], ld_out: usize) {
     check(dh);
-    assert!(len > 0 && x.len() >= (len - 1) * ld + dh && w.len() >= len * len && out.len() >= (len - 1) * ld_out + dh, "mix: operands out of range");
+    assert!(
+        len > 0 && x.len() >= (len - 1) * ld + dh && w.len() >= len * len && out.len() >= (len - 1) * ld_out + dh,
+        "mix: operands out of range"
+    );
     #[cfg(target_arch = "x86_64")]
     for jc in (0..dh).step_by(LANES) {
         let mut t0 = 0;
         while t0 + BLOCK <= len {
             // SAFETY: AVX-512F is present (check) and every index is in range (asserted).
-            unsafe { mix_block::<BLOCK>(x.as_ptr().add(jc), ld, w.as_ptr(), len, t0, out.as_mut_ptr().add(jc), ld_out) };
+            unsafe {
+                mix_block::<BLOCK>(x.as_ptr().add(jc), ld, w.as_ptr(), len, t0, out.as_mut_ptr().add(jc), ld_out)
+            };
             t0 += BLOCK;
         }
         for t in t0..len {
@@ -162,7 +190,15 @@ pub fn mix(x: &[f32], ld: usize, w: &[f32], dh: usize, len: usize, out: &mut [f3
 /// Queries t0..t0 + N, 16 rows of `mix`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn mix_block<const N: usize>(x: *const f32, ld: usize, w: *const f32, len: usize, t0: usize, out: *mut f32, ld_out: usize) {
+unsafe fn mix_block<const N: usize>(
+    x: *const f32,
+    ld: usize,
+    w: *const f32,
+    len: usize,
+    t0: usize,
+    out: *mut f32,
+    ld_out: usize,
+) {
     let mut acc = [_mm512_setzero_ps(); N];
     for s in 0..t0 + N {
         let xv = _mm512_loadu_ps(x.add(s * ld));
@@ -180,18 +216,33 @@ unsafe fn mix_block<const N: usize>(x: *const f32, ld: usize, w: *const f32, len
 /// column.
 pub fn mix_transposed(x: &[f32], ld: usize, w: &[f32], dh: usize, len: usize, out: &mut [f32], ld_out: usize) {
     check(dh);
-    assert!(len > 0 && x.len() >= (len - 1) * ld + dh && w.len() >= len * len && out.len() >= (len - 1) * ld_out + dh, "mix: operands out of range");
+    assert!(
+        len > 0 && x.len() >= (len - 1) * ld + dh && w.len() >= len * len && out.len() >= (len - 1) * ld_out + dh,
+        "mix: operands out of range"
+    );
     #[cfg(target_arch = "x86_64")]
     for jc in (0..dh).step_by(LANES) {
         let mut s0 = 0;
         while s0 + BLOCK <= len {
             // SAFETY: AVX-512F is present (check) and every index is in range (asserted).
-            unsafe { mix_transposed_block::<BLOCK>(x.as_ptr().add(jc), ld, w.as_ptr(), len, s0, out.as_mut_ptr().add(jc), ld_out) };
+            unsafe {
+                mix_transposed_block::<BLOCK>(
+                    x.as_ptr().add(jc),
+                    ld,
+                    w.as_ptr(),
+                    len,
+                    s0,
+                    out.as_mut_ptr().add(jc),
+                    ld_out,
+                )
+            };
             s0 += BLOCK;
         }
         for s in s0..len {
             // SAFETY: as above.
-            unsafe { mix_transposed_block::<1>(x.as_ptr().add(jc), ld, w.as_ptr(), len, s, out.as_mut_ptr().add(jc), ld_out) };
+            unsafe {
+                mix_transposed_block::<1>(x.as_ptr().add(jc), ld, w.as_ptr(), len, s, out.as_mut_ptr().add(jc), ld_out)
+            };
         }
     }
 }
@@ -199,7 +250,15 @@ pub fn mix_transposed(x: &[f32], ld: usize, w: &[f32], dh: usize, len: usize, ou
 /// Keys s0..s0 + N, 16 rows of `mix_transposed`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn mix_transposed_block<const N: usize>(x: *const f32, ld: usize, w: *const f32, len: usize, s0: usize, out: *mut f32, ld_out: usize) {
+unsafe fn mix_transposed_block<const N: usize>(
+    x: *const f32,
+    ld: usize,
+    w: *const f32,
+    len: usize,
+    s0: usize,
+    out: *mut f32,
+    ld_out: usize,
+) {
     let mut acc = [_mm512_setzero_ps(); N];
     for t in s0..len {
         let xv = _mm512_loadu_ps(x.add(t * ld));
@@ -250,7 +309,11 @@ unsafe fn exp_lanes(x: __m512) -> __m512 {
 
 /// The mask of the first `n` lanes (all of them for n >= 16).
 fn first_lanes(n: usize) -> u16 {
-    if n >= LANES { !0 } else { (1u16 << n) - 1 }
+    if n >= LANES {
+        !0
+    } else {
+        (1u16 << n) - 1
+    }
 }
 
 /// The causal softmax of `attention.rs` (`causal_softmax_columns`) with the same bits: each
@@ -308,7 +371,9 @@ pub fn softmax_backward_columns(p: &[f32], ds: &mut [f32], len: usize, scale: f3
     {
         for t in 0..len {
             // SAFETY: AVX-512F is present (asserted) and the columns are in range.
-            unsafe { softmax_backward_column(&p[t * len..(t + 1) * len], &mut ds[t * len..(t + 1) * len], t + 1, scale) };
+            unsafe {
+                softmax_backward_column(&p[t * len..(t + 1) * len], &mut ds[t * len..(t + 1) * len], t + 1, scale)
+            };
         }
     }
 }
@@ -328,7 +393,13 @@ unsafe fn softmax_backward_column(pc: &[f32], dc: &mut [f32], n: usize, scale: f
     for c in (0..dc.len()).step_by(LANES) {
         let m = first_lanes(dc.len() - c);
         let keep = first_lanes(n.saturating_sub(c));
-        let g = _mm512_mul_ps(_mm512_mul_ps(_mm512_maskz_loadu_ps(keep, pp.add(c)), _mm512_sub_ps(_mm512_maskz_loadu_ps(keep, dp.add(c)), dot)), scale);
+        let g = _mm512_mul_ps(
+            _mm512_mul_ps(
+                _mm512_maskz_loadu_ps(keep, pp.add(c)),
+                _mm512_sub_ps(_mm512_maskz_loadu_ps(keep, dp.add(c)), dot),
+            ),
+            scale,
+        );
         _mm512_mask_storeu_ps(dp.add(c), m, _mm512_maskz_mov_ps(keep, g));
     }
 }

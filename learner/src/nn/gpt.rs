@@ -99,7 +99,14 @@ impl Gpt {
 
     /// Logits `[vocab x (B T)]` for `tokens` (B sequences of T, row-major: `tokens[b * T + t]`),
     /// position t predicting token t + 1.
-    pub fn forward<'c, T: Float>(&self, params: &[T], tokens: &[usize], batch: usize, len: usize, cache: &'c mut GptCache<T>) -> &'c [T] {
+    pub fn forward<'c, T: Float>(
+        &self,
+        params: &[T],
+        tokens: &[usize],
+        batch: usize,
+        len: usize,
+        cache: &'c mut GptCache<T>,
+    ) -> &'c [T] {
         assert!(len <= self.config.context, "sequence of {len} longer than the context {}", self.config.context);
         assert_eq!(tokens.len(), batch * len, "tokens: expected {batch} x {len}");
         let (d, n) = (self.config.dim, batch * len);
@@ -109,7 +116,9 @@ impl Gpt {
         for b in 0..batch {
             for t in 0..len {
                 let col = &mut x[(b * len + t) * d..][..d];
-                for ((c, &e), &p) in col.iter_mut().zip(self.tok.row(params, tokens[b * len + t])).zip(self.pos.row(params, t)) {
+                for ((c, &e), &p) in
+                    col.iter_mut().zip(self.tok.row(params, tokens[b * len + t])).zip(self.pos.row(params, t))
+                {
                     *c = e + p;
                 }
             }
@@ -145,7 +154,16 @@ impl Gpt {
     }
 
     /// Backward pass after `forward` with the same tokens: accumulates parameter gradients.
-    pub fn backward<T: Float>(&self, params: &[T], grads: &mut [T], tokens: &[usize], batch: usize, len: usize, cache: &mut GptCache<T>, dlogits: &[T]) {
+    pub fn backward<T: Float>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        tokens: &[usize],
+        batch: usize,
+        len: usize,
+        cache: &mut GptCache<T>,
+        dlogits: &[T],
+    ) {
         let (d, n) = (self.config.dim, batch * len);
         let GptCache { blocks, x_final, ln_f, g1, g2, g3, .. } = cache;
         for g in [&mut *g1, &mut *g2] {
@@ -207,7 +225,9 @@ impl Gpt {
         let t = dec.kv[0].len;
         assert!(t < self.config.context, "decoder past the context of {}", self.config.context);
         for (b, &tok) in tokens.iter().enumerate() {
-            for ((c, &e), &p) in dec.x[b * d..(b + 1) * d].iter_mut().zip(self.tok.row(params, tok)).zip(self.pos.row(params, t)) {
+            for ((c, &e), &p) in
+                dec.x[b * d..(b + 1) * d].iter_mut().zip(self.tok.row(params, tok)).zip(self.pos.row(params, t))
+            {
                 *c = e + p;
             }
         }
@@ -259,7 +279,10 @@ impl Gpt {
 
     pub fn tensor_shapes(&self, prefix: &str) -> Vec<(String, Vec<usize>)> {
         let d = self.config.dim;
-        let mut v = vec![(format!("{prefix}.tok.weight"), vec![self.config.vocab, d]), (format!("{prefix}.pos.weight"), vec![self.config.context, d])];
+        let mut v = vec![
+            (format!("{prefix}.tok.weight"), vec![self.config.vocab, d]),
+            (format!("{prefix}.pos.weight"), vec![self.config.context, d]),
+        ];
         let (lin, ln) = self.parts(prefix);
         v.extend(lin.iter().flat_map(|(n, l)| l.tensor_shapes(n)));
         v.extend(ln.iter().flat_map(|(n, l)| l.tensor_shapes(n)));
@@ -268,15 +291,25 @@ impl Gpt {
 
     pub fn tensors(&self, params: &[f32], prefix: &str) -> Vec<super::checkpoint::Tensor> {
         let d = self.config.dim;
-        let emb = |e: &Embedding, name: &str| super::checkpoint::Tensor { name: name.into(), shape: vec![e.vocab, d], data: params[e.offset..e.offset + e.vocab * d].to_vec() };
-        let mut v = vec![emb(&self.tok, &format!("{prefix}.tok.weight")), emb(&self.pos, &format!("{prefix}.pos.weight"))];
+        let emb = |e: &Embedding, name: &str| super::checkpoint::Tensor {
+            name: name.into(),
+            shape: vec![e.vocab, d],
+            data: params[e.offset..e.offset + e.vocab * d].to_vec(),
+        };
+        let mut v =
+            vec![emb(&self.tok, &format!("{prefix}.tok.weight")), emb(&self.pos, &format!("{prefix}.pos.weight"))];
         let (lin, ln) = self.parts(prefix);
         v.extend(lin.iter().flat_map(|(n, l)| l.tensors(params, n)));
         v.extend(ln.iter().flat_map(|(n, l)| l.tensors(params, n)));
         v
     }
 
-    pub fn load_tensors(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, prefix: &str) {
+    pub fn load_tensors(
+        &self,
+        params: &mut [f32],
+        tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>,
+        prefix: &str,
+    ) {
         let d = self.config.dim;
         for (e, name) in [(&self.tok, format!("{prefix}.tok.weight")), (&self.pos, format!("{prefix}.pos.weight"))] {
             params[e.offset..e.offset + e.vocab * d].copy_from_slice(&tensors[&name].data);

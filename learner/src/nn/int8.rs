@@ -27,7 +27,11 @@ const NARROW: usize = 16;
 
 /// The panel width for a layer with `outputs` outputs.
 fn panel_width(outputs: usize) -> usize {
-    if outputs <= NARROW { NARROW } else { WIDE }
+    if outputs <= NARROW {
+        NARROW
+    } else {
+        WIDE
+    }
 }
 
 struct Layer {
@@ -69,8 +73,17 @@ impl MlpInt8 {
                 let w = &params[l.offset..l.offset + l.inputs * l.outputs];
                 let b = &params[l.offset + l.inputs * l.outputs..l.offset + l.num_params()];
                 let (q, scale) = quantize_weights(w, l.inputs, l.outputs);
-                let offset = (0..l.outputs).map(|o| 128 * (0..l.inputs).map(|j| q[j * l.outputs + o] as i32).sum::<i32>()).collect();
-                Layer { inputs: l.inputs, outputs: l.outputs, w: panels(&q, l.inputs, l.outputs, panel_width(l.outputs)), scale, offset, b: b.to_vec() }
+                let offset = (0..l.outputs)
+                    .map(|o| 128 * (0..l.inputs).map(|j| q[j * l.outputs + o] as i32).sum::<i32>())
+                    .collect();
+                Layer {
+                    inputs: l.inputs,
+                    outputs: l.outputs,
+                    w: panels(&q, l.inputs, l.outputs, panel_width(l.outputs)),
+                    scale,
+                    offset,
+                    b: b.to_vec(),
+                }
             })
             .collect();
         let (norms, norm_params) = mlp.norms_copied(params);
@@ -123,11 +136,16 @@ impl MlpInt8 {
 
 /// `y(o) = b(o) + s_x s_w(o) (S(o) - 128 sum_j q_w(o, j))`.
 fn dequantize(layer: &Layer, s_x: f32, sums: &[i32], y: &mut [f32]) {
-    simd::dispatch(#[inline(always)] || {
-        for ((((y, &s), &offset), &scale), &b) in y.iter_mut().zip(sums).zip(&layer.offset).zip(&layer.scale).zip(&layer.b) {
-            *y = b + s_x * scale * (s - offset) as f32;
-        }
-    })
+    simd::dispatch(
+        #[inline(always)]
+        || {
+            for ((((y, &s), &offset), &scale), &b) in
+                y.iter_mut().zip(sums).zip(&layer.offset).zip(&layer.scale).zip(&layer.b)
+            {
+                *y = b + s_x * scale * (s - offset) as f32;
+            }
+        },
+    )
 }
 
 /// Rounds `w` (`[inputs x outputs]`, input-major) to i8 with one scale per output; returns
@@ -142,34 +160,39 @@ fn quantize_weights(w: &[f32], inputs: usize, outputs: usize) -> (Vec<i8>, Vec<f
     for s in &mut scale {
         *s = if *s > 0.0 { *s / 127.0 } else { 1.0 };
     }
-    let q = (0..inputs * outputs).map(|i| (w[i] / scale[i % outputs]).round_ties_even().clamp(-127.0, 127.0) as i8).collect();
+    let q = (0..inputs * outputs)
+        .map(|i| (w[i] / scale[i % outputs]).round_ties_even().clamp(-127.0, 127.0) as i8)
+        .collect();
     (q, scale)
 }
 
 /// Writes `round(x / s_x) + 128` into `xq` (its padding stays 128, a zero) and returns `s_x`.
 fn quantize_input(x: &[f32], xq: &mut [u8]) -> f32 {
-    simd::dispatch(#[inline(always)] || {
-        let mut m = [0.0f32; 16];
-        let chunks = x.chunks_exact(16);
-        for v in chunks.remainder() {
-            m[0] = m[0].max(v.abs());
-        }
-        for c in chunks {
-            for i in 0..16 {
-                m[i] = m[i].max(c[i].abs());
+    simd::dispatch(
+        #[inline(always)]
+        || {
+            let mut m = [0.0f32; 16];
+            let chunks = x.chunks_exact(16);
+            for v in chunks.remainder() {
+                m[0] = m[0].max(v.abs());
             }
-        }
-        let m = m.iter().fold(0.0f32, |a, &b| a.max(b));
-        let s = if m > 0.0 { m / 127.0 } else { 1.0 };
-        let inv = 1.0 / s;
-        for (q, v) in xq.iter_mut().zip(x) {
-            *q = ((v * inv).round_ties_even().clamp(-127.0, 127.0) as i32 + 128) as u8;
-        }
-        for q in &mut xq[x.len()..] {
-            *q = 128;
-        }
-        s
-    })
+            for c in chunks {
+                for i in 0..16 {
+                    m[i] = m[i].max(c[i].abs());
+                }
+            }
+            let m = m.iter().fold(0.0f32, |a, &b| a.max(b));
+            let s = if m > 0.0 { m / 127.0 } else { 1.0 };
+            let inv = 1.0 / s;
+            for (q, v) in xq.iter_mut().zip(x) {
+                *q = ((v * inv).round_ties_even().clamp(-127.0, 127.0) as i32 + 128) as u8;
+            }
+            for q in &mut xq[x.len()..] {
+                *q = 128;
+            }
+            s
+        },
+    )
 }
 
 /// The layout of [`Layer::w`]: panels of `block` outputs (the last padded with zeros); in
@@ -236,7 +259,8 @@ unsafe fn matvec_avx512vnni<const G: usize>(w: &[i8], xq: &[u8], sums: &mut [i32
     let step = 8 / G;
     // SAFETY (both closures): callers pass i + 64 <= w.len() and 4 q + 4 <= xq.len().
     let load = |i: usize| unsafe { _mm512_loadu_si512(w.as_ptr().add(i) as *const __m512i) };
-    let broadcast = |q: usize| _mm512_set1_epi32(i32::from_le_bytes([xq[4 * q], xq[4 * q + 1], xq[4 * q + 2], xq[4 * q + 3]]));
+    let broadcast =
+        |q: usize| _mm512_set1_epi32(i32::from_le_bytes([xq[4 * q], xq[4 * q + 1], xq[4 * q + 2], xq[4 * q + 3]]));
     for (panel, out) in sums.chunks_exact_mut(block).enumerate() {
         let base = panel * quads * 4 * block;
         let mut acc = [_mm512_setzero_si512(); 8];

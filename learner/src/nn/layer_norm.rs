@@ -32,14 +32,17 @@ impl LayerNorm {
     pub fn forward<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
         let f = self.features;
         let (gamma, beta) = params[self.offset..self.offset + 2 * f].split_at(f);
-        simd::dispatch(#[inline(always)] || {
-            for (xc, yc) in x[..batch * f].chunks_exact(f).zip(y[..batch * f].chunks_exact_mut(f)) {
-                let (mean, rstd) = self.stats(xc);
-                for (((y, &x), &g), &b) in yc.iter_mut().zip(xc).zip(gamma).zip(beta) {
-                    *y = (x - mean) * rstd * g + b;
+        simd::dispatch(
+            #[inline(always)]
+            || {
+                for (xc, yc) in x[..batch * f].chunks_exact(f).zip(y[..batch * f].chunks_exact_mut(f)) {
+                    let (mean, rstd) = self.stats(xc);
+                    for (((y, &x), &g), &b) in yc.iter_mut().zip(xc).zip(gamma).zip(beta) {
+                        *y = (x - mean) * rstd * g + b;
+                    }
                 }
-            }
-        })
+            },
+        )
     }
 
     /// Accumulates dgamma, dbeta; writes dx.
@@ -48,42 +51,55 @@ impl LayerNorm {
         let gamma = &params[self.offset..self.offset + f];
         let (ggamma, gbeta) = grads[self.offset..self.offset + 2 * f].split_at_mut(f);
         let n = T::from_f64(f as f64);
-        simd::dispatch(#[inline(always)] || {
-            for ((xc, dyc), dxc) in x[..batch * f].chunks_exact(f).zip(dy[..batch * f].chunks_exact(f)).zip(dx[..batch * f].chunks_exact_mut(f)) {
-                let (mean, rstd) = self.stats(xc);
-                // xhat = (x - mean) rstd; dxhat = dy gamma;
-                // dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
-                // s1 = sum(dy gamma); s2 = sum(dy gamma (x - mean)) rstd.
-                // One pass: the parameter gradients and both sums (16 partial sums each).
-                let (mut a1, mut a2) = ([T::zero(); 16], [T::zero(); 16]);
-                let whole = f / 16 * 16;
-                let (gg_main, gg_rest) = ggamma.split_at_mut(whole);
-                let (gb_main, gb_rest) = gbeta.split_at_mut(whole);
-                let lanes = dyc.chunks_exact(16).zip(xc.chunks_exact(16)).zip(gamma.chunks_exact(16)).zip(gg_main.chunks_exact_mut(16)).zip(gb_main.chunks_exact_mut(16));
-                for ((((d, x), g), gg), gb) in lanes {
-                    for l in 0..16 {
-                        let c = x[l] - mean;
-                        let dg = d[l] * g[l];
-                        gg[l] += d[l] * c * rstd;
-                        gb[l] += d[l];
-                        a1[l] += dg;
-                        a2[l] += dg * c;
+        simd::dispatch(
+            #[inline(always)]
+            || {
+                for ((xc, dyc), dxc) in x[..batch * f]
+                    .chunks_exact(f)
+                    .zip(dy[..batch * f].chunks_exact(f))
+                    .zip(dx[..batch * f].chunks_exact_mut(f))
+                {
+                    let (mean, rstd) = self.stats(xc);
+                    // xhat = (x - mean) rstd; dxhat = dy gamma;
+                    // dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
+                    // s1 = sum(dy gamma); s2 = sum(dy gamma (x - mean)) rstd.
+                    // One pass: the parameter gradients and both sums (16 partial sums each).
+                    let (mut a1, mut a2) = ([T::zero(); 16], [T::zero(); 16]);
+                    let whole = f / 16 * 16;
+                    let (gg_main, gg_rest) = ggamma.split_at_mut(whole);
+                    let (gb_main, gb_rest) = gbeta.split_at_mut(whole);
+                    let lanes = dyc
+                        .chunks_exact(16)
+                        .zip(xc.chunks_exact(16))
+                        .zip(gamma.chunks_exact(16))
+                        .zip(gg_main.chunks_exact_mut(16))
+                        .zip(gb_main.chunks_exact_mut(16));
+                    for ((((d, x), g), gg), gb) in lanes {
+                        for l in 0..16 {
+                            let c = x[l] - mean;
+                            let dg = d[l] * g[l];
+                            gg[l] += d[l] * c * rstd;
+                            gb[l] += d[l];
+                            a1[l] += dg;
+                            a2[l] += dg * c;
+                        }
+                    }
+                    let (mut s1, mut s2) =
+                        (a1.iter().fold(T::zero(), |a, &v| a + v), a2.iter().fold(T::zero(), |a, &v| a + v));
+                    for (k, (gg, gb)) in gg_rest.iter_mut().zip(gb_rest.iter_mut()).enumerate() {
+                        let (d, c) = (dyc[whole + k], xc[whole + k] - mean);
+                        *gg += d * c * rstd;
+                        *gb += d;
+                        s1 += d * gamma[whole + k];
+                        s2 += d * gamma[whole + k] * c;
+                    }
+                    let (m1, m2) = (s1 / n, s2 * rstd / n);
+                    for (((d, &x), &dyv), &g) in dxc.iter_mut().zip(xc).zip(dyc).zip(gamma) {
+                        *d = rstd * (dyv * g - m1 - (x - mean) * rstd * m2);
                     }
                 }
-                let (mut s1, mut s2) = (a1.iter().fold(T::zero(), |a, &v| a + v), a2.iter().fold(T::zero(), |a, &v| a + v));
-                for (k, (gg, gb)) in gg_rest.iter_mut().zip(gb_rest.iter_mut()).enumerate() {
-                    let (d, c) = (dyc[whole + k], xc[whole + k] - mean);
-                    *gg += d * c * rstd;
-                    *gb += d;
-                    s1 += d * gamma[whole + k];
-                    s2 += d * gamma[whole + k] * c;
-                }
-                let (m1, m2) = (s1 / n, s2 * rstd / n);
-                for (((d, &x), &dyv), &g) in dxc.iter_mut().zip(xc).zip(dyc).zip(gamma) {
-                    *d = rstd * (dyv * g - m1 - (x - mean) * rstd * m2);
-                }
-            }
-        })
+            },
+        )
     }
 }
 
@@ -96,12 +112,25 @@ impl LayerNorm {
     pub fn tensors(&self, params: &[f32], name: &str) -> Vec<super::checkpoint::Tensor> {
         let f = self.features;
         vec![
-            super::checkpoint::Tensor { name: format!("{name}.weight"), shape: vec![f], data: params[self.offset..self.offset + f].to_vec() },
-            super::checkpoint::Tensor { name: format!("{name}.bias"), shape: vec![f], data: params[self.offset + f..self.offset + 2 * f].to_vec() },
+            super::checkpoint::Tensor {
+                name: format!("{name}.weight"),
+                shape: vec![f],
+                data: params[self.offset..self.offset + f].to_vec(),
+            },
+            super::checkpoint::Tensor {
+                name: format!("{name}.bias"),
+                shape: vec![f],
+                data: params[self.offset + f..self.offset + 2 * f].to_vec(),
+            },
         ]
     }
 
-    pub fn load(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, name: &str) {
+    pub fn load(
+        &self,
+        params: &mut [f32],
+        tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>,
+        name: &str,
+    ) {
         let f = self.features;
         params[self.offset..self.offset + f].copy_from_slice(&tensors[&format!("{name}.weight")].data);
         params[self.offset + f..self.offset + 2 * f].copy_from_slice(&tensors[&format!("{name}.bias")].data);

@@ -35,20 +35,30 @@ impl Linear {
     pub fn forward<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
         self.forward_without_bias(params, x, batch, y);
         let b = self.bias(params);
-        super::simd::dispatch(#[inline(always)] || {
-            for col in y[..batch * self.outputs].chunks_exact_mut(self.outputs) {
-                for (v, &bi) in col.iter_mut().zip(b) {
-                    *v += bi;
+        super::simd::dispatch(
+            #[inline(always)]
+            || {
+                for col in y[..batch * self.outputs].chunks_exact_mut(self.outputs) {
+                    for (v, &bi) in col.iter_mut().zip(b) {
+                        *v += bi;
+                    }
                 }
-            }
-        });
+            },
+        );
     }
 
     /// `y = W x` alone, for a caller that adds the bias in a pass of its own (the same bits
     /// as `forward` once it has).
     pub fn forward_without_bias<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
         let (w, _) = self.split(params);
-        matmul(mat_mut(y, self.outputs, batch), Accum::Replace, mat(w, self.outputs, self.inputs), mat(x, self.inputs, batch), T::one(), par_for(self.outputs, batch, self.inputs));
+        matmul(
+            mat_mut(y, self.outputs, batch),
+            Accum::Replace,
+            mat(w, self.outputs, self.inputs),
+            mat(x, self.inputs, batch),
+            T::one(),
+            par_for(self.outputs, batch, self.inputs),
+        );
     }
 
     /// The bias b `[out]`.
@@ -57,20 +67,45 @@ impl Linear {
     }
 
     /// Accumulates dW += dy x^T and db += sum(dy) into `grads`; writes dx = W^T dy when asked.
-    pub fn backward<T: Float>(&self, params: &[T], grads: &mut [T], x: &[T], dy: &[T], batch: usize, dx: Option<&mut [T]>) {
+    pub fn backward<T: Float>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        x: &[T],
+        dy: &[T],
+        batch: usize,
+        dx: Option<&mut [T]>,
+    ) {
         let wlen = self.inputs * self.outputs;
         let (gw, gb) = grads[self.offset..self.offset + wlen + self.outputs].split_at_mut(wlen);
-        matmul(mat_mut(gw, self.outputs, self.inputs), Accum::Add, mat(dy, self.outputs, batch), mat(x, self.inputs, batch).transpose(), T::one(), par_for(self.outputs, self.inputs, batch));
-        super::simd::dispatch(#[inline(always)] || {
-            for col in dy[..batch * self.outputs].chunks_exact(self.outputs) {
-                for (g, &d) in gb.iter_mut().zip(col) {
-                    *g += d;
+        matmul(
+            mat_mut(gw, self.outputs, self.inputs),
+            Accum::Add,
+            mat(dy, self.outputs, batch),
+            mat(x, self.inputs, batch).transpose(),
+            T::one(),
+            par_for(self.outputs, self.inputs, batch),
+        );
+        super::simd::dispatch(
+            #[inline(always)]
+            || {
+                for col in dy[..batch * self.outputs].chunks_exact(self.outputs) {
+                    for (g, &d) in gb.iter_mut().zip(col) {
+                        *g += d;
+                    }
                 }
-            }
-        });
+            },
+        );
         if let Some(dx) = dx {
             let (w, _) = self.split(params);
-            matmul(mat_mut(dx, self.inputs, batch), Accum::Replace, mat(w, self.outputs, self.inputs).transpose(), mat(dy, self.outputs, batch), T::one(), par_for(self.inputs, batch, self.outputs));
+            matmul(
+                mat_mut(dx, self.inputs, batch),
+                Accum::Replace,
+                mat(w, self.outputs, self.inputs).transpose(),
+                mat(dy, self.outputs, batch),
+                T::one(),
+                par_for(self.inputs, batch, self.outputs),
+            );
         }
     }
 }
@@ -94,13 +129,19 @@ impl Linear {
     }
 
     /// Loads tensors already checked by `checkpoint::expect_tensors`.
-    pub fn load(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, name: &str) {
+    pub fn load(
+        &self,
+        params: &mut [f32],
+        tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>,
+        name: &str,
+    ) {
         let w = &tensors[&format!("{name}.weight")].data;
         for o in 0..self.outputs {
             for i in 0..self.inputs {
                 params[self.offset + i * self.outputs + o] = w[o * self.inputs + i];
             }
         }
-        params[self.offset + self.inputs * self.outputs..self.offset + self.num_params()].copy_from_slice(&tensors[&format!("{name}.bias")].data);
+        params[self.offset + self.inputs * self.outputs..self.offset + self.num_params()]
+            .copy_from_slice(&tensors[&format!("{name}.bias")].data);
     }
 }

@@ -26,23 +26,26 @@ pub fn cross_entropy<T: Float>(logits: &[T], classes: usize, targets: &[usize], 
         panic!("target class {t} out of range ({classes} classes)");
     }
     let mut loss = T::zero();
-    super::simd::dispatch(#[inline(always)] || {
-        for (b, &t) in targets.iter().enumerate() {
-            let col = &logits[b * classes..(b + 1) * classes];
-            let g = &mut grad[b * classes..(b + 1) * classes];
-            let max = super::simd::max(col);
-            for (gi, &v) in g.iter_mut().zip(col) {
-                *gi = (v - max).exp_fast();
+    super::simd::dispatch(
+        #[inline(always)]
+        || {
+            for (b, &t) in targets.iter().enumerate() {
+                let col = &logits[b * classes..(b + 1) * classes];
+                let g = &mut grad[b * classes..(b + 1) * classes];
+                let max = super::simd::max(col);
+                for (gi, &v) in g.iter_mut().zip(col) {
+                    *gi = (v - max).exp_fast();
+                }
+                let sum = super::simd::sum(g);
+                loss += sum.ln() + max - col[t];
+                let scale = inv_b / sum;
+                for gi in g.iter_mut() {
+                    *gi *= scale;
+                }
+                g[t] -= inv_b;
             }
-            let sum = super::simd::sum(g);
-            loss += sum.ln() + max - col[t];
-            let scale = inv_b / sum;
-            for gi in g.iter_mut() {
-                *gi *= scale;
-            }
-            g[t] -= inv_b;
-        }
-    });
+        },
+    );
     loss * inv_b
 }
 
@@ -66,7 +69,14 @@ pub fn expectile<T: Float>(pred: &[T], target: &[T], tau: f64, grad: &mut [T]) -
 /// std: `log_std` [dims]; pass a fixed vector for a fixed std). Returns the mean over the
 /// batch of `-weight_b * log p_b` (weights 1 for plain likelihood; AWR passes its weights) and
 /// writes its gradients with respect to the mean [dims x batch] and to `log_std`.
-pub fn weighted_gaussian_nll<T: Float>(mean: &[T], log_std: &[T], actions: &[T], weights: &[T], grad_mean: &mut [T], grad_log_std: &mut [T]) -> T {
+pub fn weighted_gaussian_nll<T: Float>(
+    mean: &[T],
+    log_std: &[T],
+    actions: &[T],
+    weights: &[T],
+    grad_mean: &mut [T],
+    grad_log_std: &mut [T],
+) -> T {
     let dims = log_std.len();
     let batch = weights.len();
     assert_eq!(mean.len(), dims * batch, "mean: expected {dims} x {batch} values");

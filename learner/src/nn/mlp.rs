@@ -59,7 +59,8 @@ impl Mlp {
         *self.config.widths.last().unwrap()
     }
     pub fn num_params(&self) -> usize {
-        self.linears.iter().map(Linear::num_params).sum::<usize>() + self.norms.iter().map(LayerNorm::num_params).sum::<usize>()
+        self.linears.iter().map(Linear::num_params).sum::<usize>()
+            + self.norms.iter().map(LayerNorm::num_params).sum::<usize>()
     }
 
     /// The layers, in order (for inference copies such as [`super::bf16::MlpBf16`]).
@@ -138,7 +139,16 @@ impl Mlp {
 
     /// Backward pass after `forward` with the same `x` and cache: accumulates parameter
     /// gradients into `grads`; writes dL/dx into `dx` when given.
-    pub fn backward<T: Float>(&self, params: &[T], grads: &mut [T], x: &[T], batch: usize, cache: &mut MlpCache<T>, dout: &[T], dx: Option<&mut [T]>) {
+    pub fn backward<T: Float>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        x: &[T],
+        batch: usize,
+        cache: &mut MlpCache<T>,
+        dout: &[T],
+        dx: Option<&mut [T]>,
+    ) {
         let widths = self.config.widths.clone();
         let mut dx = dx;
         let MlpCache { pre, normed, act, grad_a, grad_b, .. } = cache;
@@ -174,20 +184,35 @@ impl Mlp {
 /// `PREFIX.layers.K.bias` [out], `PREFIX.norms.K.weight` / `.bias` [features].
 impl Mlp {
     pub fn tensor_shapes(&self, prefix: &str) -> Vec<(String, Vec<usize>)> {
-        let mut v: Vec<_> = self.linears.iter().enumerate().flat_map(|(k, l)| l.tensor_shapes(&format!("{prefix}.layers.{k}"))).collect();
+        let mut v: Vec<_> = self
+            .linears
+            .iter()
+            .enumerate()
+            .flat_map(|(k, l)| l.tensor_shapes(&format!("{prefix}.layers.{k}")))
+            .collect();
         v.extend(self.norms.iter().enumerate().flat_map(|(k, n)| n.tensor_shapes(&format!("{prefix}.norms.{k}"))));
         v
     }
 
     /// The parameters as named row-major tensors.
     pub fn tensors(&self, params: &[f32], prefix: &str) -> Vec<super::checkpoint::Tensor> {
-        let mut v: Vec<_> = self.linears.iter().enumerate().flat_map(|(k, l)| l.tensors(params, &format!("{prefix}.layers.{k}"))).collect();
+        let mut v: Vec<_> = self
+            .linears
+            .iter()
+            .enumerate()
+            .flat_map(|(k, l)| l.tensors(params, &format!("{prefix}.layers.{k}")))
+            .collect();
         v.extend(self.norms.iter().enumerate().flat_map(|(k, n)| n.tensors(params, &format!("{prefix}.norms.{k}"))));
         v
     }
 
     /// Loads named tensors (checked with `checkpoint::expect_tensors`) into `params`.
-    pub fn load_tensors(&self, params: &mut [f32], tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>, prefix: &str) {
+    pub fn load_tensors(
+        &self,
+        params: &mut [f32],
+        tensors: &std::collections::BTreeMap<String, super::checkpoint::Tensor>,
+        prefix: &str,
+    ) {
         for (k, l) in self.linears.iter().enumerate() {
             l.load(params, tensors, &format!("{prefix}.layers.{k}"));
         }
@@ -210,13 +235,28 @@ impl Ensemble {
     }
 
     /// Forward of every member on the same input; `caches` holds one cache per member.
-    pub fn forward<'c, T: Float>(&self, params: &[T], x: &[T], batch: usize, caches: &'c mut Vec<MlpCache<T>>) -> Vec<&'c [T]> {
+    pub fn forward<'c, T: Float>(
+        &self,
+        params: &[T],
+        x: &[T],
+        batch: usize,
+        caches: &'c mut Vec<MlpCache<T>>,
+    ) -> Vec<&'c [T]> {
         caches.resize_with(self.members.len(), MlpCache::default);
         self.members.iter().zip(caches.iter_mut()).map(|(m, c)| m.forward(params, x, batch, c)).collect()
     }
 
     /// Backward of member `k` (its cache from the last forward) with upstream gradient `dout`.
-    pub fn backward_member<T: Float>(&self, k: usize, params: &[T], grads: &mut [T], x: &[T], batch: usize, caches: &mut [MlpCache<T>], dout: &[T]) {
+    pub fn backward_member<T: Float>(
+        &self,
+        k: usize,
+        params: &[T],
+        grads: &mut [T],
+        x: &[T],
+        batch: usize,
+        caches: &mut [MlpCache<T>],
+        dout: &[T],
+    ) {
         self.members[k].backward(params, grads, x, batch, &mut caches[k], dout, None);
     }
 }

@@ -13,10 +13,10 @@ pub mod activation;
 pub mod adam;
 pub mod attention;
 pub mod bf16;
-pub mod int8;
 pub mod checkpoint;
 pub mod fused_attention;
 pub mod gpt;
+pub mod int8;
 pub mod layer_norm;
 pub mod linear;
 pub mod loss;
@@ -29,7 +29,9 @@ use faer::{MatMut, MatRef, Par};
 use sim_workers::rng::Rng;
 
 /// The scalar types the networks run in.
-pub trait Float: faer::traits::RealField + num_traits::Float + Copy + Default + Send + Sync + std::fmt::Debug + 'static {
+pub trait Float:
+    faer::traits::RealField + num_traits::Float + Copy + Default + Send + Sync + std::fmt::Debug + 'static
+{
     fn from_f64(x: f64) -> Self;
     fn to_f64(self) -> f64;
     /// tanh: a vectorisable rational approximation for f32 (max error about 1e-7), the exact
@@ -106,7 +108,12 @@ pub fn fast_exp_f32(x: f32) -> f32 {
 pub fn fast_tanh_f32(x: f32) -> f32 {
     let x = x.clamp(-7.905_311, 7.905_311);
     let x2 = x * x;
-    let p = x2 * (x2 * (x2 * (x2 * (x2 * (x2 * -2.760_768_5e-16 + 2.000_187_9e-13) + -8.604_671_5e-11) + 5.122_297_3e-8) + 1.485_722_4e-5) + 6.372_619_3e-4) + 4.893_524_6e-3;
+    let p = x2
+        * (x2
+            * (x2 * (x2 * (x2 * (x2 * -2.760_768_5e-16 + 2.000_187_9e-13) + -8.604_671_5e-11) + 5.122_297_3e-8)
+                + 1.485_722_4e-5)
+            + 6.372_619_3e-4)
+        + 4.893_524_6e-3;
     let q = x2 * (x2 * (x2 * 1.198_258_4e-6 + 1.185_347_1e-4) + 2.268_434_7e-3) + 4.893_525e-3;
     (x * p) / q
 }
