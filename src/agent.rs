@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex};
 
 use ipc_schemas::TaskSpec;
 use learner::agent::{ActScratch, Agent, Episode, Replan};
-use sim_workers::rng::{derive_seed, Rng};
+use qphil_data::rng::{derive_seed, Rng};
 use sim_workers::{EnvSpec, TaskSet};
 
 use crate::eval::{Controller, EpisodePlan, EpisodeResult, Execution, Report};

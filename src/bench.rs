@@ -5,8 +5,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use ipc_schemas::EnvStatus;
+use qphil_data::rng::Rng;
 use serde::Serialize;
-use sim_workers::rng::Rng;
 use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
 
 #[derive(Debug, Serialize)]
@@ -139,7 +139,7 @@ pub mod nn {
     use learner::nn::loss::{cross_entropy, mse};
     use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
     use learner::nn::Params;
-    use sim_workers::rng::Rng;
+    use qphil_data::rng::Rng;
     use std::time::Instant;
 
     fn median_secs(mut f: impl FnMut(), warm: usize, reps: usize) -> f64 {

@@ -1,9 +1,9 @@
 //! Fidelity tests of the rapier ant against the MuJoCo model's facts.
 
+use qphil_data::rng::Rng;
 use sim_workers::ant::{hinge_range, Ant, AntConfig, AntState, Physics, ACTUATOR_HINGE, OBS_DIM};
 use sim_workers::expert::{AntTrot, TrotParams};
 use sim_workers::maze::Maze;
-use sim_workers::rng::Rng;
 use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
 use std::sync::Arc;
 

@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Arc;
 
+use qphil_data::dataset::Dataset;
+use qphil_data::npz::{write_npz, NpyArray};
 use sim_workers::collect::{collect, CollectConfig, Style};
-use sim_workers::dataset::Dataset;
-use sim_workers::npz::{write_npz, NpyArray};
 use sim_workers::{sample_tasks, EnvSpec, TaskSet};
 
 fn fixture(name: &str) -> PathBuf {
@@ -185,7 +185,7 @@ fn broken_files_are_refused_with_the_key_and_the_problem() {
     assert!(e.contains("key `terminals`") && e.contains("not terminal"), "{e}");
     let e = msg(&write(&[("observations", &obs), ("terminals", &term), ("goals", &goals)]));
     assert!(e.contains("key `actions`: missing"), "{e}");
-    let f64obs = NpyArray { shape: vec![3, 4], data: sim_workers::npz::NpyData::F64(vec![0.0; 12]) };
+    let f64obs = NpyArray { shape: vec![3, 4], data: qphil_data::npz::NpyData::F64(vec![0.0; 12]) };
     let e = msg(&write(&[("observations", &f64obs), ("actions", &act), ("terminals", &term), ("goals", &goals)]));
     assert!(e.contains("expected float32 (<f4), found <f8"), "{e}");
 }

@@ -3,9 +3,9 @@
 use std::sync::Arc;
 
 use ipc_schemas::EnvStatus;
+use qphil_data::rng::Rng;
 use sim_workers::maze::Maze;
 use sim_workers::point::{PointMass, RADIUS};
-use sim_workers::rng::Rng;
 use sim_workers::{sample_tasks, Env, EnvBatch, EnvSpec, Task, TaskSet};
 
 fn spec(name: &str) -> Arc<EnvSpec> {

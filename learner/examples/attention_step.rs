@@ -3,7 +3,7 @@
 //! `taskset -c 0 target/release/examples/attention_step [REPS]`.
 use learner::nn::attention::{AttentionCache, AttentionProducts, CausalSelfAttention};
 use learner::nn::Params;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 fn main() {
     let reps: usize = std::env::args().nth(1).map_or(50, |s| s.parse().expect("REPS"));

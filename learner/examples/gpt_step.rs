@@ -4,7 +4,7 @@ use learner::nn::adam::{Adam, AdamConfig};
 use learner::nn::gpt::{Gpt, GptCache, GptConfig};
 use learner::nn::loss::cross_entropy;
 use learner::nn::Params;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 fn main() {
     let steps: usize = std::env::args().nth(1).map_or(40, |s| s.parse().expect("STEPS"));

@@ -5,7 +5,7 @@ use learner::nn::activation::Activation;
 use learner::nn::int8::MlpInt8;
 use learner::nn::mlp::{Mlp, MlpConfig};
 use learner::nn::Params;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 use std::time::Instant;
 
 fn main() {

@@ -10,8 +10,8 @@
 //! agent whose landmark is in none of its plan's landmarks plans again from where it is:
 //! greedily (`1`) or as the shortest of 10 plans sampled at temperature 1 (`10`).
 
+use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
-use sim_workers::rng::Rng;
 
 use crate::iql::GoalPolicy;
 use crate::nn::mlp::MlpCache;

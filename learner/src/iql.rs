@@ -13,8 +13,9 @@
 //! States and goals are standardised by the dataset's mean and spread (goals by the x, y
 //! entries'), actions are the actor's mean clipped to [-1, 1].
 
+use qphil_data::relabel::GoalBatch;
+use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
-use sim_workers::rng::Rng;
 
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
@@ -82,18 +83,6 @@ impl Standardizer {
             std: sq.iter().map(|&v| (v.sqrt() as f32).max(1e-3)).collect(),
         }
     }
-}
-
-/// One training batch, column-major: `obs`/`next_obs` `[obs_dim x B]`, `goals` `[2 x B]`
-/// (positions), `actions` `[act_dim x B]`, `rewards` and `masks` `[B]`.
-#[derive(Clone, Debug, Default)]
-pub struct IqlBatch {
-    pub obs: Vec<f32>,
-    pub next_obs: Vec<f32>,
-    pub goals: Vec<f32>,
-    pub actions: Vec<f32>,
-    pub rewards: Vec<f32>,
-    pub masks: Vec<f32>,
 }
 
 /// Losses of one step.
@@ -201,7 +190,7 @@ impl GoalPolicy {
 
     /// One step: the value on `batch`, the actor on `actor_batch` (which may be the same
     /// batch; its goals are what the actor is trained toward).
-    pub fn update(&mut self, batch: &IqlBatch, actor_batch: &IqlBatch, s: &mut IqlTrainer) -> IqlLosses {
+    pub fn update(&mut self, batch: &GoalBatch, actor_batch: &GoalBatch, s: &mut IqlTrainer) -> IqlLosses {
         let c = self.config.clone();
         let n = batch.rewards.len();
         self.input(&batch.obs, &batch.goals, &mut s.x);
@@ -380,9 +369,9 @@ mod tests {
         let mut p = GoalPolicy::new(&cfg, 2, 1, norm, 3);
         let mut scratch = p.trainer();
         let mut rng = Rng::new(4);
-        let mut batch = IqlBatch::default();
+        let mut batch = GoalBatch::default();
         for _ in 0..cfg.steps {
-            batch = IqlBatch::default();
+            batch = GoalBatch::default();
             for _ in 0..cfg.batch {
                 let x = rng.below(10) as f32;
                 let a = if rng.below(2) == 0 { -1.0f32 } else { 1.0 };

@@ -12,8 +12,8 @@
 //! until it writes the goal or the plan reaches the context length; loops are then cut
 //! (a landmark met twice keeps only its last visit), so a plan never revisits a landmark.
 
+use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
-use sim_workers::rng::Rng;
 
 use crate::nn::adam::{Adam, AdamConfig};
 use crate::nn::checkpoint::{self, CheckpointError};

@@ -22,17 +22,18 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use qphil_data::dataset::Dataset;
+use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
-use sim_workers::dataset::Dataset;
-use sim_workers::rng::Rng;
 
 use crate::agent::{Agent, AgentConfig};
-use crate::iql::{GoalPolicy, IqlBatch, IqlConfig, Standardizer};
+use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::planner::{Planner, PlannerConfig};
 use crate::quantizer::{
-    dataset_tokens, Episodes, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer,
+    dataset_tokens, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer,
 };
 use crate::sequences::{collapse, landmark_targets, stitch, StitchConfig};
+use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
 
 /// Which tokenizer, and its settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -457,7 +458,7 @@ fn landmark_stage(
     let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), run.seed(stage));
     let mut trainer = p.trainer();
     let mut rng = Rng::new(run.seed(stage) ^ 3);
-    let mut batch = IqlBatch::default();
+    let mut batch = GoalBatch::default();
     let every = (c.steps / 50).max(1);
     for step in 0..c.steps {
         sampler.fill(dataset, c.batch, &mut rng, &mut batch);
@@ -478,18 +479,16 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
     let dataset = run.dataset;
     let gc = &run.config.goal_policy;
     let c = &gc.iql;
-    let sampler = GoalSampler::new(dataset);
-    if sampler.starts.is_empty() {
-        return Err("goal policy: the dataset has no transitions".into());
-    }
+    let sampler = GoalSampler::new(dataset, 2).map_err(|e| format!("goal policy: {e}"))?;
+    let (value_goals, actor_goals) = (GoalMix::value(c.discount), GoalMix::actor_within(gc.actor_goal_horizon));
     let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), run.seed(stage));
     let mut trainer = p.trainer();
     let mut rng = Rng::new(run.seed(stage) ^ 4);
-    let (mut vb, mut ab) = (IqlBatch::default(), IqlBatch::default());
+    let (mut vb, mut ab) = (GoalBatch::default(), GoalBatch::default());
     let every = (c.steps / 50).max(1);
     for step in 0..c.steps {
-        sampler.fill_value(dataset, c.batch, c.discount, &mut rng, &mut vb);
-        sampler.fill_actor(dataset, c.batch, gc.actor_goal_horizon, &mut rng, &mut ab);
+        sampler.fill(dataset, c.batch, &value_goals, &mut rng, &mut vb);
+        sampler.fill(dataset, c.batch, &actor_goals, &mut rng, &mut ab);
         let l = p.update(&vb, &ab, &mut trainer);
         if (step + 1) % every == 0 || step + 1 == c.steps {
             report_iql(run, stage, step + 1, c.steps, &l, rows);
@@ -545,18 +544,6 @@ pub fn load_agent(dir: &Path) -> Result<Agent, String> {
     Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config })
 }
 
-fn push_transition(dataset: &Dataset, t: usize, b: &mut IqlBatch) {
-    b.obs.extend_from_slice(dataset.observation(t));
-    b.next_obs.extend_from_slice(dataset.observation(t + 1));
-    b.actions.extend_from_slice(&dataset.actions[t * dataset.act_dim..(t + 1) * dataset.act_dim]);
-}
-
-fn clear(b: &mut IqlBatch) {
-    for v in [&mut b.obs, &mut b.next_obs, &mut b.goals, &mut b.actions, &mut b.rewards, &mut b.masks] {
-        v.clear();
-    }
-}
-
 /// The landmark policy's relabelling (see the module comment).
 struct LandmarkSampler {
     rows: Vec<usize>,
@@ -582,68 +569,14 @@ impl LandmarkSampler {
         LandmarkSampler { rows, targets, reached, centroids }
     }
 
-    fn fill(&self, dataset: &Dataset, n: usize, rng: &mut Rng, b: &mut IqlBatch) {
-        clear(b);
+    fn fill(&self, dataset: &Dataset, n: usize, rng: &mut Rng, b: &mut GoalBatch) {
+        b.clear();
         for _ in 0..n {
             let i = rng.below(self.rows.len());
-            push_transition(dataset, self.rows[i], b);
+            b.push_transition(dataset, self.rows[i]);
             b.goals.extend_from_slice(&self.centroids[self.targets[i] as usize]);
             b.rewards.push(-1.0);
             b.masks.push(if self.reached[i] { 0.0 } else { 1.0 });
-        }
-    }
-}
-
-/// The goal policy's relabelling (see the module comment).
-struct GoalSampler {
-    rows: Episodes,
-    /// Rows with a next row in their episode.
-    starts: Vec<usize>,
-}
-
-impl GoalSampler {
-    fn new(dataset: &Dataset) -> GoalSampler {
-        let rows = Episodes::new(dataset);
-        let starts = (0..dataset.len()).filter(|&t| t + 1 < rows.end(t)).collect();
-        GoalSampler { rows, starts }
-    }
-
-    fn xy(dataset: &Dataset, row: usize) -> [f32; 2] {
-        let o = dataset.observation(row);
-        [o[0], o[1]]
-    }
-
-    fn fill_value(&self, dataset: &Dataset, n: usize, discount: f64, rng: &mut Rng, b: &mut IqlBatch) {
-        clear(b);
-        for _ in 0..n {
-            let t = self.starts[rng.below(self.starts.len())];
-            let u = rng.next_f64();
-            let g = if u < 0.2 {
-                t
-            } else if u < 0.7 {
-                // Geometric offset with success probability 1 - discount, at least 1.
-                let k = 1 + ((1.0 - rng.next_f64()).ln() / discount.ln()).floor() as usize;
-                (t + k).min(self.rows.end(t) - 1)
-            } else {
-                rng.below(dataset.len())
-            };
-            push_transition(dataset, t, b);
-            b.goals.extend_from_slice(&Self::xy(dataset, g));
-            let success = g == t;
-            b.rewards.push(if success { 0.0 } else { -1.0 });
-            b.masks.push(if success { 0.0 } else { 1.0 });
-        }
-    }
-
-    fn fill_actor(&self, dataset: &Dataset, n: usize, horizon: usize, rng: &mut Rng, b: &mut IqlBatch) {
-        clear(b);
-        for _ in 0..n {
-            let t = self.starts[rng.below(self.starts.len())];
-            let g = (t + 1 + rng.below(horizon.max(1))).min(self.rows.end(t) - 1);
-            push_transition(dataset, t, b);
-            b.goals.extend_from_slice(&Self::xy(dataset, g));
-            b.rewards.push(-1.0);
-            b.masks.push(1.0);
         }
     }
 }
@@ -704,7 +637,7 @@ mod tests {
         assert_eq!(s.targets, vec![1, 1, 2, 2, 1, 1, 0, 0]);
         // The episode of the goal ends when the next state is inside the target landmark.
         assert_eq!(s.reached, vec![false, true, false, true, false, true, false, true]);
-        let mut b = IqlBatch::default();
+        let mut b = GoalBatch::default();
         s.fill(&d, 64, &mut Rng::new(0), &mut b);
         for i in 0..64 {
             let x = b.obs[2 * i];
@@ -721,35 +654,6 @@ mod tests {
         // Landmark 1's centroid is the mean of x = 2, 3, 3, 2.
         assert_eq!(landmarks.map.centroids[1], [2.5, 0.0]);
         assert!(landmarks.map.adjacent(0, 1) && landmarks.map.adjacent(1, 2) && !landmarks.map.adjacent(0, 2));
-    }
-
-    #[test]
-    fn goal_relabelling_follows_hiql() {
-        let d = line_dataset();
-        let s = GoalSampler::new(&d);
-        assert_eq!(s.starts, vec![0, 1, 2, 3, 4, 6, 7, 8, 9, 10], "every row with a next row in its episode");
-        let mut b = IqlBatch::default();
-        let n = 4000;
-        s.fill_value(&d, n, 0.9, &mut Rng::new(1), &mut b);
-        let reached = b.rewards.iter().filter(|&&r| r == 0.0).count() as f64 / n as f64;
-        assert!(
-            (0.18..0.30).contains(&reached),
-            "about 20% of value goals are the state itself (plus random hits): {reached}"
-        );
-        for i in 0..n {
-            let success = b.rewards[i] == 0.0;
-            assert_eq!(b.masks[i], if success { 0.0 } else { 1.0 });
-            if success {
-                assert_eq!(b.goals[2 * i], b.obs[2 * i], "a reached goal is the state's own position");
-            }
-        }
-        s.fill_actor(&d, n, 2, &mut Rng::new(2), &mut b);
-        for i in 0..n {
-            // Actor goals lie 1..=2 steps ahead on the same trajectory (clamped to its end).
-            let (x, g, a) = (b.obs[2 * i], b.goals[2 * i], b.actions[i]);
-            let ahead = (g - x) * a;
-            assert!((1.0..=2.0).contains(&ahead), "x {x} goal {g} action {a}");
-        }
     }
 
     #[test]

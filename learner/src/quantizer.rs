@@ -19,9 +19,10 @@
 
 use std::collections::BTreeSet;
 
+use qphil_data::dataset::Dataset;
+use qphil_data::episodes::Episodes;
+use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
-use sim_workers::dataset::Dataset;
-use sim_workers::rng::Rng;
 
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
@@ -164,57 +165,6 @@ impl LandmarkMap {
     pub fn plan_is_valid(&self, plan: &[u32]) -> bool {
         plan.windows(2).all(|w| self.adjacent(w[0], w[1]))
     }
-}
-
-/// For each token, how many connected pieces of free space it covers: the maze's free space
-/// sampled on a square lattice of `spacing` metres, lattice points joined to their four
-/// neighbours when both are free and share a token. A landmark that is one walkable zone
-/// counts 1; 0 means the token covers no free point.
-pub fn token_pieces(maze: &sim_workers::maze::Maze, tokenizer: &dyn Tokenizer, spacing: f64) -> Vec<usize> {
-    let (lo, hi) = maze.world_bounds();
-    let nx = ((hi[0] - lo[0]) / spacing).floor() as usize;
-    let ny = ((hi[1] - lo[1]) / spacing).floor() as usize;
-    let point = |i: usize, j: usize| [lo[0] + (i as f64 + 0.5) * spacing, lo[1] + (j as f64 + 0.5) * spacing];
-    let free: Vec<bool> = (0..ny)
-        .flat_map(|j| (0..nx).map(move |i| (i, j)))
-        .map(|(i, j)| maze.cell_of(point(i, j)).is_some_and(|c| maze.is_free(c)))
-        .collect();
-    let xy: Vec<[f64; 2]> = (0..ny).flat_map(|j| (0..nx).map(move |i| point(i, j))).collect();
-    let mut tok = vec![0u32; xy.len()];
-    tokenizer.tokens_of(&xy, &mut tok);
-    let mut seen = vec![false; xy.len()];
-    let mut pieces = vec![0usize; tokenizer.tokens()];
-    for start in 0..xy.len() {
-        if !free[start] || seen[start] {
-            continue;
-        }
-        pieces[tok[start] as usize] += 1;
-        let mut stack = vec![start];
-        seen[start] = true;
-        while let Some(k) = stack.pop() {
-            let (i, j) = (k % nx, k / nx);
-            let mut near = Vec::with_capacity(4);
-            if i > 0 {
-                near.push(k - 1);
-            }
-            if i + 1 < nx {
-                near.push(k + 1);
-            }
-            if j > 0 {
-                near.push(k - nx);
-            }
-            if j + 1 < ny {
-                near.push(k + nx);
-            }
-            for n in near {
-                if free[n] && !seen[n] && tok[n] == tok[start] {
-                    seen[n] = true;
-                    stack.push(n);
-                }
-            }
-        }
-    }
-    pieces
 }
 
 /// Settings of the VQ-VAE tokenizer (see the module comment for the loss).
@@ -420,28 +370,6 @@ impl VqNet {
             push: push.to_f64(),
             total: total.to_f64(),
         }
-    }
-}
-
-/// Rows of a dataset grouped by episode, for sampling pairs in time and relabelling.
-pub(crate) struct Episodes {
-    pub of_row: Vec<usize>,
-    pub ranges: Vec<std::ops::Range<usize>>,
-}
-
-impl Episodes {
-    /// The end (exclusive) of `row`'s episode (0 for a row in no episode).
-    pub fn end(&self, row: usize) -> usize {
-        self.ranges.get(self.of_row[row]).map_or(0, |r| r.end)
-    }
-
-    pub fn new(dataset: &Dataset) -> Episodes {
-        let ranges = dataset.episodes();
-        let mut of_row = vec![0; dataset.len()];
-        for (e, r) in ranges.iter().enumerate() {
-            of_row[r.clone()].iter_mut().for_each(|v| *v = e);
-        }
-        Episodes { of_row, ranges }
     }
 }
 

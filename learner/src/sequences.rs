@@ -6,7 +6,7 @@
 
 use std::collections::HashMap;
 
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 /// `tokens` with consecutive repeats collapsed: `[3, 3, 5, 5, 5, 3]` -> `[3, 5, 3]`.
 pub fn collapse(tokens: &[u32]) -> Vec<u32> {

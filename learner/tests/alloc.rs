@@ -8,7 +8,7 @@ use learner::nn::activation::Activation;
 use learner::nn::gpt::{Gpt, GptConfig};
 use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
 use learner::nn::Params;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 struct Counting;
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);

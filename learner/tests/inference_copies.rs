@@ -5,7 +5,7 @@ use learner::nn::bf16::MlpBf16;
 use learner::nn::int8::MlpInt8;
 use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
 use learner::nn::Params;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 /// Worst absolute error of `approx` against the f32 MLP over 20 random inputs, and the
 /// largest f32 output.

@@ -8,7 +8,7 @@ use learner::nn::linear::Linear;
 use learner::nn::loss::mse;
 use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
 use learner::nn::{fast_exp_f32, fast_tanh_f32, Params};
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 fn randn(n: usize, rng: &mut Rng) -> Vec<f64> {
     (0..n).map(|_| rng.normal()).collect()

@@ -7,7 +7,7 @@ use learner::nn::fused_attention;
 use learner::nn::gpt::{Gpt, GptCache, GptConfig};
 use learner::nn::loss::{cross_entropy, expectile, l2_normalize, l2_normalize_backward, weighted_gaussian_nll};
 use learner::nn::Params;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 fn randn(n: usize, rng: &mut Rng) -> Vec<f64> {
     (0..n).map(|_| rng.normal()).collect()

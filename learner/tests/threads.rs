@@ -6,7 +6,7 @@ use learner::nn::adam::{Adam, AdamConfig};
 use learner::nn::loss::mse;
 use learner::nn::mlp::{Mlp, MlpCache, MlpConfig};
 use learner::nn::Params;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 fn run(threads: usize) -> Vec<f32> {
     learner::nn::set_threads(threads);

@@ -1,11 +1,60 @@
 //! The VQ-VAE tokenizer on a collected point-maze dataset: landmarks are connected zones of
 //! free space, training is deterministic by seed, and checkpoints round-trip.
 
-use learner::quantizer::{
-    dataset_tokens, token_pieces, LandmarkMap, Landmarks, Tokenizer, TrainedTokenizer, VqConfig, VqTokenizer,
-};
+use learner::quantizer::{dataset_tokens, LandmarkMap, Landmarks, Tokenizer, TrainedTokenizer, VqConfig, VqTokenizer};
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::EnvSpec;
+
+/// For each token, how many connected pieces of free space it covers: the maze's free space
+/// sampled on a square lattice of `spacing` metres, lattice points joined to their four
+/// neighbours when both are free and share a token. A landmark that is one walkable zone
+/// counts 1; 0 means the token covers no free point.
+fn token_pieces(maze: &sim_workers::maze::Maze, tokenizer: &dyn Tokenizer, spacing: f64) -> Vec<usize> {
+    let (lo, hi) = maze.world_bounds();
+    let nx = ((hi[0] - lo[0]) / spacing).floor() as usize;
+    let ny = ((hi[1] - lo[1]) / spacing).floor() as usize;
+    let point = |i: usize, j: usize| [lo[0] + (i as f64 + 0.5) * spacing, lo[1] + (j as f64 + 0.5) * spacing];
+    let free: Vec<bool> = (0..ny)
+        .flat_map(|j| (0..nx).map(move |i| (i, j)))
+        .map(|(i, j)| maze.cell_of(point(i, j)).is_some_and(|c| maze.is_free(c)))
+        .collect();
+    let xy: Vec<[f64; 2]> = (0..ny).flat_map(|j| (0..nx).map(move |i| point(i, j))).collect();
+    let mut tok = vec![0u32; xy.len()];
+    tokenizer.tokens_of(&xy, &mut tok);
+    let mut seen = vec![false; xy.len()];
+    let mut pieces = vec![0usize; tokenizer.tokens()];
+    for start in 0..xy.len() {
+        if !free[start] || seen[start] {
+            continue;
+        }
+        pieces[tok[start] as usize] += 1;
+        let mut stack = vec![start];
+        seen[start] = true;
+        while let Some(k) = stack.pop() {
+            let (i, j) = (k % nx, k / nx);
+            let mut near = Vec::with_capacity(4);
+            if i > 0 {
+                near.push(k - 1);
+            }
+            if i + 1 < nx {
+                near.push(k + 1);
+            }
+            if j > 0 {
+                near.push(k - nx);
+            }
+            if j + 1 < ny {
+                near.push(k + nx);
+            }
+            for n in near {
+                if free[n] && !seen[n] && tok[n] == tok[start] {
+                    seen[n] = true;
+                    stack.push(n);
+                }
+            }
+        }
+    }
+    pieces
+}
 
 /// Shares of the used tokens that cover exactly one connected piece of free space.
 fn connected_share(spec: &EnvSpec, tok: &dyn Tokenizer) -> f64 {

@@ -15,7 +15,7 @@
 use rapier3d::prelude::*;
 
 use crate::maze::{Maze, CELL_SIZE};
-use crate::rng::Rng;
+use qphil_data::rng::Rng;
 
 pub const OBS_DIM: usize = 29;
 pub const ACT_DIM: usize = 8;

@@ -18,12 +18,12 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
-use crate::dataset::Dataset;
 use crate::env::{Embodiment, Env, EnvSpec};
 use crate::expert::Expert;
 use crate::maze::{Cell, Maze};
-use crate::rng::{derive_seed, Rng};
 use crate::task::{noisy_position, Task};
+use qphil_data::dataset::Dataset;
+use qphil_data::rng::{derive_seed, Rng};
 
 /// Written into every dataset's metadata.
 pub const GENERATOR_VERSION: &str = "qphil-collect/1";

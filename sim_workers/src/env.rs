@@ -15,9 +15,9 @@ use ipc_schemas::{status, EnvStatus};
 use crate::ant::{Ant, AntConfig, AntState, Physics};
 use crate::maze::Maze;
 use crate::point::PointMass;
-use crate::rng::Rng;
 use crate::task::Task;
 use crate::{ant, point};
+use qphil_data::rng::Rng;
 
 /// Success radius around the goal, metres (both embodiments).
 pub const SUCCESS_RADIUS: f64 = 0.5;

@@ -4,13 +4,10 @@
 pub mod ant;
 pub mod batch;
 pub mod collect;
-pub mod dataset;
 pub mod env;
 pub mod expert;
 pub mod maze;
-pub mod npz;
 pub mod point;
-pub mod rng;
 pub mod task;
 pub mod worker;
 

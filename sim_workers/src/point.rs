@@ -12,7 +12,7 @@
 //! - success radius 0.5 m, as for the ant.
 
 use crate::maze::{Maze, CELL_SIZE};
-use crate::rng::Rng;
+use qphil_data::rng::Rng;
 
 pub const OBS_DIM: usize = 4;
 pub const ACT_DIM: usize = 2;

@@ -5,7 +5,7 @@
 //! are drawn, so a run over 1,000 pairs and one over 10 share their first 10 tasks.
 
 use crate::maze::{Cell, Maze};
-use crate::rng::{derive_seed, Rng};
+use qphil_data::rng::{derive_seed, Rng};
 
 /// Noise on random-pair and OGBench positions: U(-1, 1) m per axis.
 pub const POSITION_NOISE: f64 = 1.0;

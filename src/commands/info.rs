@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
+use qphil_data::dataset::Dataset;
 use serde_json::json;
-use sim_workers::dataset::Dataset;
 use sim_workers::maze::{Maze, BUILTIN_MAZES};
 use sim_workers::EnvSpec;
 

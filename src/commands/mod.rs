@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use clap::{Args, ValueEnum};
+use qphil_data::dataset::Dataset;
 use sim_workers::ant::Physics;
-use sim_workers::dataset::Dataset;
 use sim_workers::{EnvSpec, TaskSet};
 
 #[derive(Clone, Copy, ValueEnum)]

@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use qphil::eval::Report;
 use qphil::render::{read_trajectories, Picture};
-use sim_workers::dataset::Dataset;
+use qphil_data::dataset::Dataset;
 use sim_workers::EnvSpec;
 
 use super::EnvArgs;

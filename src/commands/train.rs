@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use learner::qphil::{QphilConfig, Stage, TrainObserver, TrainOptions};
 use qphil::progress::ProgressLine;
-use sim_workers::dataset::Dataset;
+use qphil_data::dataset::Dataset;
 
 #[derive(Subcommand)]
 pub enum TrainCommand {

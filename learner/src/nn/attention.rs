@@ -5,7 +5,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 use super::fused_attention as fused;
 use super::linear::Linear;

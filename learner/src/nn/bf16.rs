@@ -223,7 +223,7 @@ mod tests {
     /// of f32 additions), odd sizes included.
     #[test]
     fn both_kernels_agree() {
-        let mut rng = sim_workers::rng::Rng::new(5);
+        let mut rng = qphil_data::rng::Rng::new(5);
         for (inputs, outputs) in [(58, 512), (7, 3), (129, 70)] {
             let w: Vec<f32> = (0..inputs * outputs).map(|_| rng.normal() as f32 * 0.1).collect();
             let b: Vec<f32> = (0..outputs).map(|_| rng.normal() as f32).collect();

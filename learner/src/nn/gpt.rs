@@ -3,7 +3,7 @@
 //! Trained by teacher forcing over whole sequences; generates one position at a time with a
 //! key/value cache per block.
 
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 use super::activation::{gelu_backward_from_tanh, gelu_forward_with_bias, Activation};
 use super::attention::{AttentionCache, CausalSelfAttention, Embedding, KvCache};

@@ -298,7 +298,7 @@ mod tests {
     /// the sums of the rounded operands; odd sizes included.
     #[test]
     fn both_kernels_agree_exactly() {
-        let mut rng = sim_workers::rng::Rng::new(5);
+        let mut rng = qphil_data::rng::Rng::new(5);
         for (inputs, outputs) in [(58, 512), (7, 3), (129, 70), (512, 8), (37, 16), (9, 17)] {
             let w: Vec<f32> = (0..inputs * outputs).map(|_| rng.normal() as f32 * 0.1).collect();
             let x: Vec<f32> = (0..inputs).map(|_| rng.normal() as f32).collect();

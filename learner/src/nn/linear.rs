@@ -2,7 +2,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::Accum;
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 use super::{mat, mat_mut, par_for, uniform_init, Float, Params};
 

@@ -1,7 +1,7 @@
 //! Multi-layer perceptron: Linear -> activation -> [LayerNorm] for each hidden layer, then a
 //! final Linear (OGBench's `MLP` layout, and the PyTorch peer's).
 
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 use super::activation::Activation;
 use super::layer_norm::LayerNorm;

@@ -26,7 +26,7 @@ pub mod simd;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use faer::{MatMut, MatRef, Par};
-use sim_workers::rng::Rng;
+use qphil_data::rng::Rng;
 
 /// The scalar types the networks run in.
 pub trait Float:

@@ -1,0 +1,19 @@
+//! qphil's data side, shared by the simulator (which writes datasets) and the learner (which
+//! reads and relabels them); it links neither physics nor IPC.
+//!
+//! - [`rng`]: the project's own seeded generator (xoshiro256**), stable across crate versions.
+//! - [`npz`]: NumPy `.npy` / `.npz` writing and reading.
+//! - [`dataset`]: the OGBench-style dataset schema and its validation on load.
+//! - [`episodes`]: a dataset's rows grouped by episode.
+//! - [`relabel`]: goal relabelling as OGBench's `GCDataset` / `HGCDataset` sample it (value
+//!   goals from the state itself, its trajectory or anywhere; actor goals; subgoals).
+
+pub mod dataset;
+pub mod episodes;
+pub mod npz;
+pub mod relabel;
+pub mod rng;
+
+pub use dataset::Dataset;
+pub use episodes::Episodes;
+pub use rng::Rng;
