@@ -1,19 +1,18 @@
 //! Evaluation: run a policy over a list of tasks and gather one result per task, either in
 //! this process (batches of envs, one per thread) or through the runtime's worker processes
-//! ([`Execution`]). Each task's episode depends only on the task (its reset noise comes from
+//! ([`Execution`]), both on the runtime's one schedule and the simulator's one stepping path. Each task's episode depends only on the task (its reset noise comes from
 //! the task seed) and on the policy, never on which thread, worker or env slot ran it, so
 //! results do not depend on `--jobs`, `--workers` or the batch size.
 
 use std::collections::HashSet;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
-use ipc_schemas::{EnvStatus, TaskSpec};
-use runtime::process::termination_requested;
+use ipc_schemas::{EnvCommand, EnvStatus, TaskSpec};
+use learner::agents::EpisodePlan;
 use serde::{Deserialize, Serialize};
 use sim_workers::expert::Expert;
-use sim_workers::{sample_tasks, EnvBatch, EnvSpec, Task, TaskSet};
+use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
 
 use crate::progress::ProgressLine;
 
@@ -36,27 +35,12 @@ pub struct EpisodeResult {
     pub plan: Option<EpisodePlan>,
 }
 
-/// One episode's plan: its landmarks, whether consecutive landmarks are neighbours in the
-/// dataset's landmark graph, whether it reaches the goal's landmark, and the plan landmarks
-/// the agent reached.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-pub struct EpisodePlan {
-    pub landmarks: Vec<u32>,
-    pub valid: bool,
-    pub reaches_goal: bool,
-    /// The plan landmarks reached after the start's, in order, the goal's included.
-    pub landmarks_reached: Vec<u32>,
-    pub replans: u32,
-    /// The episode ended inside the goal's landmark.
-    pub ended_in_goal_landmark: bool,
-}
-
 impl EpisodeResult {
     /// The result of `task` from the status of the step that ended it and the observation
     /// after that step.
-    pub fn new(task: &Task, s: &EnvStatus, obs: &[f32]) -> EpisodeResult {
+    pub fn new(task: &TaskSpec, s: &EnvStatus, obs: &[f32]) -> EpisodeResult {
         EpisodeResult {
-            task_id: task.id,
+            task_id: task.task_id,
             group: task.group,
             start: task.start,
             goal: task.goal,
@@ -92,14 +76,6 @@ impl Controller for ExpertPolicy {
     fn act(&mut self, i: usize, obs: &[f32], action: &mut [f32]) {
         self.experts[i].act(obs, action);
     }
-}
-
-/// Live counters for a progress line.
-#[derive(Default)]
-pub struct Progress {
-    pub done: AtomicUsize,
-    pub successes: AtomicUsize,
-    pub env_steps: AtomicUsize,
 }
 
 /// Where the episodes run.
@@ -143,18 +119,42 @@ pub struct EvalRun {
     pub worker_restarts: usize,
 }
 
-/// Runs every task once as `execution` says.
-pub fn evaluate<P: Controller + Send>(
+/// Runs every task once as `execution` says: both paths go through the runtime's one
+/// schedule and the simulator's one stepping path ([`EnvBatch::apply`]), so they differ only
+/// in where the envs live. `make_policy(spec, slots)` builds a controller of `slots` env
+/// slots (one per thread in process, one for all workers).
+pub fn evaluate<P: Controller>(
     spec: Arc<EnvSpec>,
-    tasks: &[Task],
+    tasks: &[TaskSpec],
     execution: &Execution,
     make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
     show_progress: bool,
 ) -> anyhow::Result<EvalRun> {
-    match execution {
+    let line = ProgressLine::new();
+    let report = |p: &runtime::RunProgress| {
+        if show_progress {
+            let pct = if p.done > 0 { 100.0 * p.successes as f64 / p.done as f64 } else { 0.0 };
+            let restarts = if p.restarts > 0 { format!("  {} worker restarts", p.restarts) } else { String::new() };
+            let rate = p.env_steps as f64 / line.elapsed().max(1e-9);
+            line.update("tasks", p.done, p.total, &format!("success {pct:.1}%  {rate:.0} env steps/s{restarts}"));
+        }
+    };
+    let summary = match execution {
         Execution::InProcess { jobs, envs } => {
-            let results = evaluate_in_process(spec, tasks, *jobs, *envs, make_policy, show_progress);
-            Ok(EvalRun { complete: results.len() == tasks.len(), results, worker_restarts: 0 })
+            let config = runtime::LocalConfig {
+                threads: (*jobs).max(1),
+                envs_per_thread: *envs,
+                obs_dim: spec.obs_dim(),
+                act_dim: spec.act_dim(),
+            };
+            let make = |_thread: usize| {
+                let mut batch = EnvBatch::new(spec.clone(), *envs);
+                let step = move |c: &[EnvCommand], a: &[f32], o: &mut [f32], s: &mut [EnvStatus]| {
+                    batch.apply(c, a, o, s).expect("the runtime sized the buffers")
+                };
+                (step, make_policy(&spec, *envs))
+            };
+            runtime::run_in_process(&config, tasks, make, report)?
         }
         Execution::Workers { workers, envs, command, reply_timeout, spin } => {
             let config = runtime::RolloutConfig {
@@ -166,179 +166,81 @@ pub fn evaluate<P: Controller + Send>(
                 max_failures: 3,
                 spin: *spin,
             };
-            let specs: Vec<TaskSpec> = tasks.iter().map(|&t| TaskSpec::from(t)).collect();
             let mut controller = make_policy(&spec, workers * envs);
-            let line = ProgressLine::new();
-            let summary = runtime::run_episodes(&config, command, &specs, &mut controller, |p| {
-                if show_progress {
-                    let pct = if p.done > 0 { 100.0 * p.successes as f64 / p.done as f64 } else { 0.0 };
-                    let restarts =
-                        if p.restarts > 0 { format!("  {} worker restarts", p.restarts) } else { String::new() };
-                    line.update(
-                        "tasks",
-                        p.done,
-                        p.total,
-                        &format!(
-                            "success {pct:.1}%  {:.0} env steps/s{restarts}",
-                            p.env_steps as f64 / line.elapsed().max(1e-9)
-                        ),
-                    );
-                }
-            })?;
-            let results = summary
-                .outcomes
-                .iter()
-                .map(|o| EpisodeResult::new(&Task::from(o.task), &o.status, &o.final_obs))
-                .collect();
-            Ok(EvalRun { results, complete: summary.complete, worker_restarts: summary.progress.restarts })
+            runtime::run_episodes(&config, command, tasks, &mut controller, report)?
         }
+    };
+    let results = summary.outcomes.iter().map(|o| EpisodeResult::new(&o.task, &o.status, &o.final_obs)).collect();
+    Ok(EvalRun { results, complete: summary.complete, worker_restarts: summary.progress.restarts })
+}
+
+/// One evaluation: the env, the tasks (drawn from `set` with `seed`), where they run, and
+/// an earlier report of the same run to finish (`--resume`).
+pub struct EvalRequest {
+    pub spec: Arc<EnvSpec>,
+    pub set: TaskSet,
+    pub seed: u64,
+    pub execution: Execution,
+    pub resume: Option<Report>,
+    pub show_progress: bool,
+}
+
+impl EvalRequest {
+    /// A request over `set` with `seed`, in `execution`, with no earlier report and no
+    /// progress line.
+    pub fn new(spec: Arc<EnvSpec>, set: TaskSet, seed: u64, execution: Execution) -> EvalRequest {
+        EvalRequest { spec, set, seed, execution, resume: None, show_progress: false }
+    }
+
+    /// The task set as `results.json` names it.
+    pub fn tasks_name(&self) -> String {
+        set_name(self.set)
     }
 }
 
-/// Runs every task once on `jobs` threads of `envs` envs each; results in task order. Stops
-/// early (fewer results) on SIGINT/SIGTERM once a handler is installed.
-fn evaluate_in_process<P: Controller + Send>(
-    spec: Arc<EnvSpec>,
-    tasks: &[Task],
-    jobs: usize,
-    envs: usize,
-    make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
-    show_progress: bool,
-) -> Vec<EpisodeResult> {
-    let next = AtomicUsize::new(0);
-    let results = Mutex::new(Vec::with_capacity(tasks.len()));
-    let progress = Progress::default();
-    let running = AtomicUsize::new(jobs.max(1));
-    std::thread::scope(|scope| {
-        for _ in 0..jobs.max(1) {
-            scope.spawn(|| {
-                let local = run_batch(&spec, tasks, &next, envs.max(1), make_policy(&spec, envs.max(1)), &progress);
-                results.lock().unwrap().extend(local);
-                running.fetch_sub(1, Ordering::SeqCst);
-            });
-        }
-        if show_progress {
-            scope.spawn(|| {
-                let line = ProgressLine::new();
-                loop {
-                    let done = progress.done.load(Ordering::Relaxed);
-                    let succ = progress.successes.load(Ordering::Relaxed);
-                    let rate = progress.env_steps.load(Ordering::Relaxed) as f64 / line.elapsed().max(1e-9);
-                    let pct = if done > 0 { 100.0 * succ as f64 / done as f64 } else { 0.0 };
-                    line.update("tasks", done, tasks.len(), &format!("success {pct:.1}%  {rate:.0} env steps/s"));
-                    if done >= tasks.len() || running.load(Ordering::SeqCst) == 0 {
-                        break;
-                    }
-                    std::thread::sleep(std::time::Duration::from_millis(50));
-                }
-            });
-        }
-    });
-    let mut results = results.into_inner().unwrap();
-    results.sort_by_key(|r| r.task_id);
-    results
-}
-
-fn run_batch<P: Controller>(
-    spec: &Arc<EnvSpec>,
-    tasks: &[Task],
-    next: &AtomicUsize,
-    n: usize,
-    mut policy: P,
-    progress: &Progress,
-) -> Vec<EpisodeResult> {
-    let (od, ad) = (spec.obs_dim(), spec.act_dim());
-    let mut batch = EnvBatch::new(spec.clone(), n);
-    let mut obs = vec![0.0f32; n * od];
-    let mut actions = vec![0.0f32; n * ad];
-    let mut status = vec![EnvStatus::default(); n];
-    let mut running: Vec<Option<Task>> = vec![None; n];
-    let mut mask = vec![false; n];
-    let mut out = Vec::new();
-    loop {
-        if termination_requested() {
-            return out;
-        }
-        for i in 0..n {
-            if running[i].is_none() {
-                let k = next.fetch_add(1, Ordering::Relaxed);
-                if k < tasks.len() {
-                    batch.reset(i, tasks[k], &mut obs).expect("buffer sizes");
-                    policy.start(i, &TaskSpec::from(tasks[k]));
-                    running[i] = Some(tasks[k]);
-                }
-            }
-        }
-        if running.iter().all(Option::is_none) {
-            return out;
-        }
-        for (m, r) in mask.iter_mut().zip(&running) {
-            *m = r.is_some();
-        }
-        policy.act_batch(0, &mask, &obs, &mut actions);
-        batch.step(&actions, &mut obs, &mut status).expect("buffer sizes");
-        let active = running.iter().filter(|r| r.is_some()).count();
-        progress.env_steps.fetch_add(active, Ordering::Relaxed);
-        for i in 0..n {
-            let s = status[i];
-            if let (Some(task), true) = (running[i], s.is_done()) {
-                out.push(EpisodeResult::new(&task, &s, &obs[i * od..(i + 1) * od]));
-                progress.done.fetch_add(1, Ordering::Relaxed);
-                progress.successes.fetch_add(s.success() as usize, Ordering::Relaxed);
-                running[i] = None;
-            }
-        }
+/// How `results.json` names a task set.
+pub fn set_name(set: TaskSet) -> String {
+    match set {
+        TaskSet::D4rl { episodes } => format!("d4rl x {episodes}"),
+        TaskSet::Ogbench { episodes } => format!("ogbench 5 x {episodes}"),
+        TaskSet::Random { count } => format!("random pairs x {count}"),
     }
 }
 
-/// Draws the tasks of `set` and runs the scripted expert over them: the report of
-/// `qphil eval --policy expert` (and of the demo). `tasks_name` describes `set` in the report.
-/// With `resume`, the tasks that report already holds are kept and only the others run.
-pub fn evaluate_expert(
-    spec: Arc<EnvSpec>,
-    set: TaskSet,
-    tasks_name: &str,
-    seed: u64,
-    execution: &Execution,
-    resume: Option<Report>,
-    show_progress: bool,
-) -> anyhow::Result<Report> {
-    evaluate_tasks(spec, set, tasks_name, seed, execution, resume, show_progress, "expert", ExpertPolicy::new, |_| {})
+/// Runs the scripted expert over the request's tasks: the report of
+/// `qphil eval --policy expert` (and of the demo).
+pub fn evaluate_expert(request: EvalRequest) -> anyhow::Result<Report> {
+    evaluate_tasks(request, "expert", ExpertPolicy::new, |_| {})
 }
 
-/// Draws the tasks of `set` and runs `make_policy`'s policy over them into a report under
+/// Draws the request's tasks and runs `make_policy`'s policy over them into a report under
 /// the name `policy`; `finish` may add to each new episode's result (a plan) before the
 /// report is made. With `resume`, the tasks the earlier report holds are kept.
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate_tasks<P: Controller + Send>(
-    spec: Arc<EnvSpec>,
-    set: TaskSet,
-    tasks_name: &str,
-    seed: u64,
-    execution: &Execution,
-    resume: Option<Report>,
-    show_progress: bool,
+pub fn evaluate_tasks<P: Controller>(
+    request: EvalRequest,
     policy: &str,
     make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
     finish: impl FnOnce(&mut [EpisodeResult]),
 ) -> anyhow::Result<Report> {
+    let tasks_name = request.tasks_name();
+    let EvalRequest { spec, set, seed, execution, resume, show_progress } = request;
     let mut tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
     let mut earlier = Vec::new();
     let mut wall = 0.0;
     if let Some(prev) = resume {
-        prev.check_same_run(&spec, policy, tasks_name, seed)?;
+        prev.check_same_run(&spec, policy, &tasks_name, seed)?;
         let done: HashSet<u64> = prev.episodes.iter().map(|e| e.task_id).collect();
-        tasks.retain(|t| !done.contains(&t.id));
+        tasks.retain(|t| !done.contains(&t.task_id));
         earlier = prev.episodes;
         wall = prev.wall_seconds;
     }
     let t0 = std::time::Instant::now();
-    let mut run = evaluate(spec.clone(), &tasks, execution, make_policy, show_progress)?;
+    let mut run = evaluate(spec.clone(), &tasks, &execution, make_policy, show_progress)?;
     finish(&mut run.results);
     let mut episodes = earlier;
     episodes.extend(run.results);
     episodes.sort_by_key(|e| e.task_id);
-    let mut report = Report::new(&spec, policy, tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
+    let mut report = Report::new(&spec, policy, &tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
     report.complete = run.complete;
     report.execution = execution.describe();
     report.worker_restarts = run.worker_restarts;

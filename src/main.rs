@@ -43,10 +43,7 @@ enum Command {
         command: info::DatasetCommand,
     },
     /// Train an agent on an offline dataset.
-    Train {
-        #[command(subcommand)]
-        command: train::TrainCommand,
-    },
+    Train(train::TrainArgs),
     /// Evaluate a policy over tasks and write results.json (success rate with a 95% interval,
     /// one entry per episode).
     Eval(eval::EvalArgs),
@@ -84,10 +81,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render::run(a),
         Command::Collect(a) => collect::run(a),
         Command::Dataset { command } => info::dataset_command(command),
-        Command::Train { command } => train::run(command),
+        Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Bench { command } => bench::run(command),
         Command::IpcEchoWorker { args } => std::process::exit(qphil::bench::ipc::echo_worker(&args)),
-        Command::SimWorker { args } => std::process::exit(sim_workers::worker::main_with_args(&args)),
+        Command::SimWorker { args } => std::process::exit(qphil::sim_worker::main_with_args(&args)),
     }
 }

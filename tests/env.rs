@@ -6,7 +6,7 @@ use ipc_schemas::EnvStatus;
 use qphil_data::rng::Rng;
 use sim_workers::maze::Maze;
 use sim_workers::point::{PointMass, RADIUS};
-use sim_workers::{sample_tasks, Env, EnvBatch, EnvSpec, Task, TaskSet};
+use sim_workers::{sample_tasks, Env, EnvBatch, EnvSpec, TaskSet, TaskSpec};
 
 fn spec(name: &str) -> Arc<EnvSpec> {
     Arc::new(EnvSpec::parse(name, None, None).unwrap())
@@ -52,7 +52,7 @@ fn success_ends_the_episode_within_half_a_metre() {
     let s = spec("pointmaze-medium");
     let mut env = Env::new(s.clone());
     let mut obs = [0.0f32; 4];
-    let task = Task { id: 7, start: [0.0, 0.0], goal: [3.0, 0.0], seed: 1, group: 0 };
+    let task = TaskSpec { task_id: 7, start: [0.0, 0.0], goal: [3.0, 0.0], seed: 1, group: 0, _pad: 0 };
     env.reset(task, &mut obs);
     let mut last = EnvStatus::default();
     for _ in 0..100 {
@@ -76,7 +76,7 @@ fn truncation_at_the_episode_limit() {
     assert_eq!(s.episode_limit, 700);
     let mut env = Env::new(s.clone());
     let mut obs = [0.0f32; 4];
-    env.reset(Task { id: 0, start: [0.0, 0.0], goal: [0.0, 8.0], seed: 1, group: 0 }, &mut obs);
+    env.reset(TaskSpec { task_id: 0, start: [0.0, 0.0], goal: [0.0, 8.0], seed: 1, group: 0, _pad: 0 }, &mut obs);
     let mut n = 0;
     loop {
         let st = env.step(&[0.0, -1.0], &mut obs);
@@ -106,7 +106,7 @@ fn batch_writes_in_place_and_checks_buffer_sizes() {
     }
     let actions = vec![0.5f32; 6];
     batch.step(&actions, &mut obs, &mut st).unwrap();
-    assert!(st.iter().zip(&tasks).all(|(s, t)| s.task_id == t.id && s.steps == 1 && s.is_active()));
+    assert!(st.iter().zip(&tasks).all(|(s, t)| s.task_id == t.task_id && s.steps == 1 && s.is_active()));
     let e = batch.step(&actions[..5], &mut obs, &mut st).unwrap_err();
     assert_eq!(e.to_string(), "action buffer has 5 values, expected 6 (3 envs x 2)");
     assert!(batch.step(&actions, &mut obs[..11], &mut st).is_err());

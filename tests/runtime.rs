@@ -366,10 +366,25 @@ fn bad_worker_settings_fail_clearly() {
     .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--envs-per-worker must be at least 1"));
-    // A worker started by hand without the runtime's arguments says what is missing.
-    let o = qphil(&d, &["sim-worker", "--env", "pointmaze-medium"]).output().unwrap();
-    assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("missing --run"), "{}", String::from_utf8_lossy(&o.stderr));
+    // A worker started by hand without the runtime's arguments, or with a bad env, says
+    // what is wrong.
+    let worker = |args: &[&str]| {
+        let o = qphil(&d, &[&["sim-worker"], args].concat()).output().unwrap();
+        (o.status.code(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (code, err) = worker(&["--env", "pointmaze-medium"]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("missing --run"), "{err}");
+    let runtime =
+        ["--run", "abc", "--worker", "0", "--generation", "1", "--envs", "2", "--learner-pid", "0", "--spin-us", "0"];
+    let (code, err) = worker(&[&runtime[..], &["--env", "pointmaze-nowhere"]].concat());
+    assert_eq!(code, Some(2));
+    assert!(err.contains("unknown maze `nowhere`"), "{err}");
+    let (code, err) = worker(&[&runtime[..], &["--env", "antmaze-medium", "--physics", "fast"]].concat());
+    assert_eq!(code, Some(2));
+    assert!(err.contains("unknown physics `fast`"), "{err}");
+    let (_, err) = worker(&["--run", "a/b"]);
+    assert!(err.contains("bad run id"), "{err}");
     forget_domain(&d);
 }
 

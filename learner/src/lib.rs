@@ -1,14 +1,21 @@
 //! The learner side of qphil: the neural-network core (`nn`: layers with explicit forward
-//! and backward passes on faer, flat parameter buffers, Adam) and the QPHIL method on it:
-//! `quantizer` (landmark tokenizers), `sequences` (landmark sequences, relabelling targets,
-//! stitching), `planner` (the GPT over landmarks), `iql` (the goal-conditioned low-level
-//! policies), `qphil` (the four training stages and their checkpoints) and `agent` (plan,
-//! follow, final approach).
+//! and backward passes on faer, flat parameter buffers, Adam) and the agents on it. It links
+//! neither the simulator nor the IPC runtime: it reads datasets through `qphil_data`.
+//!
+//! - [`agents`]: one file per agent kind (its whole config, its training stages), and the
+//!   registry that names them.
+//! - [`run_dir`]: a training run's folder (stamps, `--resume`, `metrics.csv`, kind file).
+//! - QPHIL's pieces: [`quantizer`] (landmark tokenizers), [`sequences`] (landmark sequences,
+//!   relabelling targets, stitching), [`landmark_relabel`] (the landmark policy's batches),
+//!   [`planner`] (the GPT over landmarks), [`navigation`] (plan, follow, final approach).
+//! - [`iql`]: goal-conditioned implicit Q-learning, each loss a function with its metrics.
 
-pub mod agent;
+pub mod agents;
 pub mod iql;
+pub mod landmark_relabel;
+pub mod navigation;
 pub mod nn;
 pub mod planner;
-pub mod qphil;
 pub mod quantizer;
+pub mod run_dir;
 pub mod sequences;

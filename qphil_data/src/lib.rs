@@ -5,11 +5,13 @@
 //! - [`npz`]: NumPy `.npy` / `.npz` writing and reading.
 //! - [`dataset`]: the OGBench-style dataset schema and its validation on load.
 //! - [`episodes`]: a dataset's rows grouped by episode.
+//! - [`files`]: writing a file whole (temporary name, flush, rename).
 //! - [`relabel`]: goal relabelling as OGBench's `GCDataset` / `HGCDataset` sample it (value
 //!   goals from the state itself, its trajectory or anywhere; actor goals; subgoals).
 
 pub mod dataset;
 pub mod episodes;
+pub mod files;
 pub mod npz;
 pub mod relabel;
 pub mod rng;

@@ -4,23 +4,29 @@
 //!
 //! - [`transport`]: the run's iceoryx2 services and the two ends of one worker's channel.
 //! - [`process`]: spawning, watching (pidfd) and stopping worker processes; signals.
-//! - [`worker`]: the worker's serve loop.
+//! - [`serve`]: the worker's serve loop.
 //! - [`schedule`]: the task queue and the exactly-once record of results.
 //! - [`rollout`]: the learner's loop over W workers.
+//! - [`local`]: the same over T threads in this process (no workers, no shared memory).
+//! - `slots`: one batch's env slots, shared by both paths: record what ended, write the
+//!   next commands.
 //!
 //! The runtime knows tasks and batches only as `ipc_schemas` types; it never depends on the
 //! simulator or on the learner's networks.
 
+pub mod local;
 pub mod process;
 pub mod rollout;
 pub mod schedule;
+pub mod serve;
+mod slots;
 pub mod transport;
-pub mod worker;
 
+pub use local::{run_in_process, LocalConfig};
 pub use process::WorkerCommand;
 pub use rollout::{run_episodes, Controller, Outcome, RolloutConfig, RunProgress, RunSummary};
+pub use serve::{serve, ServeEnd, WorkerArgs};
 pub use transport::{RunId, Shape};
-pub use worker::{serve, ServeEnd, WorkerArgs};
 
 /// What can go wrong in the runtime; each message names the worker or field at fault.
 #[derive(Debug, thiserror::Error)]

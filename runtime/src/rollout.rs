@@ -10,7 +10,7 @@
 
 use std::time::{Duration, Instant};
 
-use ipc_schemas::{command, message, EnvStatus, Observations, TaskSpec};
+use ipc_schemas::{message, EnvStatus, Observations, TaskSpec};
 
 /// How long a new worker may take to start and say hello, whatever the reply timeout.
 pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(10);
@@ -35,14 +35,22 @@ use crate::process::{
     install_termination_handler, poll_readable, termination_requested, watch, WorkerCommand, WorkerProcess,
 };
 use crate::schedule::Schedule;
+use crate::serve::WorkerArgs;
+use crate::slots::Slots;
 use crate::transport::{node, Ipc, Port, RunId, Shape};
-use crate::worker::WorkerArgs;
 use crate::RuntimeError;
 
 /// The learner-side policy, acting in place on shared-memory rows.
 pub trait Controller {
     /// Slot `slot` starts `task` (its first observation comes with the next message).
     fn start(&mut self, slot: usize, task: &TaskSpec);
+    /// Slot `slot`'s episode of `task` ended with `status`; `final_obs` is the observation
+    /// after its last step. Called once per finished episode, before the result is recorded
+    /// (an episode cut short by a worker's death is not finished: it starts again, on
+    /// whichever slot, with [`Controller::start`]).
+    fn finish(&mut self, slot: usize, task: &TaskSpec, status: &EnvStatus, final_obs: &[f32]) {
+        let _ = (slot, task, status, final_obs);
+    }
     /// Writes the action of `slot` for observation `obs`.
     fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]);
     /// Writes the actions of one worker's batch in place: slots `first..first + n`, `obs`
@@ -123,9 +131,7 @@ struct Worker {
     phase: Phase,
     since: Instant,
     /// The task running in each env.
-    tasks: Vec<Option<TaskSpec>>,
-    /// Which envs the message being written steps (reused, so sending allocates nothing).
-    running: Vec<bool>,
+    slots: Slots,
     failures_in_a_row: usize,
 }
 
@@ -217,7 +223,7 @@ pub fn run_episodes(
             };
             if let Err(e) = result {
                 let w = &mut workers[k];
-                let in_flight: Vec<u64> = w.tasks.iter().flatten().map(|t| t.task_id).collect();
+                let in_flight = w.slots.in_flight();
                 let status = w.process.kill();
                 schedule.requeue(&in_flight);
                 let failures = w.failures_in_a_row + 1;
@@ -293,8 +299,7 @@ fn start_worker(
         process,
         phase: Phase::Starting,
         since: Instant::now(),
-        tasks: vec![None; shape.envs],
-        running: vec![false; shape.envs],
+        slots: Slots::new(index as usize * shape.envs, shape.envs),
         failures_in_a_row: 0,
     })
 }
@@ -345,21 +350,7 @@ fn serve_worker(
         let view = Observations::view(msg.words(), shape.envs, shape.obs_dim).map_err(|e| bad(e.to_string()))?;
         if kind == message::OBSERVATIONS {
             w.failures_in_a_row = 0;
-            for i in 0..shape.envs {
-                let Some(task) = w.tasks[i] else { continue };
-                let s = view.statuses[i];
-                if s.task_id != task.task_id {
-                    return Err(bad(format!("env {i} reports task {}, expected {}", s.task_id, task.task_id)));
-                }
-                progress.env_steps += (s.steps > 0 && (s.is_active() || s.is_done())) as u64;
-                if s.is_done() {
-                    let obs = view.obs[i * shape.obs_dim..(i + 1) * shape.obs_dim].to_vec();
-                    schedule.record(task.task_id, Outcome { task, status: s, final_obs: obs }).map_err(bad)?;
-                    progress.done += 1;
-                    progress.successes += s.success() as usize;
-                    w.tasks[i] = None;
-                }
-            }
+            w.slots.record(view.statuses, view.obs, schedule, controller, progress).map_err(bad)?;
         }
         send_actions(w, shape, seq + 1, Some(&view), schedule, controller)?;
     }
@@ -376,39 +367,14 @@ fn send_actions(
     schedule: &mut Schedule<Outcome>,
     controller: &mut dyn Controller,
 ) -> Result<(), RuntimeError> {
-    let base = w.index as usize * shape.envs;
-    for i in 0..shape.envs {
-        if w.tasks[i].is_none() {
-            w.tasks[i] = schedule.next();
-        }
-    }
-    if w.tasks.iter().all(Option::is_none) {
+    if !w.slots.take_tasks(schedule) {
         w.phase = Phase::Idle { next_seq: seq };
         return Ok(());
     }
     let mut out = w.port.loan(message::ACTIONS, seq)?;
     let msg = ipc_schemas::ActionsMut::view(out.words(), shape.envs, shape.act_dim)
         .map_err(|e| RuntimeError::Protocol(e.to_string()))?;
-    for i in 0..shape.envs {
-        let cmd = &mut msg.commands[i];
-        w.running[i] = false;
-        match w.tasks[i] {
-            None => cmd.kind = command::IDLE,
-            Some(task) => {
-                if view.is_some_and(|v| v.statuses[i].task_id == task.task_id && v.statuses[i].is_active()) {
-                    cmd.kind = command::STEP;
-                    w.running[i] = true;
-                } else {
-                    cmd.kind = command::START;
-                    cmd.task = task;
-                    controller.start(base + i, &task);
-                }
-            }
-        }
-    }
-    if let (Some(v), true) = (view, w.running.iter().any(|&r| r)) {
-        controller.act_batch(base, &w.running, v.obs, msg.actions);
-    }
+    w.slots.write_commands(view.map(|v| (v.statuses, v.obs)), msg.commands, msg.actions, controller);
     w.port.send(out)?;
     w.phase = Phase::Waiting { seq };
     w.since = Instant::now();

@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 use crate::env::{Embodiment, Env, EnvSpec};
 use crate::expert::Expert;
 use crate::maze::{Cell, Maze};
-use crate::task::{noisy_position, Task};
+use crate::task::{noisy_position, TaskSpec};
 use qphil_data::dataset::Dataset;
 use qphil_data::rng::{derive_seed, Rng};
 
@@ -148,7 +148,7 @@ fn collect_episode(spec: &Arc<EnvSpec>, cfg: &CollectConfig, index: usize) -> Ep
         };
         let start = noisy_position(start_cell, &mut rng);
         let mut goal_xy = noisy_position(goal, &mut rng);
-        let task = Task { id: index as u64, start, goal: goal_xy, seed: rng.next_u64(), group: 0 };
+        let task = TaskSpec { task_id: index as u64, start, goal: goal_xy, seed: rng.next_u64(), group: 0, _pad: 0 };
         let mut env = Env::new(spec.clone());
         let mut expert = Expert::new(spec);
         let mut obs = vec![0.0f32; od];

@@ -15,7 +15,7 @@ use ipc_schemas::{status, EnvStatus};
 use crate::ant::{Ant, AntConfig, AntState, Physics};
 use crate::maze::Maze;
 use crate::point::PointMass;
-use crate::task::Task;
+use crate::task::TaskSpec;
 use crate::{ant, point};
 use qphil_data::rng::Rng;
 
@@ -140,7 +140,7 @@ enum Body {
 pub struct Env {
     spec: Arc<EnvSpec>,
     body: Body,
-    task: Option<Task>,
+    task: Option<TaskSpec>,
     rng: Rng,
     status: EnvStatus,
 }
@@ -162,7 +162,7 @@ impl Env {
     pub fn spec(&self) -> &EnvSpec {
         &self.spec
     }
-    pub fn task(&self) -> Option<&Task> {
+    pub fn task(&self) -> Option<&TaskSpec> {
         self.task.as_ref()
     }
     /// The status after the last step or reset.
@@ -212,12 +212,12 @@ impl Env {
 
     /// Starts `task`: the body is rebuilt at its start with D4RL-style reset noise drawn from
     /// the task's seed. Writes the first observation into `obs`.
-    pub fn reset(&mut self, task: Task, obs: &mut [f32]) {
+    pub fn reset(&mut self, task: TaskSpec, obs: &mut [f32]) {
         self.rng = Rng::new(task.seed);
         self.task = Some(task);
         self.rebuild_body();
         self.status = EnvStatus {
-            task_id: task.id,
+            task_id: task.task_id,
             steps: 0,
             flags: status::ACTIVE,
             goal_distance: self.goal_distance() as f32,

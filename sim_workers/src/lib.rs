@@ -9,9 +9,8 @@ pub mod expert;
 pub mod maze;
 pub mod point;
 pub mod task;
-pub mod worker;
 
 pub use batch::EnvBatch;
 pub use env::{Embodiment, Env, EnvSpec};
 pub use maze::{Cell, Maze, MazeError};
-pub use task::{sample_tasks, Task, TaskSet};
+pub use task::{sample_tasks, TaskSet, TaskSpec};

@@ -1,7 +1,7 @@
 //! Tasks (start and goal positions) and the samplers that make them, deterministic by seed:
 //! the D4RL evaluation pair, OGBench's five evaluation tasks, and random pairs.
 //!
-//! Task `k` of a sampler depends only on the sampler's seed and `k`, never on how many tasks
+//! TaskSpec `k` of a sampler depends only on the sampler's seed and `k`, never on how many tasks
 //! are drawn, so a run over 1,000 pairs and one over 10 share their first 10 tasks.
 
 use crate::maze::{Cell, Maze};
@@ -10,18 +10,9 @@ use qphil_data::rng::{derive_seed, Rng};
 /// Noise on random-pair and OGBench positions: U(-1, 1) m per axis.
 pub const POSITION_NOISE: f64 = 1.0;
 
-/// One episode to run: start at `start`, reach `goal`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Task {
-    pub id: u64,
-    /// Start position (x, y); the env's reset adds its own small noise on top.
-    pub start: [f64; 2],
-    pub goal: [f64; 2],
-    /// Seed of the episode's reset noise.
-    pub seed: u64,
-    /// OGBench task number (1..=5) for OGBench tasks, 0 otherwise.
-    pub group: u32,
-}
+/// A task is [`TaskSpec`], the runtime's message type (the one task type of the workspace):
+/// start at `start` (the env's reset adds its own small noise on top), reach `goal`.
+pub use ipc_schemas::TaskSpec;
 
 /// Which tasks to draw.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -40,12 +31,12 @@ pub fn noisy_position(cell: Cell, rng: &mut Rng) -> [f64; 2] {
     [c[0] + rng.uniform(-POSITION_NOISE, POSITION_NOISE), c[1] + rng.uniform(-POSITION_NOISE, POSITION_NOISE)]
 }
 
-fn task(id: u64, start: [f64; 2], goal: [f64; 2], seed: u64, group: u32) -> Task {
-    Task { id, start, goal, seed: derive_seed(seed ^ 0x7A5C_0000_0000_0001, id), group }
+fn task(id: u64, start: [f64; 2], goal: [f64; 2], seed: u64, group: u32) -> TaskSpec {
+    TaskSpec { task_id: id, start, goal, seed: derive_seed(seed ^ 0x7A5C_0000_0000_0001, id), group, _pad: 0 }
 }
 
 /// Draws the tasks of `set` on `maze` with `seed`.
-pub fn sample_tasks(maze: &Maze, set: TaskSet, seed: u64) -> Result<Vec<Task>, String> {
+pub fn sample_tasks(maze: &Maze, set: TaskSet, seed: u64) -> Result<Vec<TaskSpec>, String> {
     match set {
         TaskSet::D4rl { episodes } => {
             let (s, g) = maze.d4rl_cells()?;

@@ -6,14 +6,16 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use learner::qphil::{QphilConfig, TrainOptions};
-use qphil::eval::Execution;
+use learner::agents::qphil::QphilConfig;
+use learner::agents::AgentOverrides;
+use learner::run_dir::TrainOptions;
+use qphil::eval::{EvalRequest, Execution};
 use qphil::render::Picture;
 use serde_json::json;
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::{EnvSpec, TaskSet};
 
-use super::{default_jobs, save_dataset, set_name};
+use super::{default_jobs, save_dataset};
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -59,7 +61,8 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let config = QphilConfig::default();
     let opts = TrainOptions { out: agent_dir.clone(), seed, resume: true, only: None };
     let t_train = std::time::Instant::now();
-    learner::qphil::train(&data, &config, &opts, &mut super::train::Console::default()).map_err(anyhow::Error::msg)?;
+    learner::agents::qphil::train(&data, &config, &opts, &mut super::train::Console::default())
+        .map_err(anyhow::Error::msg)?;
     let train_s = t_train.elapsed().as_secs_f64();
     println!("trained QPHIL in {train_s:.0} s into {}", agent_dir.display());
     let landmarks = super::render::load_landmarks(&agent_dir)?;
@@ -77,26 +80,14 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
         Execution::workers(
             2,
             16,
-            sim_workers::worker::env_args(env, None, None),
+            qphil::sim_worker::env_args(env, None, None),
             Duration::from_secs(30),
             runtime::rollout::default_spin(2),
         )
     };
-    let qphil_report = qphil::agent::evaluate_checkpoint(
-        spec.clone(),
-        &agent_dir,
-        None,
-        false,
-        None,
-        set,
-        &set_name(set),
-        seed,
-        &workers()?,
-        None,
-        false,
-    )?;
-    let expert_report =
-        qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &workers()?, None, false)?;
+    let request = || -> Result<EvalRequest> { Ok(EvalRequest::new(spec.clone(), set, seed, workers()?)) };
+    let qphil_report = qphil::agents::evaluate_checkpoint(request()?, &agent_dir, AgentOverrides::default())?;
+    let expert_report = qphil::eval::evaluate_expert(request()?)?;
     for (name, report) in [("qphil", &qphil_report), ("expert", &expert_report)] {
         if !report.complete {
             bail!("interrupted");
@@ -120,11 +111,11 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let execution = Execution::workers(
         2,
         16,
-        sim_workers::worker::env_args(ant, None, None),
+        qphil::sim_worker::env_args(ant, None, None),
         Duration::from_secs(30),
         runtime::rollout::default_spin(2),
     )?;
-    let report = qphil::eval::evaluate_expert(spec.clone(), set, &set_name(set), seed, &execution, None, false)?;
+    let report = qphil::eval::evaluate_expert(EvalRequest::new(spec.clone(), set, seed, execution))?;
     if !report.complete {
         bail!("interrupted");
     }

@@ -7,10 +7,11 @@ use std::time::Duration;
 
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
-use qphil::eval::{Execution, Report};
+use learner::agents::AgentOverrides;
+use qphil::eval::{set_name, EvalRequest, Execution, Report};
 use sim_workers::TaskSet;
 
-use super::{default_jobs, env_spec, physics_of, set_name, PhysicsArg};
+use super::{default_jobs, env_spec, physics_of, PhysicsArg};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum PolicyArg {
@@ -37,7 +38,7 @@ pub struct EvalArgs {
     /// With --checkpoint: replanning off the plan: off, 1 (greedy) or 10 (shortest of 10
     /// samples). Default: the folder's config.toml.
     #[arg(long, requires = "checkpoint")]
-    replan: Option<learner::agent::Replan>,
+    replan: Option<learner::navigation::Replan>,
     /// With --checkpoint: plan only along landmark pairs the dataset steps between.
     #[arg(long, requires = "checkpoint")]
     constrain_plans: bool,
@@ -133,7 +134,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let execution = if workers == 0 {
         Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
     } else {
-        let env_args = sim_workers::worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
+        let env_args = qphil::sim_worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
         Execution::workers(
             workers,
             envs_per_worker,
@@ -152,26 +153,17 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
     runtime::process::install_termination_handler();
+    let what = format!("{}: {}, {}", spec.name, set_name(set), execution.describe());
+    let request = EvalRequest { spec, set, seed, execution, resume: previous, show_progress: true };
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
-            eprintln!("{}: {}, QPHIL agent of {}, {}", spec.name, set_name(set), dir.display(), execution.describe());
-            qphil::agent::evaluate_checkpoint(
-                spec,
-                &dir,
-                replan,
-                constrain_plans,
-                keep_goal_policy,
-                set,
-                &set_name(set),
-                seed,
-                &execution,
-                previous,
-                true,
-            )?
+            eprintln!("{what}, agent of {}", dir.display());
+            let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy };
+            qphil::agents::evaluate_checkpoint(request, &dir, overrides)?
         }
         (Some(PolicyArg::Expert), None) => {
-            eprintln!("{}: {}, scripted expert, {}", spec.name, set_name(set), execution.describe());
-            qphil::eval::evaluate_expert(spec, set, &set_name(set), seed, &execution, previous, true)?
+            eprintln!("{what}, scripted expert");
+            qphil::eval::evaluate_expert(request)?
         }
         (None, None) => bail!("give --policy expert or --checkpoint DIR"),
     };

@@ -1,5 +1,5 @@
 //! The subcommands of `qphil`, one module each: its clap arguments and its `run`. Shared
-//! here: the env flags, the thread default and the task-set names.
+//! here: the env flags and the thread default.
 
 pub mod bench;
 pub mod collect;
@@ -15,7 +15,7 @@ use anyhow::Result;
 use clap::{Args, ValueEnum};
 use qphil_data::dataset::Dataset;
 use sim_workers::ant::Physics;
-use sim_workers::{EnvSpec, TaskSet};
+use sim_workers::EnvSpec;
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum PhysicsArg {
@@ -63,12 +63,4 @@ pub fn save_dataset(data: &Dataset, path: &Path) -> Result<usize> {
 
 pub fn default_jobs() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
-}
-
-pub fn set_name(set: TaskSet) -> String {
-    match set {
-        TaskSet::D4rl { episodes } => format!("d4rl x {episodes}"),
-        TaskSet::Ogbench { episodes } => format!("ogbench 5 x {episodes}"),
-        TaskSet::Random { count } => format!("random pairs x {count}"),
-    }
 }

@@ -1,30 +1,27 @@
-//! `qphil train qphil`: QPHIL's four stages on a dataset into a checkpoint folder.
+//! `qphil train KIND`: an agent kind's training stages on a dataset into a run folder
+//! (checkpoints, `agent.json`, `config.toml`, `metrics.csv`); the kinds are
+//! `learner::agents::KINDS`.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use clap::{Args, Subcommand};
-use learner::qphil::{QphilConfig, Stage, TrainObserver, TrainOptions};
+use clap::Args;
+use learner::run_dir::{TrainObserver, TrainOptions};
 use qphil::progress::ProgressLine;
 use qphil_data::dataset::Dataset;
 
-#[derive(Subcommand)]
-pub enum TrainCommand {
-    /// QPHIL: tokenizer, planner, landmark policy, goal policy, in order; checkpoints
-    /// (safetensors) and metrics.csv in --out.
-    Qphil(QphilArgs),
-}
-
 #[derive(Args)]
-pub struct QphilArgs {
+pub struct TrainArgs {
+    /// The agent kind: qphil (tokenizer, planner, landmark policy, goal policy, in order).
+    kind: String,
     /// The offline dataset (.npz, OGBench's keys; `qphil collect` writes one).
     #[arg(long)]
     dataset: PathBuf,
-    /// Output folder for checkpoints, config.toml and metrics.csv.
+    /// Output folder for checkpoints, agent.json, config.toml and metrics.csv.
     #[arg(long)]
     out: PathBuf,
-    /// Settings (TOML; missing keys keep their defaults: `qphil train qphil --print-config`).
+    /// Settings (TOML; missing keys keep their defaults: `qphil train KIND --print-config`).
     #[arg(long)]
     config: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
@@ -32,7 +29,7 @@ pub struct QphilArgs {
     /// Keep the stages already trained in --out with the same settings; train the rest.
     #[arg(long)]
     resume: bool,
-    /// Rerun one stage alone (tokenizer, planner, landmark_policy, goal_policy); the
+    /// Rerun one stage alone (QPHIL: tokenizer, planner, landmark_policy, goal_policy); the
     /// stages before it must be in --out.
     #[arg(long)]
     stage: Option<String>,
@@ -41,44 +38,40 @@ pub struct QphilArgs {
     print_config: bool,
 }
 
-pub fn run(c: TrainCommand) -> Result<()> {
-    match c {
-        TrainCommand::Qphil(a) => train_qphil(a),
-    }
-}
-
 /// Progress bars per stage on stderr, notes on stdout.
 #[derive(Default)]
 pub struct Console {
-    lines: HashMap<Stage, ProgressLine>,
+    lines: HashMap<String, ProgressLine>,
 }
 
 impl TrainObserver for Console {
-    fn progress(&mut self, stage: Stage, step: usize, total: usize, status: &str) {
-        self.lines.entry(stage).or_default().update(stage.name(), step, total, status);
+    fn progress(&mut self, stage: &str, step: usize, total: usize, status: &str) {
+        self.lines.entry(stage.to_string()).or_default().update(stage, step, total, status);
     }
-    fn note(&mut self, stage: Stage, line: &str) {
-        println!("{}: {line}", stage.name());
-    }
-}
-
-pub fn load_config(path: Option<&Path>) -> Result<QphilConfig> {
-    match path {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            QphilConfig::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
-        }
-        None => Ok(QphilConfig::default()),
+    fn note(&mut self, stage: &str, line: &str) {
+        println!("{stage}: {line}");
     }
 }
 
-fn train_qphil(a: QphilArgs) -> Result<()> {
-    let config = load_config(a.config.as_deref())?;
+pub fn run(a: TrainArgs) -> Result<()> {
+    let kind = learner::agents::kind(&a.kind).map_err(anyhow::Error::msg)?;
+    let text = match &a.config {
+        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        None => None,
+    };
+    let at = |e: String| match &a.config {
+        Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
+        None => anyhow::anyhow!(e),
+    };
+    // The settings and the stage name are checked before the dataset is read.
+    let settings = (kind.print_config)(text.as_deref()).map_err(at)?;
     if a.print_config {
-        print!("{}", config.to_toml());
+        print!("{settings}");
         return Ok(());
     }
-    let only = a.stage.as_deref().map(Stage::parse).transpose().map_err(anyhow::Error::msg)?;
+    if let Some(stage) = a.stage.as_deref().filter(|s| !kind.stages.contains(s)) {
+        anyhow::bail!("stage `{stage}`: expected {}", kind.stages.join(", "));
+    }
     let dataset = Dataset::read(&a.dataset)?;
     println!(
         "{}: {} transitions, {} episodes, {}-d states, {}-d actions",
@@ -89,10 +82,11 @@ fn train_qphil(a: QphilArgs) -> Result<()> {
         dataset.act_dim
     );
     let t0 = std::time::Instant::now();
-    let opts = TrainOptions { out: a.out.clone(), seed: a.seed, resume: a.resume, only };
-    learner::qphil::train(&dataset, &config, &opts, &mut Console::default()).map_err(anyhow::Error::msg)?;
+    let opts = TrainOptions { out: a.out.clone(), seed: a.seed, resume: a.resume, only: a.stage.clone() };
+    (kind.train)(&dataset, text.as_deref(), &opts, &mut Console::default()).map_err(anyhow::Error::msg)?;
     println!(
-        "trained in {:.0} s; checkpoints, config.toml and metrics.csv in {}",
+        "trained {} in {:.0} s; checkpoints, config.toml and metrics.csv in {}",
+        kind.name,
         t0.elapsed().as_secs_f64(),
         a.out.display()
     );

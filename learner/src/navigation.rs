@@ -10,8 +10,12 @@
 //! agent whose landmark is in none of its plan's landmarks plans again from where it is:
 //! greedily (`1`) or as the shortest of 10 plans sampled at temperature 1 (`10`).
 
-use qphil_data::rng::Rng;
+use std::sync::Arc;
+
+use qphil_data::rng::{derive_seed, Rng};
 use serde::{Deserialize, Serialize};
+
+use crate::agents::{EpisodePlan, SlotPolicy};
 
 use crate::iql::GoalPolicy;
 use crate::nn::mlp::MlpCache;
@@ -242,5 +246,63 @@ impl Agent {
                 actions[i * ad..(i + 1) * ad].copy_from_slice(&out[k * ad..(k + 1) * ad]);
             }
         }
+    }
+}
+
+/// The index of the planning streams among the streams derived from an evaluation's seed.
+const PLANNING_STREAMS: u64 = 0x706c_616e;
+
+/// A trained QPHIL agent driving env slots at evaluation: each slot keeps its episode's plan;
+/// one call per batch tokenizes, plans the slots that just started (in one batch) and runs
+/// the landmark and goal policies batched.
+pub struct SlotAgent {
+    agent: Arc<Agent>,
+    episodes: Vec<Episode>,
+    /// Each slot's stream for sampled plans, seeded by its task (so a task's plans do not
+    /// depend on the batch or worker it runs in).
+    rngs: Vec<Rng>,
+    /// The seed the per-task planning streams derive from.
+    planning_seed: u64,
+    scratch: ActScratch,
+}
+
+impl SlotAgent {
+    /// `agent` on `slots` env slots, for an evaluation with `seed`.
+    pub fn new(agent: Arc<Agent>, slots: usize, seed: u64) -> SlotAgent {
+        let blank = agent.begin([0.0, 0.0]);
+        SlotAgent {
+            agent,
+            episodes: vec![blank; slots],
+            rngs: vec![Rng::new(seed); slots],
+            planning_seed: derive_seed(seed, PLANNING_STREAMS),
+            scratch: ActScratch::default(),
+        }
+    }
+}
+
+impl SlotPolicy for SlotAgent {
+    fn start(&mut self, slot: usize, task_id: u64, goal: [f64; 2]) {
+        self.episodes[slot] = self.agent.begin(goal);
+        self.rngs[slot] = Rng::new(derive_seed(self.planning_seed, task_id));
+    }
+
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        let n = running.len();
+        let (episodes, rngs) = (&mut self.episodes[first..first + n], &mut self.rngs[first..first + n]);
+        self.agent.act(episodes, running, obs, actions, rngs, &mut self.scratch);
+    }
+
+    fn finish(&mut self, slot: usize, final_position: [f32; 2]) -> Option<EpisodePlan> {
+        let e = &self.episodes[slot];
+        let plan = e.plan.as_ref()?;
+        let end = [final_position[0] as f64, final_position[1] as f64];
+        Some(EpisodePlan {
+            landmarks: plan.landmarks.clone(),
+            valid: self.agent.landmarks.map.plan_is_valid(&plan.landmarks),
+            reaches_goal: plan.reaches_goal,
+            landmarks_reached: e.reached.clone(),
+            replans: e.replans,
+            ended_in_goal_landmark: self.agent.landmarks.tokenizer.token(end) == e.goal_token,
+        })
     }
 }

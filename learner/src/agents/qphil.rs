@@ -1,5 +1,6 @@
-//! Training QPHIL: its four stages in order, each saved as a safetensors checkpoint in the
-//! output folder, with its metrics appended to `metrics.csv`.
+//! QPHIL (`qphil train qphil`): its settings and its four training stages in order, each
+//! saved as a safetensors checkpoint in the run folder ([`RunDir`]), with its metrics
+//! appended to `metrics.csv`; and the trained agent loaded back for evaluation.
 //!
 //! 1. `tokenizer`: the VQ-VAE (or the uniform grid) over the dataset's positions, and its
 //!    landmark map (`tokenizer.safetensors`).
@@ -19,21 +20,43 @@
 //! in `STAGE.settings.json`; a stage can also be rerun alone (the ones before it must exist).
 //! Resuming is per stage: a stage interrupted part-way starts again.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+use std::sync::Arc;
 
 use qphil_data::dataset::Dataset;
+use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, AgentConfig};
+use crate::agents::{AgentOverrides, Kind, SlotPolicy, TrainedAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
+use crate::landmark_relabel::LandmarkSampler;
+use crate::navigation::{Agent, AgentConfig, SlotAgent};
 use crate::planner::{Planner, PlannerConfig};
 use crate::quantizer::{
     dataset_tokens, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer,
 };
-use crate::sequences::{collapse, landmark_targets, stitch, StitchConfig};
-use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
+use crate::run_dir::{Rows, RunDir, TrainObserver, TrainOptions};
+use crate::sequences::{collapse, stitch, StitchConfig};
+
+/// The kind's name, in `qphil train qphil` and in the run folder's `agent.json`.
+pub const KIND_NAME: &str = "qphil";
+
+/// QPHIL in the registry of agent kinds.
+pub const KIND: Kind = Kind {
+    name: KIND_NAME,
+    about: "QPHIL: tokenizer, planner, landmark policy, goal policy, in order",
+    stages: &["tokenizer", "planner", "landmark_policy", "goal_policy"],
+    train: |dataset, config, opts, observer| {
+        let config = match config {
+            Some(text) => QphilConfig::from_toml(text)?,
+            None => QphilConfig::default(),
+        };
+        train(dataset, &config, opts, observer).map(|_| ())
+    },
+    print_config: |text| Ok(text.map(QphilConfig::from_toml).transpose()?.unwrap_or_default().to_toml()),
+    load: |dir, overrides| Ok(Arc::new(Trained::load(dir, overrides)?)),
+};
 
 /// Which tokenizer, and its settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -142,172 +165,38 @@ impl Stage {
     }
 }
 
-/// What the caller sees of a run: progress per stage and notes (counts, skips).
-pub trait TrainObserver {
-    fn progress(&mut self, stage: Stage, step: usize, total: usize, status: &str);
-    fn note(&mut self, stage: Stage, line: &str);
-}
-
-/// How to run [`train`].
-pub struct TrainOptions {
-    pub out: PathBuf,
-    pub seed: u64,
-    pub resume: bool,
-    /// Rerun this stage alone.
-    pub only: Option<Stage>,
-}
-
-/// Writes `bytes` to `path` through a temporary name in the same folder (this process's
-/// own), flushed to disk before it is renamed into place, so a killed run or a full disk
-/// never leaves a half-written file under the final name; the temporary file is removed
-/// when the write fails.
-pub fn save_atomically(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    use std::io::Write as _;
-    let name = path.file_name().ok_or_else(|| format!("{} has no file name", path.display()))?;
-    let tmp = path.with_file_name(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
-    let written = std::fs::File::create(&tmp).and_then(|mut f| {
-        f.write_all(bytes)?;
-        f.sync_all()
-    });
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(format!("writing {}: {e}", tmp.display()));
-    }
-    std::fs::rename(&tmp, path).map_err(|e| format!("renaming {} to {}: {e}", tmp.display(), path.display()))
-}
-
-struct Metrics {
-    file: std::fs::File,
-}
-
-impl Metrics {
-    fn open(dir: &Path) -> Result<Metrics, String> {
-        let path = dir.join("metrics.csv");
-        let fresh = !path.exists();
-        let mut file = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
-        if fresh {
-            writeln!(file, "stage,step,metric,value").map_err(|e| e.to_string())?;
-        }
-        Ok(Metrics { file })
-    }
-    fn write(&mut self, stage: Stage, rows: &Rows) -> Result<(), String> {
-        for (step, metric, value) in &rows.0 {
-            writeln!(self.file, "{},{step},{metric},{value}", stage.name()).map_err(|e| format!("metrics.csv: {e}"))?;
-        }
-        self.file.flush().map_err(|e| format!("metrics.csv: {e}"))
-    }
-}
-
-/// A fingerprint of a dataset's contents (FNV-1a over its observations, actions and
-/// terminals), so that a checkpoint is kept only for the data it was trained on.
-fn fingerprint(dataset: &Dataset) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for v in dataset.observations.iter().chain(&dataset.actions).chain(&dataset.terminals) {
-        for b in v.to_bits().to_le_bytes() {
-            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
-        }
-    }
-    format!("{h:016x}:{}", dataset.len())
-}
-
-/// What a stage's checkpoint was trained from: dataset, seed and the stage's settings.
-fn stamp(dataset: &Dataset, stage: Stage, config: &QphilConfig, seed: u64) -> serde_json::Value {
-    serde_json::json!({"dataset": fingerprint(dataset), "seed": seed, "settings": stage.settings(config)})
-}
-
-/// A stage's checkpoint, if it exists and was trained from this dataset with these settings
-/// and seed.
-fn existing(
-    dir: &Path,
-    dataset: &Dataset,
-    stage: Stage,
-    config: &QphilConfig,
-    seed: u64,
-) -> Result<Option<Vec<u8>>, String> {
-    let path = dir.join(stage.file());
-    let Ok(bytes) = std::fs::read(&path) else { return Ok(None) };
-    let stamp_file = dir.join(format!("{}.settings.json", stage.name()));
-    let want = stamp(dataset, stage, config, seed);
-    let have: Option<serde_json::Value> = std::fs::read(&stamp_file).ok().and_then(|b| serde_json::from_slice(&b).ok());
-    Ok(if have.as_ref() == Some(&want) { Some(bytes) } else { None })
-}
-
-fn save_stage(
-    dir: &Path,
-    dataset: &Dataset,
-    stage: Stage,
-    config: &QphilConfig,
-    seed: u64,
-    bytes: &[u8],
-) -> Result<(), String> {
-    save_atomically(&dir.join(stage.file()), bytes)?;
-    let want = stamp(dataset, stage, config, seed);
-    save_atomically(&dir.join(format!("{}.settings.json", stage.name())), want.to_string().as_bytes())
-}
-
 /// The per-stage seed: one stream per stage from the run's seed.
 fn stage_seed(seed: u64, stage: Stage) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (stage as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03)
 }
 
-/// One stage's metric rows, written to `metrics.csv` in stage order once the stages are done.
-#[derive(Default)]
-struct Rows(Vec<(usize, &'static str, f64)>);
-
-impl Rows {
-    fn add(&mut self, step: usize, name: &'static str, value: f64) {
-        self.0.push((step, name, value));
-    }
-}
-
-/// What every stage needs: the inputs, the options and the (shared) observer.
+/// What every stage needs: the inputs, the run folder and the (shared) observer.
 struct Run<'a> {
     dataset: &'a Dataset,
     config: &'a QphilConfig,
-    opts: &'a TrainOptions,
+    seed: u64,
+    dir: &'a RunDir,
     observer: std::sync::Mutex<&'a mut (dyn TrainObserver + Send)>,
 }
 
 impl Run<'_> {
     fn note(&self, stage: Stage, line: &str) {
-        self.observer.lock().unwrap().note(stage, line);
+        self.observer.lock().unwrap().note(stage.name(), line);
     }
     fn progress(&self, stage: Stage, step: usize, total: usize, status: &str) {
-        self.observer.lock().unwrap().progress(stage, step, total, status);
+        self.observer.lock().unwrap().progress(stage.name(), step, total, status);
     }
     fn seed(&self, stage: Stage) -> u64 {
-        stage_seed(self.opts.seed, stage)
+        stage_seed(self.seed, stage)
     }
 
     /// The stage's earlier checkpoint, when it is to be kept.
     fn reuse(&self, stage: Stage) -> Result<Option<Vec<u8>>, String> {
-        let (dir, only) = (&self.opts.out, self.opts.only);
-        if only == Some(stage) {
-            return Ok(None);
-        }
-        if only.is_some() || self.opts.resume {
-            let found = existing(dir, self.dataset, stage, self.config, self.opts.seed)?;
-            if found.is_none() && only.is_some_and(|o| o > stage) {
-                return Err(format!(
-                    "stage {} has no checkpoint trained with these settings in {}: train it first",
-                    stage.name(),
-                    dir.display()
-                ));
-            }
-            if found.is_some() {
-                self.note(stage, "kept from an earlier run");
-            }
-            return Ok(found);
-        }
-        Ok(None)
+        self.dir.reuse(stage.name(), &stage.settings(self.config), |line| self.note(stage, line))
     }
 
     fn save(&self, stage: Stage, bytes: &[u8]) -> Result<(), String> {
-        save_stage(&self.opts.out, self.dataset, stage, self.config, self.opts.seed, bytes)
+        self.dir.save(stage.name(), &stage.settings(self.config), bytes)
     }
 }
 
@@ -323,20 +212,13 @@ pub fn train(
     if dataset.obs_dim < 2 || dataset.is_empty() {
         return Err("dataset: needs observations with a position (x, y) first".into());
     }
-    let dir = &opts.out;
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    if !opts.resume && opts.only.is_none() && Stage::ALL.iter().any(|s| dir.join(s.file()).exists()) {
-        return Err(format!(
-            "{} already holds checkpoints: pass --resume to keep them, --stage to rerun one, or choose another --out",
-            dir.display()
-        ));
-    }
-    save_atomically(&dir.join("config.toml"), config.to_toml().as_bytes())?;
-    let mut metrics = Metrics::open(dir)?;
-    let run = Run { dataset, config, opts, observer: std::sync::Mutex::new(observer) };
+    let names = Stage::ALL.map(Stage::name);
+    let dir = RunDir::open(opts, KIND_NAME, &names, dataset, &config.to_toml())?;
+    let mut metrics = dir.metrics()?;
+    let run = Run { dataset, config, seed: opts.seed, dir: &dir, observer: std::sync::Mutex::new(observer) };
     let mut rows = Rows::default();
     let landmarks = tokenizer_stage(&run, &mut rows)?;
-    metrics.write(Stage::Tokenizer, &rows)?;
+    metrics.write(Stage::Tokenizer.name(), &rows)?;
     let tokens = dataset_tokens(dataset, &landmarks.tokenizer);
     let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
     let mut r = [Rows::default(), Rows::default(), Rows::default()];
@@ -348,7 +230,7 @@ pub fn train(
         (p.join().expect("planner thread"), l.join().expect("landmark policy thread"), g)
     });
     for (stage, rows) in [Stage::Planner, Stage::LandmarkPolicy, Stage::GoalPolicy].into_iter().zip(&r) {
-        metrics.write(stage, rows)?;
+        metrics.write(stage.name(), rows)?;
     }
     Ok(Agent {
         landmarks,
@@ -544,116 +426,56 @@ pub fn load_agent(dir: &Path) -> Result<Agent, String> {
     Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config })
 }
 
-/// The landmark policy's relabelling (see the module comment).
-struct LandmarkSampler {
-    rows: Vec<usize>,
-    targets: Vec<u32>,
-    reached: Vec<bool>,
-    centroids: Vec<[f32; 2]>,
+/// A trained QPHIL agent for evaluation: the agent of a run folder with the evaluation's
+/// overrides applied.
+pub struct Trained {
+    pub agent: Arc<Agent>,
+    dir: String,
 }
 
-impl LandmarkSampler {
-    fn new(dataset: &Dataset, tokens: &[u32], landmarks: &Landmarks) -> LandmarkSampler {
-        let (mut rows, mut targets, mut reached) = (Vec::new(), Vec::new(), Vec::new());
-        for r in dataset.episodes() {
-            let tg = landmark_targets(&tokens[r.clone()]);
-            for (k, t) in r.clone().enumerate() {
-                if let (Some(w), true) = (tg[k], t + 1 < r.end) {
-                    rows.push(t);
-                    targets.push(w);
-                    reached.push(tokens[t + 1] == w);
-                }
-            }
+impl Trained {
+    /// The agent in `dir` ([`load_agent`]), `overrides` applied.
+    pub fn load(dir: &Path, overrides: &AgentOverrides) -> Result<Trained, String> {
+        let mut agent = load_agent(dir)?;
+        if let Some(r) = overrides.replan {
+            agent.config.replan = r;
         }
-        let centroids = landmarks.map.centroids.iter().map(|c| [c[0] as f32, c[1] as f32]).collect();
-        LandmarkSampler { rows, targets, reached, centroids }
+        agent.config.constrain_plans |= overrides.constrain_plans;
+        if let Some(k) = overrides.keep_goal_policy {
+            agent.config.keep_goal_policy = k;
+        }
+        Ok(Trained { agent: Arc::new(agent), dir: dir.display().to_string() })
     }
+}
 
-    fn fill(&self, dataset: &Dataset, n: usize, rng: &mut Rng, b: &mut GoalBatch) {
-        b.clear();
-        for _ in 0..n {
-            let i = rng.below(self.rows.len());
-            b.push_transition(dataset, self.rows[i]);
-            b.goals.extend_from_slice(&self.centroids[self.targets[i] as usize]);
-            b.rewards.push(-1.0);
-            b.masks.push(if self.reached[i] { 0.0 } else { 1.0 });
-        }
+impl TrainedAgent for Trained {
+    fn obs_dim(&self) -> usize {
+        self.agent.goal_policy.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.agent.goal_policy.act_dim
+    }
+    fn describe(&self) -> String {
+        let c = &self.agent.config;
+        format!(
+            "qphil {} (replan {}{})",
+            self.dir,
+            serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"),
+            if c.constrain_plans { ", constrained plans" } else { "" }
+        ) + if c.keep_goal_policy { ", goal policy kept" } else { "" }
+    }
+    fn policy(self: Arc<Self>, slots: usize, seed: u64) -> Box<dyn SlotPolicy> {
+        Box::new(SlotAgent::new(self.agent.clone(), slots, seed))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::quantizer::Tokenizer;
 
     #[test]
-    fn saving_replaces_the_file_whole_and_leaves_no_temporary() {
-        let dir = std::env::temp_dir().join(format!("qphil-save-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("stage.safetensors");
-        save_atomically(&path, b"first").unwrap();
-        save_atomically(&path, b"second, longer").unwrap();
-        assert_eq!(std::fs::read(&path).unwrap(), b"second, longer");
-        let names: Vec<String> =
-            std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
-        assert_eq!(names, vec!["stage.safetensors".to_string()]);
-        let missing = dir.join("no-such-folder").join("stage.safetensors");
-        let err = save_atomically(&missing, b"x").unwrap_err();
-        assert!(err.contains("no-such-folder"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    /// Two hand-made episodes on a line: x = 0..5 and x = 5..0, actions = +1 / -1.
-    fn line_dataset() -> Dataset {
-        let xs: Vec<f32> = (0..6).map(|x| x as f32).chain((0..6).rev().map(|x| x as f32)).collect();
-        let mut terminals = vec![0.0; 12];
-        terminals[5] = 1.0;
-        terminals[11] = 1.0;
-        Dataset {
-            obs_dim: 2,
-            act_dim: 1,
-            observations: xs.iter().flat_map(|&x| [x, 0.0]).collect(),
-            actions: (0..12).map(|i| if i < 6 { 1.0 } else { -1.0 }).collect(),
-            terminals,
-            goals: vec![0.0; 24],
-            qpos: None,
-            qvel: None,
-            metadata: serde_json::json!({}),
-        }
-    }
-
-    #[test]
-    fn landmark_relabelling_targets_the_next_landmark() {
-        let d = line_dataset();
-        // Three cells over x in [0, 5]: tokens 0 0 1 1 2 2 and 2 2 1 1 0 0.
-        let grid = GridTokenizer { min: [0.0, -1.0], max: [5.0, 1.0], nx: 3, ny: 1 };
-        let tokens = dataset_tokens(&d, &grid);
-        assert_eq!(tokens, vec![0, 0, 1, 1, 2, 2, 2, 2, 1, 1, 0, 0]);
-        let landmarks =
-            Landmarks { map: LandmarkMap::new(&d, &tokens, grid.tokens()), tokenizer: TrainedTokenizer::Grid(grid) };
-        let s = LandmarkSampler::new(&d, &tokens, &landmarks);
-        // Rows with a later landmark and a next row in the episode.
-        assert_eq!(s.rows, vec![0, 1, 2, 3, 6, 7, 8, 9]);
-        assert_eq!(s.targets, vec![1, 1, 2, 2, 1, 1, 0, 0]);
-        // The episode of the goal ends when the next state is inside the target landmark.
-        assert_eq!(s.reached, vec![false, true, false, true, false, true, false, true]);
-        let mut b = GoalBatch::default();
-        s.fill(&d, 64, &mut Rng::new(0), &mut b);
-        for i in 0..64 {
-            let x = b.obs[2 * i];
-            let row = s.rows.iter().position(|&r| d.observation(r)[0] == x && d.actions[r] == b.actions[i]).unwrap();
-            assert_eq!(
-                b.goals[2 * i],
-                landmarks.map.centroids[s.targets[row] as usize][0] as f32,
-                "goal = the target landmark's centroid"
-            );
-            assert_eq!(b.masks[i], if s.reached[row] { 0.0 } else { 1.0 });
-            assert_eq!(b.rewards[i], -1.0);
-            assert_eq!(b.next_obs[2 * i], x + b.actions[i], "the next state follows the action");
-        }
-        // Landmark 1's centroid is the mean of x = 2, 3, 3, 2.
-        assert_eq!(landmarks.map.centroids[1], [2.5, 0.0]);
-        assert!(landmarks.map.adjacent(0, 1) && landmarks.map.adjacent(1, 2) && !landmarks.map.adjacent(0, 2));
+    fn the_registry_names_the_stages_in_order() {
+        assert_eq!(KIND.stages, Stage::ALL.map(Stage::name));
     }
 
     #[test]

@@ -1,0 +1,104 @@
+//! The agent kinds qphil trains and evaluates, one file each (OGBench's `agents/*.py`
+//! shape: the whole config at the top, a comment per knob, each loss a function returning
+//! its metrics), and the registry that names them.
+//!
+//! Adding a goal-conditioned agent: write `agents/NAME.rs` with its config, its training
+//! (stages through [`crate::run_dir::RunDir`], metrics into `metrics.csv`) and a
+//! [`TrainedAgent`] loaded from its run folder, export a `pub const KIND: Kind`, and add
+//! `NAME::KIND` to [`KINDS`]. `qphil train NAME`, `--print-config` and
+//! `qphil eval --checkpoint DIR` then find it by the name recorded in the folder.
+
+pub mod qphil;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use qphil_data::dataset::Dataset;
+use serde::{Deserialize, Serialize};
+
+use crate::run_dir::{TrainObserver, TrainOptions};
+
+/// One agent kind: how the command line trains, describes and loads it.
+pub struct Kind {
+    /// The name of `qphil train NAME` and of the run folder's `agent.json`.
+    pub name: &'static str,
+    /// One line for `qphil train --help`.
+    pub about: &'static str,
+    /// The training stages, in order (the names `--stage` takes).
+    pub stages: &'static [&'static str],
+    /// Trains into `opts.out` from the dataset with the settings file's text (None: the
+    /// defaults).
+    pub train: fn(&Dataset, Option<&str>, &TrainOptions, &mut (dyn TrainObserver + Send)) -> Result<(), String>,
+    /// Every setting (the defaults merged with the settings file's text) as TOML, each with
+    /// its one-line comment.
+    pub print_config: fn(Option<&str>) -> Result<String, String>,
+    /// The trained agent in a run folder, with the evaluation's overrides applied.
+    pub load: fn(&Path, &AgentOverrides) -> Result<Arc<dyn TrainedAgent>, String>,
+}
+
+/// Every agent kind.
+pub const KINDS: &[Kind] = &[qphil::KIND];
+
+/// The kind called `name`.
+pub fn kind(name: &str) -> Result<&'static Kind, String> {
+    KINDS.iter().find(|k| k.name == name).ok_or_else(|| {
+        let names: Vec<&str> = KINDS.iter().map(|k| k.name).collect();
+        format!("agent kind `{name}`: expected one of {}", names.join(", "))
+    })
+}
+
+/// The trained agent in run folder `dir`, by the kind the folder records (QPHIL for a folder
+/// without `agent.json`).
+pub fn load(dir: &Path, overrides: &AgentOverrides) -> Result<Arc<dyn TrainedAgent>, String> {
+    let name = crate::run_dir::kind_of(dir)?;
+    let k = kind(&name).map_err(|e| format!("{}: {e}", dir.display()))?;
+    (k.load)(dir, overrides)
+}
+
+/// Run-time settings of `qphil eval --checkpoint` that override a folder's own. They are
+/// QPHIL's; a kind without plans refuses any of them.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct AgentOverrides {
+    pub replan: Option<crate::navigation::Replan>,
+    /// Plan only along landmark pairs the dataset steps between (adds to the folder's).
+    pub constrain_plans: bool,
+    pub keep_goal_policy: Option<bool>,
+}
+
+/// A trained agent at evaluation time.
+pub trait TrainedAgent: Send + Sync {
+    fn obs_dim(&self) -> usize;
+    fn act_dim(&self) -> usize;
+    /// The policy's name in `results.json` (its kind, folder and run-time settings).
+    fn describe(&self) -> String;
+    /// A policy driving `slots` env slots; `seed` is the evaluation's (for sampled plans).
+    fn policy(self: Arc<Self>, slots: usize, seed: u64) -> Box<dyn SlotPolicy>;
+}
+
+/// A trained agent driving env slots, as evaluation calls it (the learner-side twin of the
+/// runtime's `Controller`, which the learner does not link).
+pub trait SlotPolicy: Send {
+    /// Slot `slot` starts task `task_id`: an episode toward `goal`.
+    fn start(&mut self, slot: usize, task_id: u64, goal: [f64; 2]);
+    /// The actions `[n x act_dim]` of slots `first..first + n` for their observations
+    /// `[n x obs_dim]`; only rows with `running[i]` are read.
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]);
+    /// Slot `slot`'s episode ended at `final_position`: what the agent adds to its result
+    /// (QPHIL: its plan), once per episode.
+    fn finish(&mut self, slot: usize, final_position: [f32; 2]) -> Option<EpisodePlan>;
+}
+
+/// One episode's plan: its landmarks, whether consecutive landmarks are neighbours in the
+/// dataset's landmark graph, whether it reaches the goal's landmark, and the plan landmarks
+/// the agent reached.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct EpisodePlan {
+    pub landmarks: Vec<u32>,
+    pub valid: bool,
+    pub reaches_goal: bool,
+    /// The plan landmarks reached after the start's, in order, the goal's included.
+    pub landmarks_reached: Vec<u32>,
+    pub replans: u32,
+    /// The episode ended inside the goal's landmark.
+    pub ended_in_goal_landmark: bool,
+}

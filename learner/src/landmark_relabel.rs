@@ -1,0 +1,110 @@
+//! The landmark policy's relabelling in QPHIL: IQL on (s_t, a_t, s_t+1) with the goal the
+//! centroid of the first later landmark that differs from s_t's; reward -1 per step, the
+//! episode of that goal ending (mask 0) when s_t+1 is inside it.
+
+use qphil_data::dataset::Dataset;
+use qphil_data::relabel::GoalBatch;
+use qphil_data::rng::Rng;
+
+use crate::quantizer::Landmarks;
+use crate::sequences::landmark_targets;
+
+/// The landmark policy's relabelled transitions.
+pub struct LandmarkSampler {
+    /// The rows with a next row in their episode and a later landmark.
+    pub rows: Vec<usize>,
+    /// Each row's target: the first later landmark that differs from its own.
+    pub targets: Vec<u32>,
+    /// Whether the row's next state is inside its target (the episode of the goal ends).
+    pub reached: Vec<bool>,
+    centroids: Vec<[f32; 2]>,
+}
+
+impl LandmarkSampler {
+    pub fn new(dataset: &Dataset, tokens: &[u32], landmarks: &Landmarks) -> LandmarkSampler {
+        let (mut rows, mut targets, mut reached) = (Vec::new(), Vec::new(), Vec::new());
+        for r in dataset.episodes() {
+            let tg = landmark_targets(&tokens[r.clone()]);
+            for (k, t) in r.clone().enumerate() {
+                if let (Some(w), true) = (tg[k], t + 1 < r.end) {
+                    rows.push(t);
+                    targets.push(w);
+                    reached.push(tokens[t + 1] == w);
+                }
+            }
+        }
+        let centroids = landmarks.map.centroids.iter().map(|c| [c[0] as f32, c[1] as f32]).collect();
+        LandmarkSampler { rows, targets, reached, centroids }
+    }
+
+    /// Fills `b` with `n` rows drawn uniformly: goal the target's centroid, reward -1.
+    pub fn fill(&self, dataset: &Dataset, n: usize, rng: &mut Rng, b: &mut GoalBatch) {
+        b.clear();
+        for _ in 0..n {
+            let i = rng.below(self.rows.len());
+            b.push_transition(dataset, self.rows[i]);
+            b.goals.extend_from_slice(&self.centroids[self.targets[i] as usize]);
+            b.rewards.push(-1.0);
+            b.masks.push(if self.reached[i] { 0.0 } else { 1.0 });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quantizer::{dataset_tokens, GridTokenizer, LandmarkMap, Tokenizer, TrainedTokenizer};
+
+    /// Two hand-made episodes on a line: x = 0..5 and x = 5..0, actions = +1 / -1.
+    fn line_dataset() -> Dataset {
+        let xs: Vec<f32> = (0..6).map(|x| x as f32).chain((0..6).rev().map(|x| x as f32)).collect();
+        let mut terminals = vec![0.0; 12];
+        terminals[5] = 1.0;
+        terminals[11] = 1.0;
+        Dataset {
+            obs_dim: 2,
+            act_dim: 1,
+            observations: xs.iter().flat_map(|&x| [x, 0.0]).collect(),
+            actions: (0..12).map(|i| if i < 6 { 1.0 } else { -1.0 }).collect(),
+            terminals,
+            goals: vec![0.0; 24],
+            qpos: None,
+            qvel: None,
+            metadata: serde_json::json!({}),
+        }
+    }
+
+    #[test]
+    fn landmark_relabelling_targets_the_next_landmark() {
+        let d = line_dataset();
+        // Three cells over x in [0, 5]: tokens 0 0 1 1 2 2 and 2 2 1 1 0 0.
+        let grid = GridTokenizer { min: [0.0, -1.0], max: [5.0, 1.0], nx: 3, ny: 1 };
+        let tokens = dataset_tokens(&d, &grid);
+        assert_eq!(tokens, vec![0, 0, 1, 1, 2, 2, 2, 2, 1, 1, 0, 0]);
+        let landmarks =
+            Landmarks { map: LandmarkMap::new(&d, &tokens, grid.tokens()), tokenizer: TrainedTokenizer::Grid(grid) };
+        let s = LandmarkSampler::new(&d, &tokens, &landmarks);
+        // Rows with a later landmark and a next row in the episode.
+        assert_eq!(s.rows, vec![0, 1, 2, 3, 6, 7, 8, 9]);
+        assert_eq!(s.targets, vec![1, 1, 2, 2, 1, 1, 0, 0]);
+        // The episode of the goal ends when the next state is inside the target landmark.
+        assert_eq!(s.reached, vec![false, true, false, true, false, true, false, true]);
+        let mut b = GoalBatch::default();
+        s.fill(&d, 64, &mut Rng::new(0), &mut b);
+        for i in 0..64 {
+            let x = b.obs[2 * i];
+            let row = s.rows.iter().position(|&r| d.observation(r)[0] == x && d.actions[r] == b.actions[i]).unwrap();
+            assert_eq!(
+                b.goals[2 * i],
+                landmarks.map.centroids[s.targets[row] as usize][0] as f32,
+                "goal = the target landmark's centroid"
+            );
+            assert_eq!(b.masks[i], if s.reached[row] { 0.0 } else { 1.0 });
+            assert_eq!(b.rewards[i], -1.0);
+            assert_eq!(b.next_obs[2 * i], x + b.actions[i], "the next state follows the action");
+        }
+        // Landmark 1's centroid is the mean of x = 2, 3, 3, 2.
+        assert_eq!(landmarks.map.centroids[1], [2.5, 0.0]);
+        assert!(landmarks.map.adjacent(0, 1) && landmarks.map.adjacent(1, 2) && !landmarks.map.adjacent(0, 2));
+    }
+}

@@ -1,0 +1,311 @@
+//! A training run's folder, the same for every agent kind:
+//!
+//! - `agent.json`: the agent's kind (`{"kind": "qphil"}`); a folder without it is QPHIL's
+//!   (folders written before the file existed);
+//! - `config.toml`: every setting of the run;
+//! - per stage, `STAGE.safetensors` and its stamp `STAGE.settings.json`: what the checkpoint
+//!   was trained from (a fingerprint of the dataset's contents, the seed, the stage's
+//!   settings), so `--resume` keeps exactly the stages that would be trained again the same;
+//! - `metrics.csv`: `stage,step,metric,value`, appended per stage.
+//!
+//! Every file is written whole (temporary name, flush, rename). An agent's training code
+//! names its stages in order; `--stage NAME` reruns one (the stages before it must be in the
+//! folder), `--resume` keeps what matches.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use qphil_data::dataset::Dataset;
+use qphil_data::files::save_atomically;
+
+/// The file naming a folder's agent kind.
+pub const KIND_FILE: &str = "agent.json";
+
+/// The kind of a folder written before [`KIND_FILE`] existed.
+pub const DEFAULT_KIND: &str = "qphil";
+
+/// How to run a training: where, with which seed, what to keep.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub out: PathBuf,
+    pub seed: u64,
+    /// Keep the stages trained from the same data, seed and settings.
+    pub resume: bool,
+    /// Rerun this stage alone (by name).
+    pub only: Option<String>,
+}
+
+/// What the caller sees of a run: progress per stage and notes (counts, skips).
+pub trait TrainObserver {
+    fn progress(&mut self, stage: &str, step: usize, total: usize, status: &str);
+    fn note(&mut self, stage: &str, line: &str);
+}
+
+/// The kind recorded in `dir` ([`DEFAULT_KIND`] when the folder has no [`KIND_FILE`]).
+pub fn kind_of(dir: &Path) -> Result<String, String> {
+    let path = dir.join(KIND_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(DEFAULT_KIND.into()),
+        Err(e) => return Err(format!("{}: {e}", path.display())),
+    };
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+    v.get("kind")
+        .and_then(|k| k.as_str())
+        .map(str::to_string)
+        .ok_or_else(|| format!("{}: no \"kind\" string", path.display()))
+}
+
+/// A fingerprint of a dataset's contents (FNV-1a over its observations, actions and
+/// terminals, and its row count), so that a checkpoint is kept only for the data it was
+/// trained on.
+pub fn fingerprint(dataset: &Dataset) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for v in dataset.observations.iter().chain(&dataset.actions).chain(&dataset.terminals) {
+        for b in v.to_bits().to_le_bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    format!("{h:016x}:{}", dataset.len())
+}
+
+/// One open run folder: its stages in order, the data's fingerprint and the options.
+#[derive(Debug)]
+pub struct RunDir {
+    dir: PathBuf,
+    stages: Vec<&'static str>,
+    data: String,
+    seed: u64,
+    resume: bool,
+    only: Option<usize>,
+}
+
+impl RunDir {
+    /// Opens `opts.out` for a run of `kind` with `stages` (in order) on `dataset`: creates
+    /// the folder, refuses one that holds checkpoints unless resuming or rerunning a stage,
+    /// refuses one of another kind, and writes `agent.json` and `config.toml`.
+    pub fn open(
+        opts: &TrainOptions,
+        kind: &str,
+        stages: &[&'static str],
+        dataset: &Dataset,
+        config_toml: &str,
+    ) -> Result<RunDir, String> {
+        let only = match &opts.only {
+            None => None,
+            Some(name) => Some(
+                stages
+                    .iter()
+                    .position(|s| s == name)
+                    .ok_or_else(|| format!("stage `{name}`: expected {}", stages.join(", ")))?,
+            ),
+        };
+        let dir = &opts.out;
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let has_checkpoints = stages.iter().any(|s| dir.join(format!("{s}.safetensors")).exists());
+        if has_checkpoints {
+            let found = kind_of(dir)?;
+            if found != kind {
+                return Err(format!(
+                    "{} holds a `{found}` run; this is a `{kind}` run: choose another --out",
+                    dir.display()
+                ));
+            }
+            if !opts.resume && only.is_none() {
+                return Err(format!(
+                    "{} already holds checkpoints: pass --resume to keep them, --stage to rerun one, or choose another --out",
+                    dir.display()
+                ));
+            }
+        }
+        let v = serde_json::json!({ "kind": kind });
+        save_atomically(&dir.join(KIND_FILE), format!("{v}\n").as_bytes())?;
+        save_atomically(&dir.join("config.toml"), config_toml.as_bytes())?;
+        Ok(RunDir {
+            dir: dir.clone(),
+            stages: stages.to_vec(),
+            data: fingerprint(dataset),
+            seed: opts.seed,
+            resume: opts.resume,
+            only,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.dir
+    }
+
+    fn index(&self, stage: &str) -> usize {
+        self.stages
+            .iter()
+            .position(|s| *s == stage)
+            .unwrap_or_else(|| panic!("stage `{stage}` is not one of this run's"))
+    }
+
+    fn checkpoint(&self, stage: &str) -> PathBuf {
+        self.dir.join(format!("{stage}.safetensors"))
+    }
+
+    fn stamp_file(&self, stage: &str) -> PathBuf {
+        self.dir.join(format!("{stage}.settings.json"))
+    }
+
+    /// What a stage's checkpoint is trained from: the dataset, the seed, its settings.
+    fn stamp(&self, settings: &serde_json::Value) -> serde_json::Value {
+        serde_json::json!({"dataset": self.data, "seed": self.seed, "settings": settings})
+    }
+
+    /// The stage's earlier checkpoint when it is to be kept: resuming or rerunning another
+    /// stage, and it was trained from this data, seed and `settings`. Rerunning a later
+    /// stage without it is an error. `note` is told when a checkpoint is kept.
+    pub fn reuse(
+        &self,
+        stage: &str,
+        settings: &serde_json::Value,
+        note: impl FnOnce(&str),
+    ) -> Result<Option<Vec<u8>>, String> {
+        let k = self.index(stage);
+        if self.only == Some(k) || (self.only.is_none() && !self.resume) {
+            return Ok(None);
+        }
+        let want = self.stamp(settings);
+        let have: Option<serde_json::Value> =
+            std::fs::read(self.stamp_file(stage)).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        let found = if have.as_ref() == Some(&want) { std::fs::read(self.checkpoint(stage)).ok() } else { None };
+        if found.is_none() && self.only.is_some_and(|o| o > k) {
+            return Err(format!(
+                "stage {stage} has no checkpoint trained with these settings in {}: train it first",
+                self.dir.display()
+            ));
+        }
+        if found.is_some() {
+            note("kept from an earlier run");
+        }
+        Ok(found)
+    }
+
+    /// Saves a stage's checkpoint, then its stamp.
+    pub fn save(&self, stage: &str, settings: &serde_json::Value, bytes: &[u8]) -> Result<(), String> {
+        self.index(stage);
+        save_atomically(&self.checkpoint(stage), bytes)?;
+        save_atomically(&self.stamp_file(stage), self.stamp(settings).to_string().as_bytes())
+    }
+
+    /// `metrics.csv`, opened for appending (its header written when new).
+    pub fn metrics(&self) -> Result<Metrics, String> {
+        Metrics::open(&self.dir)
+    }
+}
+
+/// One stage's metric rows, written to `metrics.csv` in stage order once the stages are done.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Rows(pub Vec<(usize, &'static str, f64)>);
+
+impl Rows {
+    pub fn add(&mut self, step: usize, name: &'static str, value: f64) {
+        self.0.push((step, name, value));
+    }
+
+    /// Every `(name, value)` of one step's metrics.
+    pub fn extend(&mut self, step: usize, metrics: &[(&'static str, f64)]) {
+        self.0.extend(metrics.iter().map(|&(name, v)| (step, name, v)));
+    }
+}
+
+/// `metrics.csv` of a run folder.
+pub struct Metrics {
+    file: std::fs::File,
+}
+
+impl Metrics {
+    fn open(dir: &Path) -> Result<Metrics, String> {
+        let path = dir.join("metrics.csv");
+        let fresh = !path.exists();
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        if fresh {
+            writeln!(file, "stage,step,metric,value").map_err(|e| e.to_string())?;
+        }
+        Ok(Metrics { file })
+    }
+
+    pub fn write(&mut self, stage: &str, rows: &Rows) -> Result<(), String> {
+        for (step, metric, value) in &rows.0 {
+            writeln!(self.file, "{stage},{step},{metric},{value}").map_err(|e| format!("metrics.csv: {e}"))?;
+        }
+        self.file.flush().map_err(|e| format!("metrics.csv: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> Dataset {
+        Dataset {
+            obs_dim: 2,
+            act_dim: 1,
+            observations: vec![0.0, 0.0, 1.0, 0.0],
+            actions: vec![1.0, 1.0],
+            terminals: vec![0.0, 1.0],
+            goals: vec![0.0; 4],
+            qpos: None,
+            qvel: None,
+            metadata: serde_json::json!({}),
+        }
+    }
+
+    fn opts(dir: &Path, resume: bool, only: Option<&str>) -> TrainOptions {
+        TrainOptions { out: dir.to_path_buf(), seed: 3, resume, only: only.map(str::to_string) }
+    }
+
+    #[test]
+    fn stages_are_kept_only_for_the_same_data_seed_and_settings() {
+        let dir = std::env::temp_dir().join(format!("qphil-run-dir-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (d, stages) = (tiny(), ["first", "second"]);
+        let s1 = serde_json::json!({"steps": 1});
+        let run = RunDir::open(&opts(&dir, false, None), "gcbc", &stages, &d, "x = 1\n").unwrap();
+        assert_eq!(run.reuse("first", &s1, |_| panic!("a fresh run keeps nothing")).unwrap(), None);
+        run.save("first", &s1, b"weights").unwrap();
+        assert_eq!(kind_of(&dir).unwrap(), "gcbc");
+        // A fresh run into a folder with checkpoints is refused; so is another kind.
+        assert!(RunDir::open(&opts(&dir, false, None), "gcbc", &stages, &d, "").unwrap_err().contains("--resume"));
+        assert!(RunDir::open(&opts(&dir, true, None), "hiql", &stages, &d, "").unwrap_err().contains("`gcbc` run"));
+        let run = RunDir::open(&opts(&dir, true, None), "gcbc", &stages, &d, "").unwrap();
+        let mut kept = false;
+        assert_eq!(run.reuse("first", &s1, |_| kept = true).unwrap().as_deref(), Some(&b"weights"[..]));
+        assert!(kept);
+        assert_eq!(run.reuse("first", &serde_json::json!({"steps": 2}), |_| ()).unwrap(), None, "other settings");
+        // Rerunning the second stage needs the first; rerunning the first retrains it.
+        let run = RunDir::open(&opts(&dir, false, Some("second")), "gcbc", &stages, &d, "").unwrap();
+        assert!(run.reuse("first", &s1, |_| ()).unwrap().is_some());
+        assert!(run.reuse("first", &serde_json::json!({"steps": 9}), |_| ()).unwrap_err().contains("train it first"));
+        assert_eq!(run.reuse("second", &s1, |_| ()).unwrap(), None);
+        assert!(RunDir::open(&opts(&dir, false, Some("third")), "gcbc", &stages, &d, "")
+            .unwrap_err()
+            .contains("first, second"));
+        // Other data: nothing kept.
+        let mut other = tiny();
+        other.actions[0] = -1.0;
+        let run = RunDir::open(&opts(&dir, true, None), "gcbc", &stages, &other, "").unwrap();
+        assert_eq!(run.reuse("first", &s1, |_| ()).unwrap(), None);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_folder_without_a_kind_file_is_qphil() {
+        let dir = std::env::temp_dir().join(format!("qphil-run-kind-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        assert_eq!(kind_of(&dir).unwrap(), "qphil");
+        RunDir::open(&opts(&dir, false, None), "qphil", &["a"], &tiny(), "").unwrap();
+        assert_eq!(std::fs::read_to_string(dir.join(KIND_FILE)).unwrap(), "{\"kind\":\"qphil\"}\n");
+        std::fs::write(dir.join(KIND_FILE), "{\"nokind\": 1}").unwrap();
+        assert!(kind_of(&dir).unwrap_err().contains("no \"kind\""));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
