@@ -1,43 +1,91 @@
-//! Implicit Q-learning for a goal-conditioned low-level policy pi(a | s, g), as HIQL's
-//! low level does it: an action-free value V(s, g), an ensemble of two with a Polyak target
-//! copy, fitted by expectile regression; then advantage-weighted regression of the actor.
-//! QPHIL trains two of these: the landmark policy (g is the centroid of the target
-//! landmark) and the goal policy (g is a goal position). The relabelling that makes their
-//! batches lives in `qphil.rs`; this file only sees batches.
+//! Goal-conditioned implicit Q-learning for a low-level policy pi(a | s, g), as HIQL's low
+//! level does it: an action-free value V(s, g), an ensemble with a Polyak target copy, fitted
+//! by expectile regression; then advantage-weighted regression (AWR) of the actor. QPHIL
+//! trains two of these: the landmark policy (g is the centroid of the target landmark) and
+//! the goal policy (g is a goal position). The relabelling that makes their batches lives in
+//! `qphil_data::relabel` and `landmark_relabel.rs`; this file only sees batches.
 //!
-//! Per batch (s, a, s', g, r, m), with V' the target ensemble and m = 0 where s' ends the
-//! episode of the goal:
+//! Per batch (s, a, s', g, r, m), with V' the target ensemble (K members) and m = 0 where s'
+//! ends the episode of the goal:
 //!   q_k  = r + discount m V'_k(s', g);  adv = r + discount m min_k V'_k(s', g) - mean_k V'_k(s, g)
-//!   L_V  = sum_k mean |expectile - 1(adv < 0)| (q_k - V_k(s, g))^2
-//!   L_pi = mean -min(exp(beta (mean_k V_k(s', g) - mean_k V_k(s, g))), 100) log N(a; pi(s, g), 1)
-//! States and goals are standardised by the dataset's mean and spread (goals by the x, y
-//! entries'), actions are the actor's mean clipped to [-1, 1].
+//!   L_V  = sum_k mean |expectile - 1(adv < 0)| (q_k - V_k(s, g))^2           ([`GoalPolicy::value_loss`])
+//!   L_pi = mean -min(exp(beta (mean_k V_k(s', g) - mean_k V_k(s, g))), awr_clip)
+//!          log N(a; pi(s, g), actor_std^2)                                    ([`GoalPolicy::actor_loss`])
+//! States are standardised by the dataset's mean and spread, a goal's entries like the
+//! state's first `goal_dim` entries (the position for QPHIL); actions are the actor's mean
+//! clipped to [-1, 1].
 
 use qphil_data::relabel::GoalBatch;
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::config::hide;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
-use crate::nn::checkpoint::{self, CheckpointError};
-use crate::nn::loss::weighted_gaussian_nll;
+use crate::nn::checkpoint::{self, CheckpointError, Tensor};
+use crate::nn::loss::{expectile, weighted_gaussian_nll};
 use crate::nn::mlp::{Ensemble, Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
+use crate::run_dir::Metrics;
 
 /// The settings of one goal-conditioned IQL policy.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct IqlConfig {
+    /// Hidden widths of the value and actor MLPs.
     pub hidden: Vec<usize>,
+    /// Discount of the goal-reaching reward.
     pub discount: f64,
+    /// Expectile of the value regression (0.5: mean regression).
     pub expectile: f64,
     /// AWR inverse temperature.
     pub beta: f64,
     /// Polyak rate of the target value.
     pub polyak: f64,
+    /// Adam's learning rate, for the value and the actor.
     pub lr: f64,
+    /// Transitions per update.
     pub batch: usize,
+    /// Updates.
     pub steps: usize,
+    /// Members of the value ensemble (the target takes their min for the next state).
+    #[serde(skip_serializing_if = "ensemble_is_default")]
+    pub ensemble: usize,
+    /// Cap on the AWR weight exp(beta adv).
+    #[serde(skip_serializing_if = "awr_clip_is_default")]
+    pub awr_clip: f64,
+    /// The actor's standard deviation: fixed, or where a learned one starts.
+    #[serde(skip_serializing_if = "actor_std_is_default")]
+    pub actor_std: f64,
+    /// Learn a state-independent log-std (trained with the actor), instead of fixing it.
+    #[serde(skip_serializing_if = "learn_std_is_default")]
+    pub learn_actor_std: bool,
+    /// Activation of the value MLP's hidden layers (`gelu` or `relu`).
+    #[serde(skip_serializing_if = "activation_is_default")]
+    pub value_activation: Activation,
+    /// Activation of the actor MLP's hidden layers (`gelu` or `relu`).
+    #[serde(skip_serializing_if = "activation_is_default")]
+    pub actor_activation: Activation,
+}
+
+const DEFAULT_ENSEMBLE: usize = 2;
+const DEFAULT_AWR_CLIP: f64 = 100.0;
+const DEFAULT_ACTIVATION: Activation = Activation::Gelu;
+
+fn ensemble_is_default(v: &usize) -> bool {
+    hide(*v == DEFAULT_ENSEMBLE)
+}
+fn awr_clip_is_default(v: &f64) -> bool {
+    hide(*v == DEFAULT_AWR_CLIP)
+}
+fn actor_std_is_default(v: &f64) -> bool {
+    hide(*v == 1.0)
+}
+fn learn_std_is_default(v: &bool) -> bool {
+    hide(!*v)
+}
+fn activation_is_default(v: &Activation) -> bool {
+    hide(*v == DEFAULT_ACTIVATION)
 }
 
 impl Default for IqlConfig {
@@ -51,7 +99,30 @@ impl Default for IqlConfig {
             lr: 1e-3,
             batch: 256,
             steps: 16000,
+            ensemble: DEFAULT_ENSEMBLE,
+            awr_clip: DEFAULT_AWR_CLIP,
+            actor_std: 1.0,
+            learn_actor_std: false,
+            value_activation: DEFAULT_ACTIVATION,
+            actor_activation: DEFAULT_ACTIVATION,
         }
+    }
+}
+
+impl IqlConfig {
+    /// Refuses settings no policy can be built or trained with.
+    pub fn check(&self) -> Result<(), String> {
+        let bad = |m: String| Err(m);
+        if self.ensemble == 0 || self.batch == 0 || self.hidden.contains(&0) {
+            return bad(format!("ensemble {}, batch {} and hidden widths must be positive", self.ensemble, self.batch));
+        }
+        if !(self.actor_std > 0.0 && self.actor_std.is_finite()) || !(self.awr_clip > 0.0) {
+            return bad(format!("actor_std {} and awr_clip {} must be positive", self.actor_std, self.awr_clip));
+        }
+        if !(0.0..1.0).contains(&self.discount) || !(0.0..1.0).contains(&self.expectile) {
+            return bad(format!("discount {} and expectile {} must be in [0, 1)", self.discount, self.expectile));
+        }
+        Ok(())
     }
 }
 
@@ -85,20 +156,13 @@ impl Standardizer {
     }
 }
 
-/// Losses of one step.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct IqlLosses {
-    pub value: f64,
-    pub actor: f64,
-    pub mean_value: f64,
-    pub mean_advantage: f64,
-}
-
-/// A goal-conditioned IQL policy: value ensemble, its target, the actor.
+/// A goal-conditioned IQL policy: value ensemble, its target, the actor (and its log-std).
 #[derive(Clone, Debug)]
 pub struct GoalPolicy {
     pub config: IqlConfig,
     pub obs_dim: usize,
+    /// Goal entries: the first `goal_dim` entries of a state.
+    pub goal_dim: usize,
     pub act_dim: usize,
     pub norm: Standardizer,
     value: Ensemble,
@@ -106,6 +170,8 @@ pub struct GoalPolicy {
     target_params: Params<f32>,
     actor: Mlp,
     actor_params: Params<f32>,
+    /// The actor's state-independent log-std `[act_dim]` (learned or fixed).
+    log_std: Params<f32>,
 }
 
 /// Each ensemble member's output on `x` (`[inputs x n]`), copied out of the caches.
@@ -119,11 +185,16 @@ fn members(
     value.forward(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
 }
 
-/// Training state of one [`GoalPolicy`]: its two optimisers and the buffers kept between
-/// steps.
+/// The mean over members of row `b`.
+fn member_mean(v: &[Vec<f32>], b: usize) -> f32 {
+    v.iter().map(|m| m[b]).reduce(|a, x| a + x).unwrap_or(0.0) / v.len() as f32
+}
+
+/// Training state of one [`GoalPolicy`]: its optimisers and the buffers kept between steps.
 pub struct IqlTrainer {
     optim_value: Adam<f32>,
     optim_actor: Adam<f32>,
+    optim_log_std: Option<Adam<f32>>,
     x: Vec<f32>,
     x_next: Vec<f32>,
     v: Vec<MlpCache<f32>>,
@@ -131,6 +202,10 @@ pub struct IqlTrainer {
     t: Vec<MlpCache<f32>>,
     t_next: Vec<MlpCache<f32>>,
     actor: MlpCache<f32>,
+    /// The online values V_k(s, g) of the value batch, before the update.
+    values: Vec<Vec<f32>>,
+    targets: Vec<f32>,
+    adv: Vec<f32>,
     dv: Vec<f32>,
     dmean: Vec<f32>,
     dlog_std: Vec<f32>,
@@ -138,30 +213,37 @@ pub struct IqlTrainer {
 }
 
 impl GoalPolicy {
-    pub fn new(config: &IqlConfig, obs_dim: usize, act_dim: usize, norm: Standardizer, seed: u64) -> GoalPolicy {
+    /// A fresh policy on `obs_dim`-d states, goals of the states' first `goal_dim` entries
+    /// and `act_dim`-d actions.
+    pub fn new(
+        config: &IqlConfig,
+        obs_dim: usize,
+        goal_dim: usize,
+        act_dim: usize,
+        norm: Standardizer,
+        seed: u64,
+    ) -> GoalPolicy {
+        assert!(goal_dim <= obs_dim, "a goal is the first entries of a state");
         let mut rng = Rng::new(seed);
-        let mut widths = vec![obs_dim + 2];
+        let mut widths = vec![obs_dim + goal_dim];
         widths.extend(&config.hidden);
         let mut vw = widths.clone();
         vw.push(1);
         widths.push(act_dim);
         let mut value_params = Params::new();
-        let value = Ensemble::new(
-            &mut value_params,
-            MlpConfig { widths: vw, activation: Activation::Gelu, layer_norm: true },
-            2,
-            &mut rng,
-        );
+        let value_net = MlpConfig { widths: vw, activation: config.value_activation, layer_norm: true };
+        let value = Ensemble::new(&mut value_params, value_net, config.ensemble, &mut rng);
         let target_params = value_params.clone();
         let mut actor_params = Params::new();
-        let actor = Mlp::new(
-            &mut actor_params,
-            MlpConfig { widths, activation: Activation::Gelu, layer_norm: false },
-            &mut rng,
-        );
+        let actor_net = MlpConfig { widths, activation: config.actor_activation, layer_norm: false };
+        let actor = Mlp::new(&mut actor_params, actor_net, &mut rng);
+        let mut log_std = Params::new();
+        log_std.values = vec![config.actor_std.ln() as f32; act_dim];
+        log_std.grads = vec![0.0; act_dim];
         GoalPolicy {
             config: config.clone(),
             obs_dim,
+            goal_dim,
             act_dim,
             norm,
             value,
@@ -169,88 +251,137 @@ impl GoalPolicy {
             target_params,
             actor,
             actor_params,
+            log_std,
         }
     }
 
-    /// Network input `[(obs_dim + 2) x B]`: the standardised state, then the goal position
-    /// standardised like the state's x, y.
+    /// Network input `[(obs_dim + goal_dim) x B]`: the standardised state, then the goal
+    /// standardised like the state's first entries.
     fn input(&self, obs: &[f32], goals: &[f32], out: &mut Vec<f32>) {
-        let (od, n) = (self.obs_dim, goals.len() / 2);
-        out.resize((od + 2) * n, 0.0);
+        let (od, gd) = (self.obs_dim, self.goal_dim);
+        let n = goals.len() / gd;
+        out.resize((od + gd) * n, 0.0);
         for b in 0..n {
-            let col = &mut out[b * (od + 2)..(b + 1) * (od + 2)];
+            let col = &mut out[b * (od + gd)..(b + 1) * (od + gd)];
             for d in 0..od {
                 col[d] = (obs[b * od + d] - self.norm.mean[d]) / self.norm.std[d];
             }
-            for d in 0..2 {
-                col[od + d] = (goals[2 * b + d] - self.norm.mean[d]) / self.norm.std[d];
+            for d in 0..gd {
+                col[od + d] = (goals[gd * b + d] - self.norm.mean[d]) / self.norm.std[d];
             }
         }
     }
 
-    /// One step: the value on `batch`, the actor on `actor_batch` (which may be the same
-    /// batch; its goals are what the actor is trained toward).
-    pub fn update(&mut self, batch: &GoalBatch, actor_batch: &GoalBatch, s: &mut IqlTrainer) -> IqlLosses {
-        let c = self.config.clone();
-        let n = batch.rewards.len();
+    /// The value loss L_V on `batch` (module comment): writes the members' gradients into
+    /// the value's gradient buffer and keeps the online values for [`GoalPolicy::actor_loss`].
+    /// Metrics: `value/loss`, `value/v_mean`, `value/v_max`, `value/v_min`.
+    pub fn value_loss(&mut self, batch: &GoalBatch, s: &mut IqlTrainer) -> (f64, Metrics) {
+        let c = &self.config;
+        let n = batch.len();
         self.input(&batch.obs, &batch.goals, &mut s.x);
         self.input(&batch.next_obs, &batch.goals, &mut s.x_next);
         let tn = members(&self.value, &self.target_params, &s.x_next, n, &mut s.t_next);
         let tc = members(&self.value, &self.target_params, &s.x, n, &mut s.t);
-        let vc = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
+        s.values = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
         let gamma = c.discount as f32;
-        let mut adv = vec![0.0f32; n];
+        s.adv.resize(n, 0.0);
         for b in 0..n {
-            let next = tn[0][b].min(tn[1][b]);
-            adv[b] = batch.rewards[b] + gamma * batch.masks[b] * next - 0.5 * (tc[0][b] + tc[1][b]);
+            let next = tn.iter().map(|m| m[b]).reduce(f32::min).unwrap_or(0.0);
+            s.adv[b] = batch.rewards[b] + gamma * batch.masks[b] * next - member_mean(&tc, b);
         }
-        // Value: expectile regression of each member toward its own target.
+        // Each member regresses toward its own target's bootstrap, on the side the target
+        // ensemble's advantage picks.
         self.value_params.zero_grad();
         s.dv.resize(n, 0.0);
-        let mut value_loss = 0.0f64;
-        for k in 0..2 {
+        s.targets.resize(n, 0.0);
+        let mut loss = 0.0f64;
+        for (k, next) in tn.iter().enumerate() {
             for b in 0..n {
-                let q = batch.rewards[b] + gamma * batch.masks[b] * tn[k][b];
-                let u = q - vc[k][b];
-                let w = if adv[b] < 0.0 { 1.0 - c.expectile as f32 } else { c.expectile as f32 };
-                value_loss += (w * u * u) as f64 / n as f64;
-                s.dv[b] = -2.0 * w * u / n as f32;
+                s.targets[b] = batch.rewards[b] + gamma * batch.masks[b] * next[b];
             }
+            loss += expectile(&s.values[k], &s.targets, c.expectile, Some(&s.adv), &mut s.dv) as f64;
             let Params { values, grads } = &mut self.value_params;
             self.value.backward_member(k, values, grads, &s.x, n, &mut s.v, &s.dv);
         }
-        // Actor: advantage-weighted regression with the online value (the value step above
-        // changed only gradients, so these are the values before the update).
-        let vc = if std::ptr::eq(batch, actor_batch) {
-            vc
-        } else {
+        let v: Vec<f64> = (0..n).map(|b| member_mean(&s.values, b) as f64).collect();
+        let metrics = vec![
+            ("value/loss", loss),
+            ("value/v_mean", v.iter().sum::<f64>() / n as f64),
+            ("value/v_max", v.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
+            ("value/v_min", v.iter().copied().fold(f64::INFINITY, f64::min)),
+        ];
+        (loss, metrics)
+    }
+
+    /// The actor loss L_pi on `actor_batch` (module comment), with the online value before
+    /// the update; `same` says it is the value batch of the last [`GoalPolicy::value_loss`]
+    /// (whose values are reused). Writes the actor's (and a learned log-std's) gradients.
+    /// Metrics: `actor/loss`, `actor/adv`, `actor/bc_log_prob`, `actor/mse`, `actor/std`.
+    pub fn actor_loss(&mut self, actor_batch: &GoalBatch, same: bool, s: &mut IqlTrainer) -> (f64, Metrics) {
+        let n = actor_batch.len();
+        if !same {
             self.input(&actor_batch.obs, &actor_batch.goals, &mut s.x);
             self.input(&actor_batch.next_obs, &actor_batch.goals, &mut s.x_next);
-            members(&self.value, &self.value_params, &s.x, n, &mut s.v)
-        };
+            s.values = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
+        }
+        assert_eq!(s.values[0].len(), n, "the actor batch has the value batch's size");
         let vn = members(&self.value, &self.value_params, &s.x_next, n, &mut s.v_next);
-        assert_eq!(actor_batch.rewards.len(), n, "the actor batch has the value batch's size");
         s.weights.resize(n, 0.0);
+        let (beta, clip) = (self.config.beta as f32, self.config.awr_clip as f32);
         let mut mean_adv = 0.0f64;
         for b in 0..n {
-            let a = 0.5 * (vn[0][b] + vn[1][b]) - 0.5 * (vc[0][b] + vc[1][b]);
+            let a = member_mean(&vn, b) - member_mean(&s.values, b);
             mean_adv += a as f64 / n as f64;
-            s.weights[b] = (c.beta as f32 * a).exp().min(100.0);
+            s.weights[b] = (beta * a).exp().min(clip);
         }
         self.actor_params.zero_grad();
         let mean = self.actor.forward(&self.actor_params.values, &s.x, n, &mut s.actor).to_vec();
         s.dmean.resize(mean.len(), 0.0);
         s.dlog_std.resize(self.act_dim, 0.0);
-        let log_std = vec![0.0f32; self.act_dim];
-        let actor_loss =
-            weighted_gaussian_nll(&mean, &log_std, &actor_batch.actions, &s.weights, &mut s.dmean, &mut s.dlog_std);
+        let log_std = &self.log_std.values;
+        let loss =
+            weighted_gaussian_nll(&mean, log_std, &actor_batch.actions, &s.weights, &mut s.dmean, &mut s.dlog_std);
         let Params { values, grads } = &mut self.actor_params;
         self.actor.backward(values, grads, &s.x, n, &mut s.actor, &s.dmean, None);
+        if self.config.learn_actor_std {
+            self.log_std.grads.copy_from_slice(&s.dlog_std);
+        }
+        // Unweighted behaviour-cloning figures, for the metrics only.
+        let ad = self.act_dim;
+        let (mut log_prob, mut sq) = (0.0f64, 0.0f64);
+        let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
+        for b in 0..n {
+            for d in 0..ad {
+                let z = (actor_batch.actions[b * ad + d] - mean[b * ad + d]) as f64;
+                let ls = log_std[d] as f64;
+                log_prob += -0.5 * z * z * (-2.0 * ls).exp() - ls - half_log_2pi;
+                sq += z * z;
+            }
+        }
+        let metrics = vec![
+            ("actor/loss", loss as f64),
+            ("actor/adv", mean_adv),
+            ("actor/bc_log_prob", log_prob / n as f64),
+            ("actor/mse", sq / (n * ad) as f64),
+            ("actor/std", log_std.iter().map(|&l| (l as f64).exp()).sum::<f64>() / ad as f64),
+        ];
+        (loss as f64, metrics)
+    }
+
+    /// One update: the value loss on `batch`, the actor loss on `actor_batch` (which may be
+    /// the same batch; its goals are what the actor is trained toward), then both optimiser
+    /// steps and the target's Polyak step. Returns both losses' metrics.
+    pub fn update(&mut self, batch: &GoalBatch, actor_batch: &GoalBatch, s: &mut IqlTrainer) -> Metrics {
+        let (_, mut metrics) = self.value_loss(batch, s);
+        let (_, actor) = self.actor_loss(actor_batch, std::ptr::eq(batch, actor_batch), s);
+        metrics.extend(actor);
         s.optim_value.step(&mut self.value_params);
         s.optim_actor.step(&mut self.actor_params);
-        self.target_params.polyak_from(&self.value_params, c.polyak as f32);
-        let mean_value = (0..n).map(|b| 0.5 * (vc[0][b] + vc[1][b]) as f64).sum::<f64>() / n as f64;
-        IqlLosses { value: value_loss, actor: actor_loss as f64, mean_value, mean_advantage: mean_adv }
+        if let Some(o) = s.optim_log_std.as_mut() {
+            o.step(&mut self.log_std);
+        }
+        self.target_params.polyak_from(&self.value_params, self.config.polyak as f32);
+        metrics
     }
 
     /// Optimiser state and buffers for [`GoalPolicy::update`].
@@ -259,6 +390,7 @@ impl GoalPolicy {
         IqlTrainer {
             optim_value: opt(&self.value_params),
             optim_actor: opt(&self.actor_params),
+            optim_log_std: self.config.learn_actor_std.then(|| opt(&self.log_std)),
             x: Vec::new(),
             x_next: Vec::new(),
             v: Vec::new(),
@@ -266,6 +398,9 @@ impl GoalPolicy {
             t: Vec::new(),
             t_next: Vec::new(),
             actor: MlpCache::default(),
+            values: Vec::new(),
+            targets: Vec::new(),
+            adv: Vec::new(),
             dv: Vec::new(),
             dmean: Vec::new(),
             dlog_std: Vec::new(),
@@ -273,8 +408,8 @@ impl GoalPolicy {
         }
     }
 
-    /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goal positions `[2 x B]`:
-    /// the actor's mean clipped to [-1, 1]. `cache` and `input` are reused between calls.
+    /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goals `[goal_dim x B]`: the
+    /// actor's mean clipped to [-1, 1]. `cache` and `input` are reused between calls.
     pub fn act(
         &self,
         obs: &[f32],
@@ -283,7 +418,7 @@ impl GoalPolicy {
         cache: &mut MlpCache<f32>,
         actions: &mut [f32],
     ) {
-        let n = goals.len() / 2;
+        let n = goals.len() / self.goal_dim;
         self.input(obs, goals, input);
         let mean = self.actor.forward(&self.actor_params.values, input, n, cache);
         for (a, &m) in actions.iter_mut().zip(mean) {
@@ -291,16 +426,17 @@ impl GoalPolicy {
         }
     }
 
-    /// The value V(s, g) (mean of the ensemble) of states and goal positions.
+    /// The value V(s, g) (mean of the ensemble) of states and goals.
     pub fn value(&self, obs: &[f32], goals: &[f32]) -> Vec<f32> {
-        let n = goals.len() / 2;
+        let n = goals.len() / self.goal_dim;
         let mut x = Vec::new();
         self.input(obs, goals, &mut x);
         let v = members(&self.value, &self.value_params, &x, n, &mut Vec::new());
-        (0..n).map(|b| 0.5 * (v[0][b] + v[1][b])).collect()
+        (0..n).map(|b| member_mean(&v, b)).collect()
     }
 
-    /// Checkpoint: value, target value and actor under `name`, settings in metadata.
+    /// Checkpoint: value, target value and actor (and a learned log-std) under `name`,
+    /// settings in metadata (the goal width only when it is not QPHIL's 2).
     pub fn to_bytes(&self, name: &str) -> Vec<u8> {
         let mut t = Vec::new();
         for (k, m) in self.value.members.iter().enumerate() {
@@ -308,7 +444,17 @@ impl GoalPolicy {
             t.extend(m.tensors(&self.target_params.values, &format!("{name}.target_value.{k}")));
         }
         t.extend(self.actor.tensors(&self.actor_params.values, &format!("{name}.actor")));
-        let meta = serde_json::json!({"kind": "iql", "name": name, "iql": serde_json::to_value(&self.config).unwrap(), "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": serde_json::to_value(&self.norm).unwrap()});
+        if self.config.learn_actor_std {
+            t.push(Tensor {
+                name: format!("{name}.actor.log_std"),
+                shape: vec![self.act_dim],
+                data: self.log_std.values.clone(),
+            });
+        }
+        let mut meta = serde_json::json!({"kind": "iql", "name": name, "iql": serde_json::to_value(&self.config).unwrap(), "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": serde_json::to_value(&self.norm).unwrap()});
+        if self.goal_dim != 2 {
+            meta["goal_dim"] = self.goal_dim.into();
+        }
         checkpoint::to_bytes(&t, &meta)
     }
 
@@ -322,26 +468,38 @@ impl GoalPolicy {
         }
         let config: IqlConfig =
             serde_json::from_value(meta["iql"].clone()).map_err(|e| bad(format!("settings: {e}")))?;
+        config.check().map_err(|e| bad(format!("settings: {e}")))?;
         let norm: Standardizer =
             serde_json::from_value(meta["norm"].clone()).map_err(|e| bad(format!("standardizer: {e}")))?;
         let dim = |k: &str| meta[k].as_u64().map(|v| v as usize).ok_or_else(|| bad(format!("no {k}")));
         let (od, ad) = (dim("obs_dim")?, dim("act_dim")?);
+        let gd = if meta.get("goal_dim").is_some() { dim("goal_dim")? } else { 2 };
         if norm.mean.len() != od || norm.std.len() != od {
             return Err(bad(format!("standardizer has {} entries, the state {od}", norm.mean.len())));
         }
-        let mut p = GoalPolicy::new(&config, od, ad, norm, 0);
+        if gd == 0 || gd > od {
+            return Err(bad(format!("goal width {gd} for {od}-d states")));
+        }
+        let mut p = GoalPolicy::new(&config, od, gd, ad, norm, 0);
         let mut shapes = Vec::new();
         for (k, m) in p.value.members.iter().enumerate() {
             shapes.extend(m.tensor_shapes(&format!("{name}.value.{k}")));
             shapes.extend(m.tensor_shapes(&format!("{name}.target_value.{k}")));
         }
         shapes.extend(p.actor.tensor_shapes(&format!("{name}.actor")));
+        let log_std = format!("{name}.actor.log_std");
+        if config.learn_actor_std {
+            shapes.push((log_std.clone(), vec![ad]));
+        }
         let map = checkpoint::expect_tensors(tensors, &shapes)?;
         for (k, m) in p.value.members.iter().enumerate() {
             m.load_tensors(&mut p.value_params.values, &map, &format!("{name}.value.{k}"));
             m.load_tensors(&mut p.target_params.values, &map, &format!("{name}.target_value.{k}"));
         }
         p.actor.load_tensors(&mut p.actor_params.values, &map, &format!("{name}.actor"));
+        if let Some(t) = map.get(&log_std) {
+            p.log_std.values.copy_from_slice(&t.data);
+        }
         Ok(p)
     }
 }
@@ -366,7 +524,7 @@ mod tests {
             ..Default::default()
         };
         let norm = Standardizer { mean: vec![4.5, 0.0], std: vec![3.0, 1.0] };
-        let mut p = GoalPolicy::new(&cfg, 2, 1, norm, 3);
+        let mut p = GoalPolicy::new(&cfg, 2, 2, 1, norm, 3);
         let mut scratch = p.trainer();
         let mut rng = Rng::new(4);
         let mut batch = GoalBatch::default();
@@ -402,5 +560,113 @@ mod tests {
         assert!(GoalPolicy::from_bytes(&bytes[..bytes.len() / 2], "goal_policy").is_err());
         assert!(GoalPolicy::from_bytes(&bytes, "landmark_policy").is_err(), "the wrong stage's file is refused");
         let _ = batch;
+    }
+
+    /// A 3-row batch on 3-d states with 1-d goals (the first entry), for hand checks.
+    fn tiny_batch() -> GoalBatch {
+        GoalBatch {
+            obs: vec![0.1, -0.2, 0.3, 1.0, 0.5, -0.5, -1.0, 0.0, 0.2],
+            next_obs: vec![0.2, -0.1, 0.3, 1.1, 0.4, -0.5, -0.9, 0.1, 0.2],
+            goals: vec![0.5, -0.3, 1.0],
+            actions: vec![0.5, -0.5, 0.2, 0.1, -1.0, 0.9],
+            rewards: vec![-1.0, -1.0, 0.0],
+            masks: vec![1.0, 1.0, 0.0],
+        }
+    }
+
+    #[test]
+    fn losses_match_their_formulas_on_a_tiny_batch() {
+        let cfg = IqlConfig {
+            hidden: vec![8],
+            ensemble: 3,
+            expectile: 0.8,
+            beta: 2.0,
+            awr_clip: 1.5,
+            actor_std: 0.5,
+            ..Default::default()
+        };
+        let norm = Standardizer { mean: vec![0.0, 0.1, 0.0], std: vec![1.0, 2.0, 0.5] };
+        let mut p = GoalPolicy::new(&cfg, 3, 1, 2, norm, 9);
+        // Move the target away from the online value, as training would.
+        for v in p.target_params.values.iter_mut() {
+            *v *= 0.9;
+        }
+        let mut s = p.trainer();
+        let b = tiny_batch();
+        let (loss, m) = p.value_loss(&b, &mut s);
+        let (mut x, mut xn) = (Vec::new(), Vec::new());
+        p.input(&b.obs, &b.goals, &mut x);
+        p.input(&b.next_obs, &b.goals, &mut xn);
+        let value = p.value.clone();
+        let out = |params: &Params<f32>, x: &[f32]| members(&value, params, x, 3, &mut Vec::new());
+        let (tn, tc, vc) = (out(&p.target_params, &xn), out(&p.target_params, &x), out(&p.value_params, &x));
+        let mut want = 0.0f64;
+        for k in 0..3 {
+            for r in 0..3 {
+                let next_min = (0..3).map(|j| tn[j][r]).fold(f32::INFINITY, f32::min) as f64;
+                let mean_cur = (0..3).map(|j| tc[j][r] as f64).sum::<f64>() / 3.0;
+                let adv = b.rewards[r] as f64 + 0.99 * b.masks[r] as f64 * next_min - mean_cur;
+                let u = b.rewards[r] as f64 + 0.99 * b.masks[r] as f64 * tn[k][r] as f64 - vc[k][r] as f64;
+                let w = if adv < 0.0 { 0.2 } else { 0.8 };
+                want += w * u * u / 3.0;
+            }
+        }
+        assert!((loss - want).abs() < 1e-5 * want.max(1.0), "value loss {loss} vs {want}");
+        let names: Vec<&str> = m.iter().map(|(n, _)| *n).collect();
+        assert_eq!(names, ["value/loss", "value/v_mean", "value/v_max", "value/v_min"]);
+        let v_mean = (0..3).map(|r| (0..3).map(|k| vc[k][r] as f64).sum::<f64>() / 3.0).sum::<f64>() / 3.0;
+        assert!((m[1].1 - v_mean).abs() < 1e-5 && m[2].1 >= m[1].1 && m[3].1 <= m[1].1);
+
+        let (loss, m) = p.actor_loss(&b, true, &mut s);
+        let vn = out(&p.value_params, &xn);
+        let mean = p.actor.forward(&p.actor_params.values, &x, 3, &mut MlpCache::default()).to_vec();
+        let (mut want, mut adv_sum) = (0.0f64, 0.0f64);
+        let log_2pi = (2.0 * std::f64::consts::PI).ln();
+        for r in 0..3 {
+            let a = (0..3).map(|k| (vn[k][r] - vc[k][r]) as f64).sum::<f64>() / 3.0;
+            adv_sum += a;
+            let w = (2.0 * a).exp().min(1.5);
+            let log_p: f64 = (0..2)
+                .map(|d| {
+                    let z = (b.actions[2 * r + d] - mean[2 * r + d]) as f64;
+                    -0.5 * z * z / 0.25 - 0.5f64.ln() - 0.5 * log_2pi
+                })
+                .sum();
+            want -= w * log_p / 3.0;
+        }
+        assert!((loss - want).abs() < 1e-4 * want.abs().max(1.0), "actor loss {loss} vs {want}");
+        let names: Vec<&str> = m.iter().map(|(n, _)| *n).collect();
+        assert_eq!(names, ["actor/loss", "actor/adv", "actor/bc_log_prob", "actor/mse", "actor/std"]);
+        assert!((m[1].1 - adv_sum / 3.0).abs() < 1e-5, "{} vs {}", m[1].1, adv_sum / 3.0);
+        assert!((m[4].1 - 0.5).abs() < 1e-6, "fixed std");
+    }
+
+    #[test]
+    fn a_learned_std_trains_and_round_trips_with_a_wider_goal() {
+        let cfg = IqlConfig {
+            hidden: vec![8],
+            learn_actor_std: true,
+            value_activation: Activation::Relu,
+            ..Default::default()
+        };
+        let norm = Standardizer { mean: vec![0.0; 3], std: vec![1.0; 3] };
+        let mut p = GoalPolicy::new(&cfg, 3, 1, 2, norm, 1);
+        let mut s = p.trainer();
+        let b = tiny_batch();
+        for _ in 0..20 {
+            p.update(&b, &b, &mut s);
+        }
+        assert!(p.log_std.values.iter().all(|&l| l != 0.0), "the log-std moved: {:?}", p.log_std.values);
+        let bytes = p.to_bytes("goal_policy");
+        let q = GoalPolicy::from_bytes(&bytes, "goal_policy").unwrap();
+        assert_eq!((q.goal_dim, q.log_std.values.clone(), q.config.clone()), (1, p.log_std.values.clone(), cfg));
+        assert_eq!(q.value(&b.obs, &b.goals), p.value(&b.obs, &b.goals));
+        // The settings QPHIL's checkpoints were written with serialise as they did.
+        let keys: Vec<String> =
+            serde_json::to_value(IqlConfig::default()).unwrap().as_object().unwrap().keys().cloned().collect();
+        assert_eq!(keys, ["batch", "beta", "discount", "expectile", "hidden", "lr", "polyak", "steps"]);
+        assert!(crate::config::with_every_key(|| serde_json::to_value(IqlConfig::default()).unwrap())
+            .get("awr_clip")
+            .is_some());
     }
 }

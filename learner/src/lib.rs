@@ -5,12 +5,14 @@
 //! - [`agents`]: one file per agent kind (its whole config, its training stages), and the
 //!   registry that names them.
 //! - [`run_dir`]: a training run's folder (stamps, `--resume`, `metrics.csv`, kind file).
+//! - [`config`]: settings as TOML, printed with a comment per knob.
 //! - QPHIL's pieces: [`quantizer`] (landmark tokenizers), [`sequences`] (landmark sequences,
 //!   relabelling targets, stitching), [`landmark_relabel`] (the landmark policy's batches),
 //!   [`planner`] (the GPT over landmarks), [`navigation`] (plan, follow, final approach).
 //! - [`iql`]: goal-conditioned implicit Q-learning, each loss a function with its metrics.
 
 pub mod agents;
+pub mod config;
 pub mod iql;
 pub mod landmark_relabel;
 pub mod navigation;

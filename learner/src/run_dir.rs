@@ -192,8 +192,8 @@ impl RunDir {
     }
 
     /// `metrics.csv`, opened for appending (its header written when new).
-    pub fn metrics(&self) -> Result<Metrics, String> {
-        Metrics::open(&self.dir)
+    pub fn metrics(&self) -> Result<MetricsFile, String> {
+        MetricsFile::open(&self.dir)
     }
 }
 
@@ -212,13 +212,16 @@ impl Rows {
     }
 }
 
+/// One step's metrics of a loss or a stage: `(name, value)`, names like `value/loss`.
+pub type Metrics = Vec<(&'static str, f64)>;
+
 /// `metrics.csv` of a run folder.
-pub struct Metrics {
+pub struct MetricsFile {
     file: std::fs::File,
 }
 
-impl Metrics {
-    fn open(dir: &Path) -> Result<Metrics, String> {
+impl MetricsFile {
+    fn open(dir: &Path) -> Result<MetricsFile, String> {
         let path = dir.join("metrics.csv");
         let fresh = !path.exists();
         let mut file = std::fs::OpenOptions::new()
@@ -229,7 +232,7 @@ impl Metrics {
         if fresh {
             writeln!(file, "stage,step,metric,value").map_err(|e| e.to_string())?;
         }
-        Ok(Metrics { file })
+        Ok(MetricsFile { file })
     }
 
     pub fn write(&mut self, stage: &str, rows: &Rows) -> Result<(), String> {

@@ -165,15 +165,26 @@ fn loss_gradients() {
     let mut pred = randn(10, &mut rng);
     let target = randn(10, &mut rng);
     let mut g = vec![0.0; 10];
-    expectile(&pred, &target, 0.7, &mut g);
+    expectile(&pred, &target, 0.7, None, &mut g);
     for i in 0..10 {
-        let n = numeric(&mut pred, i, &mut |p| expectile(p, &target, 0.7, &mut vec![0.0; 10]));
+        let n = numeric(&mut pred, i, &mut |p| expectile(p, &target, 0.7, None, &mut vec![0.0; 10]));
         assert!(rel(g[i], n) < 1e-6, "expectile {i}");
     }
     // Expectile weights: tau above the target, 1 - tau below.
     let mut g = [0.0; 2];
-    let l: f64 = expectile(&[0.0, 0.0], &[1.0, -1.0], 0.9, &mut g);
+    let l: f64 = expectile(&[0.0, 0.0], &[1.0, -1.0], 0.9, None, &mut g);
     assert!((l - (0.9 + 0.1) / 2.0).abs() < 1e-12);
+    // With a side given (HIQL's advantage), its sign picks the weight, not the residual's.
+    let l: f64 = expectile(&[0.0, 0.0], &[1.0, -1.0], 0.9, Some(&[1.0, 1.0]), &mut g);
+    assert!((l - 0.9).abs() < 1e-12, "{l}");
+    assert!((g[0] + 0.9).abs() < 1e-12 && (g[1] - 0.9).abs() < 1e-12, "{g:?}");
+    let side = randn(10, &mut rng);
+    let mut g = vec![0.0; 10];
+    expectile(&pred, &target, 0.7, Some(&side), &mut g);
+    for i in 0..10 {
+        let n = numeric(&mut pred, i, &mut |p| expectile(p, &target, 0.7, Some(&side), &mut vec![0.0; 10]));
+        assert!(rel(g[i], n) < 1e-6, "expectile with a side {i}");
+    }
     // Gaussian NLL with learned log-std, weighted.
     let (dims, batch) = (3, 4);
     let mut mean = randn(dims * batch, &mut rng);

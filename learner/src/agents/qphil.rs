@@ -36,7 +36,7 @@ use crate::planner::{Planner, PlannerConfig};
 use crate::quantizer::{
     dataset_tokens, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer,
 };
-use crate::run_dir::{Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{Metrics, Rows, RunDir, TrainObserver, TrainOptions};
 use crate::sequences::{collapse, stitch, StitchConfig};
 
 /// The kind's name, in `qphil train qphil` and in the run folder's `agent.json`.
@@ -337,7 +337,8 @@ fn landmark_stage(
     }
     run.note(stage, &format!("{} steps with a next landmark", sampler.rows.len()));
     let c = &run.config.landmark_policy;
-    let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), run.seed(stage));
+    c.check().map_err(|e| format!("landmark_policy: {e}"))?;
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm.clone(), run.seed(stage));
     let mut trainer = p.trainer();
     let mut rng = Rng::new(run.seed(stage) ^ 3);
     let mut batch = GoalBatch::default();
@@ -363,7 +364,8 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
     let c = &gc.iql;
     let sampler = GoalSampler::new(dataset, 2).map_err(|e| format!("goal policy: {e}"))?;
     let (value_goals, actor_goals) = (GoalMix::value(c.discount), GoalMix::actor_within(gc.actor_goal_horizon));
-    let mut p = GoalPolicy::new(c, dataset.obs_dim, dataset.act_dim, norm.clone(), run.seed(stage));
+    c.check().map_err(|e| format!("goal_policy.iql: {e}"))?;
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm.clone(), run.seed(stage));
     let mut trainer = p.trainer();
     let mut rng = Rng::new(run.seed(stage) ^ 4);
     let (mut vb, mut ab) = (GoalBatch::default(), GoalBatch::default());
@@ -380,17 +382,16 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
     Ok(p)
 }
 
-fn report_iql(run: &Run, stage: Stage, step: usize, total: usize, l: &crate::iql::IqlLosses, rows: &mut Rows) {
-    run.progress(
-        stage,
-        step,
-        total,
-        &format!("value loss {:.4}  actor loss {:.3}  V {:.1}", l.value, l.actor, l.mean_value),
+fn report_iql(run: &Run, stage: Stage, step: usize, total: usize, metrics: &Metrics, rows: &mut Rows) {
+    let get = |name: &str| metrics.iter().find(|(n, _)| *n == name).map_or(f64::NAN, |m| m.1);
+    let status = format!(
+        "value loss {:.4}  actor loss {:.3}  V {:.1}",
+        get("value/loss"),
+        get("actor/loss"),
+        get("value/v_mean")
     );
-    rows.add(step, "value_loss", l.value);
-    rows.add(step, "actor_loss", l.actor);
-    rows.add(step, "mean_value", l.mean_value);
-    rows.add(step, "mean_advantage", l.mean_advantage);
+    run.progress(stage, step, total, &status);
+    rows.extend(step, metrics);
 }
 
 /// Loads a trained agent from the checkpoints in `dir` (its `config.toml` gives the agent's

@@ -49,16 +49,21 @@ pub fn cross_entropy<T: Float>(logits: &[T], classes: usize, targets: &[usize], 
     loss * inv_b
 }
 
-/// IQL's expectile loss, mean over elements: |tau - 1(u < 0)| u^2 with u = target - pred.
-/// Writes dL/dpred into `grad`.
-pub fn expectile<T: Float>(pred: &[T], target: &[T], tau: f64, grad: &mut [T]) -> T {
+/// IQL's expectile loss, mean over elements: |tau - 1(side < 0)| u^2 with u = target - pred,
+/// the side of each element given by `side` (HIQL's value loss: the target ensemble's
+/// advantage) or, with `None`, by u itself. Writes dL/dpred into `grad`.
+pub fn expectile<T: Float>(pred: &[T], target: &[T], tau: f64, side: Option<&[T]>, grad: &mut [T]) -> T {
     assert_eq!(pred.len(), target.len(), "prediction and target sizes differ");
+    if let Some(s) = side {
+        assert_eq!(s.len(), pred.len(), "side and prediction sizes differ");
+    }
     let n = T::from_f64(pred.len() as f64);
     let (tau, two) = (T::from_f64(tau), T::from_f64(2.0));
     let mut loss = T::zero();
-    for ((&p, &t), g) in pred.iter().zip(target).zip(grad.iter_mut()) {
+    for (i, ((&p, &t), g)) in pred.iter().zip(target).zip(grad.iter_mut()).enumerate() {
         let u = t - p;
-        let w = if u < T::zero() { T::one() - tau } else { tau };
+        let below = side.map_or(u, |s| s[i]) < T::zero();
+        let w = if below { T::one() - tau } else { tau };
         loss += w * u * u;
         *g = -two * w * u / n;
     }

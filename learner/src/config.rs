@@ -1,0 +1,72 @@
+//! Agent settings as TOML: every agent's config is one serde struct (missing keys keep the
+//! defaults, unknown keys are refused), printed by `--print-config` with a one-line comment
+//! above each key.
+//!
+//! Knobs added after checkpoints were first written are left out of the serialised settings
+//! while they hold their default ([`hide`]), so the checkpoints and stamps of existing runs
+//! keep their bytes and `--resume` still recognises them; `--print-config` shows them all
+//! ([`with_every_key`]).
+
+use std::cell::Cell;
+
+thread_local! {
+    static EVERY_KEY: Cell<bool> = const { Cell::new(false) };
+}
+
+/// For `skip_serializing_if`: true (leave the key out) when the knob holds its default and
+/// no caller asked for every key.
+pub fn hide(is_default: bool) -> bool {
+    is_default && !EVERY_KEY.with(Cell::get)
+}
+
+/// Runs `f` with every knob serialised, defaults included.
+pub fn with_every_key<R>(f: impl FnOnce() -> R) -> R {
+    let before = EVERY_KEY.with(|k| k.replace(true));
+    let out = f();
+    EVERY_KEY.with(|k| k.set(before));
+    out
+}
+
+/// `toml` (as `toml::to_string` writes it: `[section.sub]` headers, then `key = value`
+/// lines) with `# comment` lines above each key whose dotted path (`section.sub.key`) `docs`
+/// describes. Returns the text and the keys `docs` does not describe.
+pub fn annotate(toml: &str, docs: &[(&str, &str)]) -> (String, Vec<String>) {
+    let (mut out, mut missing, mut section) = (String::new(), Vec::new(), String::new());
+    for line in toml.lines() {
+        let t = line.trim();
+        if let Some(name) = t.strip_prefix('[').and_then(|r| r.strip_suffix(']')) {
+            section = name.trim().to_string();
+            if !out.is_empty() {
+                out.push('\n');
+            }
+        } else if let Some((key, _)) = t.split_once('=').filter(|_| !t.starts_with('#')) {
+            let path = if section.is_empty() { key.trim().to_string() } else { format!("{section}.{}", key.trim()) };
+            match docs.iter().find(|(p, _)| *p == path) {
+                Some((_, doc)) => {
+                    out.push_str("# ");
+                    out.push_str(doc);
+                    out.push('\n');
+                }
+                None => missing.push(path),
+            }
+        }
+        out.push_str(line);
+        out.push('\n');
+    }
+    (out, missing)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn comments_go_above_their_keys_and_undocumented_keys_are_named() {
+        let (text, missing) = annotate("a = 1\n\n[s]\nb = 2\nc = 3\n", &[("a", "the a"), ("s.b", "the b")]);
+        assert_eq!(text, "# the a\na = 1\n\n\n[s]\n# the b\nb = 2\nc = 3\n");
+        assert_eq!(missing, vec!["s.c".to_string()]);
+        assert!(hide(true) && !hide(false));
+        assert!(!with_every_key(|| hide(true)));
+        assert!(hide(true), "the flag is restored");
+    }
+}
