@@ -30,15 +30,12 @@ pub fn with_every_key<R>(f: impl FnOnce() -> R) -> R {
 /// `toml` (as `toml::to_string` writes it: `[section.sub]` headers, then `key = value`
 /// lines) with `# comment` lines above each key whose dotted path (`section.sub.key`) `docs`
 /// describes. Returns the text and the keys `docs` does not describe.
-pub fn annotate(toml: &str, docs: &[(&str, &str)]) -> (String, Vec<String>) {
+pub fn annotate(toml: &str, docs: &[(String, &str)]) -> (String, Vec<String>) {
     let (mut out, mut missing, mut section) = (String::new(), Vec::new(), String::new());
     for line in toml.lines() {
         let t = line.trim();
         if let Some(name) = t.strip_prefix('[').and_then(|r| r.strip_suffix(']')) {
             section = name.trim().to_string();
-            if !out.is_empty() {
-                out.push('\n');
-            }
         } else if let Some((key, _)) = t.split_once('=').filter(|_| !t.starts_with('#')) {
             let path = if section.is_empty() { key.trim().to_string() } else { format!("{section}.{}", key.trim()) };
             match docs.iter().find(|(p, _)| *p == path) {
@@ -62,8 +59,9 @@ mod tests {
 
     #[test]
     fn comments_go_above_their_keys_and_undocumented_keys_are_named() {
-        let (text, missing) = annotate("a = 1\n\n[s]\nb = 2\nc = 3\n", &[("a", "the a"), ("s.b", "the b")]);
-        assert_eq!(text, "# the a\na = 1\n\n\n[s]\n# the b\nb = 2\nc = 3\n");
+        let docs = [("a".to_string(), "the a"), ("s.b".to_string(), "the b")];
+        let (text, missing) = annotate("a = 1\n\n[s]\nb = 2\nc = 3\n", &docs);
+        assert_eq!(text, "# the a\na = 1\n\n[s]\n# the b\nb = 2\nc = 3\n");
         assert_eq!(missing, vec!["s.c".to_string()]);
         assert!(hide(true) && !hide(false));
         assert!(!with_every_key(|| hide(true)));

@@ -110,6 +110,24 @@ impl Default for IqlConfig {
 }
 
 impl IqlConfig {
+    /// Every knob with its one-line comment, for `--print-config`.
+    pub const DOCS: &[(&str, &str)] = &[
+        ("hidden", "hidden widths of the value and actor MLPs"),
+        ("discount", "discount of the goal-reaching reward (-1 per step until the goal)"),
+        ("expectile", "expectile of the value regression (0.5: mean regression)"),
+        ("beta", "AWR inverse temperature: weight exp(beta adv)"),
+        ("polyak", "Polyak rate of the target value"),
+        ("lr", "Adam's learning rate, value and actor"),
+        ("batch", "transitions per update"),
+        ("steps", "updates"),
+        ("ensemble", "members of the value ensemble (the target takes their min at the next state)"),
+        ("awr_clip", "cap on the AWR weight"),
+        ("actor_std", "the actor's standard deviation: fixed, or where a learned one starts"),
+        ("learn_actor_std", "learn a state-independent log-std with the actor instead of fixing it"),
+        ("value_activation", "activation of the value MLP's hidden layers: gelu or relu"),
+        ("actor_activation", "activation of the actor MLP's hidden layers: gelu or relu"),
+    ];
+
     /// Refuses settings no policy can be built or trained with.
     pub fn check(&self) -> Result<(), String> {
         let bad = |m: String| Err(m);

@@ -35,6 +35,13 @@ pub struct PlannerConfig {
     pub weight_decay: f64,
     /// 0: greedy decoding; above 0: sampling at this temperature.
     pub temperature: f64,
+    /// Global gradient-norm clip of the optimiser.
+    #[serde(skip_serializing_if = "clip_norm_is_default")]
+    pub clip_norm: f64,
+}
+
+fn clip_norm_is_default(v: &f64) -> bool {
+    crate::config::hide(*v == 1.0)
 }
 
 impl Default for PlannerConfig {
@@ -49,6 +56,7 @@ impl Default for PlannerConfig {
             lr: 1e-3,
             weight_decay: 0.01,
             temperature: 0.0,
+            clip_norm: 1.0,
         }
     }
 }
@@ -132,7 +140,7 @@ impl Planner {
             AdamConfig {
                 lr: self.config.lr,
                 weight_decay: self.config.weight_decay,
-                clip_norm: Some(1.0),
+                clip_norm: Some(self.config.clip_norm),
                 ..Default::default()
             },
             &self.params,

@@ -187,6 +187,13 @@ pub struct VqConfig {
     pub batch: usize,
     pub lr: f64,
     pub reseed_every: usize,
+    /// Draws per positive (and per negative) before the sampler settles for what it has.
+    #[serde(skip_serializing_if = "sample_tries_is_default")]
+    pub sample_tries: usize,
+}
+
+fn sample_tries_is_default(v: &usize) -> bool {
+    crate::config::hide(*v == 8)
 }
 
 impl Default for VqConfig {
@@ -203,6 +210,7 @@ impl Default for VqConfig {
             batch: 256,
             lr: 1e-3,
             reseed_every: 250,
+            sample_tries: 8,
         }
     }
 }
@@ -422,7 +430,7 @@ impl VqTokenizer {
                 let a = rng.below(dataset.len());
                 let range = &episodes.ranges[episodes.of_row[a]];
                 let mut p = a;
-                for _ in 0..8 {
+                for _ in 0..config.sample_tries {
                     let off = rng.below(2 * delta as usize + 1) as i64 - delta;
                     let cand = a as i64 + off;
                     if off != 0 && cand >= range.start as i64 && cand < range.end as i64 {
@@ -431,7 +439,7 @@ impl VqTokenizer {
                     }
                 }
                 let mut q = rng.below(dataset.len());
-                for _ in 0..8 {
+                for _ in 0..config.sample_tries {
                     if episodes.of_row[q] != episodes.of_row[a] || (q as i64 - a as i64).abs() > delta {
                         break;
                     }

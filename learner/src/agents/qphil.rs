@@ -24,7 +24,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use qphil_data::dataset::Dataset;
-use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
+use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -42,6 +42,58 @@ use crate::sequences::{collapse, stitch, StitchConfig};
 /// The kind's name, in `qphil train qphil` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "qphil";
 
+/// Every setting of QPHIL with its one-line comment (`--print-config` prints them above
+/// their defaults); the IQL policies' knobs are [`IqlConfig::DOCS`], under `landmark_policy`
+/// and `goal_policy.iql`.
+const DOCS: &[(&str, &str)] = &[
+    ("tokenizer.kind", "vq (QPHIL's VQ-VAE with the time-contrastive loss) or grid (the uniform grid ablation)"),
+    ("tokenizer.grid_tokens", "cells of the grid tokenizer"),
+    ("tokenizer.vq.codes", "codebook size K: the most landmarks there can be"),
+    ("tokenizer.vq.latent", "width of the encoder's output and of each code"),
+    ("tokenizer.vq.hidden", "hidden widths of the encoder (the decoder mirrors them)"),
+    ("tokenizer.vq.commitment", "weight of the commitment term |z - sg(e(z))|^2"),
+    ("tokenizer.vq.contrastive", "weight of the time-contrastive term"),
+    ("tokenizer.vq.delta", "positives are at most this many steps apart on one trajectory; negatives farther"),
+    ("tokenizer.vq.margin", "negatives closer than this in latent space are pushed apart"),
+    ("tokenizer.vq.steps", "training steps"),
+    ("tokenizer.vq.batch", "anchors per step (each with a positive and a negative)"),
+    ("tokenizer.vq.lr", "Adam's learning rate"),
+    ("tokenizer.vq.reseed_every", "codes unused this many steps are re-seeded at random encoder outputs"),
+    ("tokenizer.vq.sample_tries", "draws per positive (and per negative) before the sampler settles"),
+    ("augmentation.enabled", "stitch new landmark sequences from the dataset's (the paper's augmentation)"),
+    ("augmentation.factor", "new sequences, as a multiple of the dataset's episode count"),
+    ("augmentation.tries", "draws per new sequence before it counts as failed"),
+    ("planner.layers", "transformer blocks of the GPT planner"),
+    ("planner.dim", "model width"),
+    ("planner.heads", "attention heads"),
+    ("planner.context", "positions: the goal plus at most context - 1 plan landmarks"),
+    ("planner.steps", "training steps"),
+    ("planner.batch", "sequences per step"),
+    ("planner.lr", "AdamW's learning rate"),
+    ("planner.weight_decay", "AdamW's weight decay"),
+    ("planner.temperature", "0: greedy decoding; above 0: sampling at this temperature"),
+    ("planner.clip_norm", "global gradient-norm clip"),
+    ("goal_policy.actor_goal_horizon", "actor goals lie 1 to this many steps ahead on the trajectory"),
+    ("goal_policy.value_p_cur", "share of value goals that are the state itself"),
+    (
+        "goal_policy.value_p_traj",
+        "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)",
+    ),
+    ("goal_policy.value_p_random", "share of value goals drawn from anywhere in the dataset"),
+    ("agent.replan", "replanning off the plan: off (the paper's), 1 (one greedy plan) or 10 (shortest of 10 samples)"),
+    ("agent.constrain_plans", "decode only landmark pairs the dataset steps between (qphil's option)"),
+    ("agent.keep_goal_policy", "once inside the goal's landmark, keep the goal policy even if the agent drifts out"),
+];
+
+/// [`DOCS`] with the IQL knobs of both policies.
+fn docs() -> Vec<(String, &'static str)> {
+    let mut d: Vec<(String, &'static str)> = DOCS.iter().map(|&(k, v)| (k.to_string(), v)).collect();
+    for prefix in ["landmark_policy", "goal_policy.iql"] {
+        d.extend(IqlConfig::DOCS.iter().map(|&(k, v)| (format!("{prefix}.{k}"), v)));
+    }
+    d
+}
+
 /// QPHIL in the registry of agent kinds.
 pub const KIND: Kind = Kind {
     name: KIND_NAME,
@@ -54,7 +106,7 @@ pub const KIND: Kind = Kind {
         };
         train(dataset, &config, opts, observer).map(|_| ())
     },
-    print_config: |text| Ok(text.map(QphilConfig::from_toml).transpose()?.unwrap_or_default().to_toml()),
+    print_config: |text| Ok(text.map(QphilConfig::from_toml).transpose()?.unwrap_or_default().documented()),
     load: |dir, overrides| Ok(Arc::new(Trained::load(dir, overrides)?)),
 };
 
@@ -97,11 +149,46 @@ impl Default for AugmentConfig {
 pub struct GoalPolicyConfig {
     pub iql: IqlConfig,
     pub actor_goal_horizon: usize,
+    #[serde(skip_serializing_if = "p_cur_is_default")]
+    pub value_p_cur: f64,
+    #[serde(skip_serializing_if = "p_traj_is_default")]
+    pub value_p_traj: f64,
+    #[serde(skip_serializing_if = "p_random_is_default")]
+    pub value_p_random: f64,
+}
+
+fn p_cur_is_default(v: &f64) -> bool {
+    crate::config::hide(*v == 0.2)
+}
+fn p_traj_is_default(v: &f64) -> bool {
+    crate::config::hide(*v == 0.5)
+}
+fn p_random_is_default(v: &f64) -> bool {
+    crate::config::hide(*v == 0.3)
 }
 
 impl Default for GoalPolicyConfig {
     fn default() -> Self {
-        GoalPolicyConfig { iql: IqlConfig::default(), actor_goal_horizon: 25 }
+        let mix = GoalMix::value(0.99);
+        GoalPolicyConfig {
+            iql: IqlConfig::default(),
+            actor_goal_horizon: 25,
+            value_p_cur: mix.p_cur,
+            value_p_traj: mix.p_traj,
+            value_p_random: mix.p_random,
+        }
+    }
+}
+
+impl GoalPolicyConfig {
+    /// The value goals' mix: these shares, trajectory goals at geometric offsets.
+    fn value_goals(&self) -> GoalMix {
+        GoalMix {
+            p_cur: self.value_p_cur,
+            p_traj: self.value_p_traj,
+            p_random: self.value_p_random,
+            offset: Offset::Geometric { discount: self.iql.discount },
+        }
     }
 }
 
@@ -119,11 +206,22 @@ pub struct QphilConfig {
 }
 
 impl QphilConfig {
+    /// Reads settings (missing keys keep their defaults) and refuses unknown keys and values
+    /// no run can use.
     pub fn from_toml(text: &str) -> Result<QphilConfig, String> {
-        toml::from_str(text).map_err(|e| format!("config: {e}"))
+        let c: QphilConfig = toml::from_str(text).map_err(|e| format!("config: {e}"))?;
+        c.landmark_policy.check().map_err(|e| format!("config: landmark_policy: {e}"))?;
+        c.goal_policy.iql.check().map_err(|e| format!("config: goal_policy.iql: {e}"))?;
+        c.goal_policy.value_goals().check().map_err(|e| format!("config: goal_policy: {e}"))?;
+        Ok(c)
     }
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("settings serialise")
+    }
+
+    /// Every setting, defaults included, each with its one-line comment ([`DOCS`]).
+    pub fn documented(&self) -> String {
+        crate::config::annotate(&crate::config::with_every_key(|| self.to_toml()), &docs()).0
     }
 }
 
@@ -363,7 +461,8 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
     let gc = &run.config.goal_policy;
     let c = &gc.iql;
     let sampler = GoalSampler::new(dataset, 2).map_err(|e| format!("goal policy: {e}"))?;
-    let (value_goals, actor_goals) = (GoalMix::value(c.discount), GoalMix::actor_within(gc.actor_goal_horizon));
+    let (value_goals, actor_goals) = (gc.value_goals(), GoalMix::actor_within(gc.actor_goal_horizon));
+    value_goals.check().map_err(|e| format!("goal_policy: {e}"))?;
     c.check().map_err(|e| format!("goal_policy.iql: {e}"))?;
     let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm.clone(), run.seed(stage));
     let mut trainer = p.trainer();
@@ -477,6 +576,23 @@ mod tests {
     #[test]
     fn the_registry_names_the_stages_in_order() {
         assert_eq!(KIND.stages, Stage::ALL.map(Stage::name));
+    }
+
+    #[test]
+    fn every_setting_is_printed_with_its_comment_and_reads_back() {
+        let c = QphilConfig { planner: PlannerConfig { steps: 7, ..Default::default() }, ..Default::default() };
+        let full = crate::config::with_every_key(|| c.to_toml());
+        let (text, undocumented) = crate::config::annotate(&full, &docs());
+        assert!(undocumented.is_empty(), "settings without a comment: {undocumented:?}");
+        assert_eq!(text, c.documented());
+        assert!(text.contains("# global gradient-norm clip\nclip_norm = 1.0\n"), "{text}");
+        assert!(text.contains("steps = 7"));
+        assert_eq!(QphilConfig::from_toml(&text).unwrap(), c, "the printed settings read back");
+        // Every documented key is a setting.
+        for (k, _) in docs() {
+            let (section, key) = k.rsplit_once('.').unwrap_or(("", &k));
+            assert!(full.contains(&format!("[{section}]\n")) && full.contains(&format!("\n{key} = ")), "{k}");
+        }
     }
 
     #[test]
