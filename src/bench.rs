@@ -212,7 +212,8 @@ pub mod nn {
         let mut params = Params::<f32>::new();
         let net = mlp(512, &mut rng, &mut params);
         let x: Vec<f32> = (0..58).map(|_| rng.normal() as f32).collect();
-        let mut forward: Box<dyn FnMut(&[f32]) -> f32> = match precision {
+        type Forward<'a> = Box<dyn FnMut(&[f32]) -> f32 + 'a>;
+        let mut forward: Forward = match precision {
             "bf16" => {
                 let mut copy = learner::nn::bf16::MlpBf16::new(&net, &params.values);
                 Box::new(move |x| copy.forward(x)[0])

@@ -320,7 +320,7 @@ impl Diagnostics {
         let share = |f: &dyn Fn(&EpisodePlan) -> bool| planned.iter().filter(|(_, p)| f(p)).count() as f64 / n;
         let failed: Vec<&(&EpisodeResult, &EpisodePlan)> = planned.iter().filter(|(e, _)| !e.success).collect();
         let in_goal = failed.iter().filter(|(_, p)| p.ended_in_goal_landmark).count();
-        let bad_plan = failed.iter().filter(|(_, p)| !p.ended_in_goal_landmark && !(p.valid && p.reaches_goal)).count();
+        let bad_plan = failed.iter().filter(|(_, p)| !(p.ended_in_goal_landmark || p.valid && p.reaches_goal)).count();
         Some(Diagnostics {
             plan_validity: share(&|p| p.valid),
             plans_reaching_goal: share(&|p| p.reaches_goal),

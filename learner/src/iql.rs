@@ -134,7 +134,8 @@ impl IqlConfig {
         if self.ensemble == 0 || self.batch == 0 || self.hidden.contains(&0) {
             return bad(format!("ensemble {}, batch {} and hidden widths must be positive", self.ensemble, self.batch));
         }
-        if !(self.actor_std > 0.0 && self.actor_std.is_finite()) || !(self.awr_clip > 0.0) {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.actor_std) || !positive(self.awr_clip) {
             return bad(format!("actor_std {} and awr_clip {} must be positive", self.actor_std, self.awr_clip));
         }
         if !(0.0..1.0).contains(&self.discount) || !(0.0..1.0).contains(&self.expectile) {

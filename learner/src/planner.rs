@@ -92,7 +92,7 @@ pub struct Planner {
 
 impl Planner {
     pub fn new(config: &PlannerConfig, landmarks: usize, seed: u64) -> Result<Planner, String> {
-        if config.context < 3 || config.dim == 0 || config.heads == 0 || config.dim % config.heads != 0 {
+        if config.context < 3 || config.dim == 0 || config.heads == 0 || !config.dim.is_multiple_of(config.heads) {
             return Err(format!(
                 "planner: context {} must be at least 3 and dim {} a positive multiple of heads {}",
                 config.context, config.dim, config.heads

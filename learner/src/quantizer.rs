@@ -668,6 +668,8 @@ mod tests {
 }
 
 /// The tokenizer a QPHIL agent was trained with.
+// The grid is four numbers beside the VQ-VAE; one tokenizer per run, so no box.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub enum TrainedTokenizer {
     Vq(VqTokenizer),

@@ -19,16 +19,14 @@ fn worst_relative_error(analytic: &[f64], numeric: &[f64]) -> f64 {
     analytic.iter().zip(numeric).map(|(&a, &n)| (a - n).abs() / (a.abs() + n.abs()).max(1e-8)).fold(0.0, f64::max)
 }
 
+/// A forward pass: parameters, input, output.
+type Forward<'a> = &'a dyn Fn(&[f64], &[f64], &mut [f64]);
+/// A backward pass: parameters, gradients (accumulated), input, upstream gradient, dx.
+type Backward<'a> = &'a dyn Fn(&[f64], &mut [f64], &[f64], &[f64], &mut [f64]);
+
 /// Checks d(sum(r * f(p, x)))/dp and /dx by central differences. `f` writes its output; `b`
 /// runs the backward pass with upstream gradient r, accumulating dp into grads and writing dx.
-fn check(
-    params: &mut Params<f64>,
-    x: &mut [f64],
-    out_len: usize,
-    f: &dyn Fn(&[f64], &[f64], &mut [f64]),
-    b: &dyn Fn(&[f64], &mut [f64], &[f64], &[f64], &mut [f64]),
-    what: &str,
-) {
+fn check(params: &mut Params<f64>, x: &mut [f64], out_len: usize, f: Forward, b: Backward, what: &str) {
     let mut rng = Rng::new(99);
     let r = randn(out_len, &mut rng);
     let loss = |p: &[f64], x: &[f64]| {

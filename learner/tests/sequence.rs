@@ -158,7 +158,7 @@ fn loss_gradients() {
     let mut g = vec![0.0; 12];
     cross_entropy(&logits, 4, &targets, &mut g);
     for i in 0..12 {
-        let n = numeric(&mut logits, i, &mut |l| cross_entropy(l, 4, &targets, &mut vec![0.0; 12]));
+        let n = numeric(&mut logits, i, &mut |l| cross_entropy(l, 4, &targets, &mut [0.0; 12]));
         assert!(rel(g[i], n) < 1e-6, "cross-entropy {i}: {} vs {n}", g[i]);
     }
     // Expectile.
@@ -167,7 +167,7 @@ fn loss_gradients() {
     let mut g = vec![0.0; 10];
     expectile(&pred, &target, 0.7, None, &mut g);
     for i in 0..10 {
-        let n = numeric(&mut pred, i, &mut |p| expectile(p, &target, 0.7, None, &mut vec![0.0; 10]));
+        let n = numeric(&mut pred, i, &mut |p| expectile(p, &target, 0.7, None, &mut [0.0; 10]));
         assert!(rel(g[i], n) < 1e-6, "expectile {i}");
     }
     // Expectile weights: tau above the target, 1 - tau below.
@@ -182,7 +182,7 @@ fn loss_gradients() {
     let mut g = vec![0.0; 10];
     expectile(&pred, &target, 0.7, Some(&side), &mut g);
     for i in 0..10 {
-        let n = numeric(&mut pred, i, &mut |p| expectile(p, &target, 0.7, Some(&side), &mut vec![0.0; 10]));
+        let n = numeric(&mut pred, i, &mut |p| expectile(p, &target, 0.7, Some(&side), &mut [0.0; 10]));
         assert!(rel(g[i], n) < 1e-6, "expectile with a side {i}");
     }
     // Gaussian NLL with learned log-std, weighted.

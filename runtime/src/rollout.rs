@@ -24,7 +24,7 @@ pub const DEFAULT_SPIN: Duration = Duration::from_micros(50);
 /// 2 cores ran the point mass 1.6x faster blocking at once than polling).
 pub fn default_spin(workers: usize) -> Duration {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    if workers + 1 <= cores {
+    if workers < cores {
         DEFAULT_SPIN
     } else {
         Duration::ZERO

@@ -35,7 +35,7 @@ impl<R> Schedule<R> {
     }
 
     /// The next task to start, now in flight.
-    pub fn next(&mut self) -> Option<TaskSpec> {
+    pub fn next_task(&mut self) -> Option<TaskSpec> {
         let t = self.pending.pop_front()?;
         self.in_flight.insert(t.task_id, t);
         Some(t)
@@ -89,13 +89,16 @@ mod tests {
     fn requeued_tasks_come_back_in_order_and_results_are_recorded_once() {
         let tasks: Vec<TaskSpec> = [10, 11, 12, 13].map(task).to_vec();
         let mut s = Schedule::<u64>::new(&tasks).unwrap();
-        let a = s.next().unwrap();
-        let b = s.next().unwrap();
-        let c = s.next().unwrap();
+        let a = s.next_task().unwrap();
+        let b = s.next_task().unwrap();
+        let c = s.next_task().unwrap();
         s.record(b.task_id, 1).unwrap();
         assert!(s.record(b.task_id, 1).is_err(), "a second result for one task is refused");
         s.requeue(&[c.task_id, a.task_id]);
-        assert_eq!([s.next().unwrap().task_id, s.next().unwrap().task_id, s.next().unwrap().task_id], [10, 12, 13]);
+        assert_eq!(
+            [s.next_task().unwrap().task_id, s.next_task().unwrap().task_id, s.next_task().unwrap().task_id],
+            [10, 12, 13]
+        );
         assert!(s.record(99, 0).is_err());
         for id in [10, 12, 13] {
             s.record(id, id).unwrap();

@@ -63,7 +63,7 @@ impl Slots {
     /// (nothing to run until tasks are re-queued).
     pub fn take_tasks(&mut self, schedule: &mut Schedule<Outcome>) -> bool {
         for slot in self.tasks.iter_mut().filter(|t| t.is_none()) {
-            *slot = schedule.next();
+            *slot = schedule.next_task();
         }
         self.tasks.iter().any(Option::is_some)
     }

@@ -131,7 +131,7 @@ pub const ACTUATOR_HINGE: [usize; 8] = [6, 7, 0, 1, 2, 3, 4, 5];
 
 /// Range of hinge `k` (qpos order) in radians.
 pub fn hinge_range(k: usize) -> [f32; 2] {
-    let deg = if k % 2 == 0 { HIP_RANGE } else { LEGS[k / 2].ankle_range };
+    let deg = if k.is_multiple_of(2) { HIP_RANGE } else { LEGS[k / 2].ankle_range };
     [deg[0].to_radians(), deg[1].to_radians()]
 }
 

@@ -97,10 +97,7 @@ pub fn check_style(style: Style, maze: &Maze) -> Result<(), String> {
             Err(format!("maze `{}` has fewer than 2 vertex cells for navigate goals", maze.name()))
         }
         Style::Stitch
-            if !maze
-                .free_cells()
-                .iter()
-                .any(|&c| maze.distances_from(c).iter().any(|d| *d == Some(STITCH_DISTANCE))) =>
+            if !maze.free_cells().iter().any(|&c| maze.distances_from(c).contains(&Some(STITCH_DISTANCE))) =>
         {
             Err(format!(
                 "maze `{}` has no two cells {STITCH_DISTANCE} BFS steps apart, which stitch needs",

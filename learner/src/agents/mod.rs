@@ -18,6 +18,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::run_dir::{TrainObserver, TrainOptions};
 
+/// Trains an agent kind: the dataset, the settings file's text (None: the defaults), the
+/// run options, the observer of its progress.
+pub type TrainFn = fn(&Dataset, Option<&str>, &TrainOptions, &mut (dyn TrainObserver + Send)) -> Result<(), String>;
+
+/// Loads the trained agent of a run folder, with the evaluation's overrides applied.
+pub type LoadFn = fn(&Path, &AgentOverrides) -> Result<Arc<dyn TrainedAgent>, String>;
+
 /// One agent kind: how the command line trains, describes and loads it.
 pub struct Kind {
     /// The name of `qphil train NAME` and of the run folder's `agent.json`.
@@ -28,12 +35,12 @@ pub struct Kind {
     pub stages: &'static [&'static str],
     /// Trains into `opts.out` from the dataset with the settings file's text (None: the
     /// defaults).
-    pub train: fn(&Dataset, Option<&str>, &TrainOptions, &mut (dyn TrainObserver + Send)) -> Result<(), String>,
+    pub train: TrainFn,
     /// Every setting (the defaults merged with the settings file's text) as TOML, each with
     /// its one-line comment.
     pub print_config: fn(Option<&str>) -> Result<String, String>,
     /// The trained agent in a run folder, with the evaluation's overrides applied.
-    pub load: fn(&Path, &AgentOverrides) -> Result<Arc<dyn TrainedAgent>, String>,
+    pub load: LoadFn,
 }
 
 /// Every agent kind.

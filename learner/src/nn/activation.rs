@@ -76,7 +76,7 @@ impl Activation {
 pub fn gelu_forward_with_bias<T: Float>(pre: &mut [T], bias: &[T], y: &mut [T], tanh: &mut [T]) {
     let f = bias.len();
     assert!(
-        pre.len() % f == 0 && y.len() == pre.len() && tanh.len() == pre.len(),
+        pre.len().is_multiple_of(f) && y.len() == pre.len() && tanh.len() == pre.len(),
         "GELU: buffers of {} and {} values for {f} features",
         pre.len(),
         y.len()

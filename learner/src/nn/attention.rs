@@ -146,7 +146,7 @@ pub struct KvCache<T> {
 
 impl CausalSelfAttention {
     pub fn new<T: Float>(params: &mut Params<T>, dim: usize, heads: usize, rng: &mut Rng) -> CausalSelfAttention {
-        assert!(dim % heads == 0, "model width {dim} is not a multiple of {heads} heads");
+        assert!(dim.is_multiple_of(heads), "model width {dim} is not a multiple of {heads} heads");
         CausalSelfAttention {
             dim,
             heads,

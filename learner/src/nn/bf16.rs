@@ -212,7 +212,7 @@ unsafe fn matvec_avx512bf16(w: &[u16], bias: &[f32], xp: &[u32], y: &mut [f32]) 
 mod tests {
     #[test]
     fn bf16_rounds_to_nearest() {
-        for x in [1.0f32, -2.5, 3.141_592_7, 1e-3, 65504.0] {
+        for x in [1.0f32, -2.5, std::f32::consts::PI, 1e-3, 65504.0] {
             let r = super::from_bf16(super::to_bf16(x));
             assert!(((r - x) / x).abs() <= 1.0 / 256.0, "{x} -> {r}");
         }

@@ -38,7 +38,7 @@ pub fn to_bytes(tensors: &[Tensor], config: &Value) -> Vec<u8> {
     }
     header.insert("__metadata__".into(), json!({"config": config.to_string(), "format": "qphil"}));
     let mut h = Value::Object(header).to_string();
-    while (8 + h.len()) % 8 != 0 {
+    while !(8 + h.len()).is_multiple_of(8) {
         h.push(' ');
     }
     let mut out = Vec::with_capacity(8 + h.len() + offset);

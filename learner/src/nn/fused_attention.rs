@@ -29,7 +29,7 @@ const BLOCK: usize = 8;
 pub fn available(dh: usize) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        dh % LANES == 0 && dh > 0 && std::is_x86_feature_detected!("avx512f")
+        dh.is_multiple_of(LANES) && dh > 0 && std::is_x86_feature_detected!("avx512f")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

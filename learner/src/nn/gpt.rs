@@ -259,8 +259,11 @@ impl Gpt {
 /// (one row per token or position, PyTorch's `nn.Embedding` layout: the flat buffer's
 /// columns), `PREFIX.blocks.I.{ln1, attn.qkv, attn.proj, ln2, fc, out}`, `PREFIX.ln_f`,
 /// `PREFIX.head`, with the Linear and LayerNorm layouts.
+/// Named layers of one kind, for checkpoints.
+type Named<'a, L> = Vec<(String, &'a L)>;
+
 impl Gpt {
-    fn parts(&self, prefix: &str) -> (Vec<(String, &Linear)>, Vec<(String, &LayerNorm)>) {
+    fn parts(&self, prefix: &str) -> (Named<'_, Linear>, Named<'_, LayerNorm>) {
         let mut lin = Vec::new();
         let mut ln = Vec::new();
         for (i, b) in self.blocks.iter().enumerate() {

@@ -9,6 +9,10 @@
 //! - Everything is generic over `Float` (f32 for training, f64 for gradient checks).
 //! - Backward passes accumulate into the gradient buffer (`+=`); `Params::zero_grad` clears it.
 
+// Forward and backward passes take their parameters, inputs, caches and gradient buffers
+// explicitly (nothing allocated behind the caller's back), hence their long argument lists.
+#![allow(clippy::too_many_arguments)]
+
 pub mod activation;
 pub mod adam;
 pub mod attention;
@@ -104,6 +108,8 @@ pub fn fast_exp_f32(x: f32) -> f32 {
 
 /// tanh(x) for f32 as a 13/6 rational function on [-7.9, 7.9] (Eigen's `ptanh` coefficients),
 /// clamped outside; branch-free, so loops over it vectorise.
+// The coefficients keep the digits they were fitted with; each rounds to the f32 it names.
+#[allow(clippy::excessive_precision)]
 #[inline(always)]
 pub fn fast_tanh_f32(x: f32) -> f32 {
     let x = x.clamp(-7.905_311, 7.905_311);
