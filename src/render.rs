@@ -180,7 +180,7 @@ impl Picture {
     /// The free space coloured by landmark token (a colour per token, darker at the
     /// borders between landmarks), each used landmark's number at its centroid as a dot: the
     /// paper's Figure 4. Walls keep their colour.
-    pub fn tokens(&mut self, maze: &Maze, landmarks: &learner::quantizer::Landmarks) {
+    pub fn tokens(&mut self, maze: &Maze, landmarks: &learner::landmarks::Landmarks) {
         use learner::quantizer::Tokenizer;
         let mut xy = Vec::with_capacity(self.width * self.height);
         let mut at = Vec::with_capacity(self.width * self.height);
@@ -218,7 +218,7 @@ impl Picture {
     }
 
     /// A plan drawn as a polyline through its landmarks' centroids.
-    pub fn plan(&mut self, landmarks: &learner::quantizer::Landmarks, plan: &[u32], index: usize) {
+    pub fn plan(&mut self, landmarks: &learner::landmarks::Landmarks, plan: &[u32], index: usize) {
         let points: Vec<[f64; 2]> = plan.iter().filter_map(|&t| landmarks.centroid(t)).collect();
         self.trajectory(&points, index);
     }

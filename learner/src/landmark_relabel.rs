@@ -6,7 +6,7 @@ use qphil_data::dataset::Dataset;
 use qphil_data::relabel::GoalBatch;
 use qphil_data::rng::Rng;
 
-use crate::quantizer::Landmarks;
+use crate::landmarks::Landmarks;
 use crate::sequences::landmark_targets;
 
 /// The landmark policy's relabelled transitions.
@@ -53,7 +53,8 @@ impl LandmarkSampler {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::quantizer::{dataset_tokens, GridTokenizer, LandmarkMap, Tokenizer, TrainedTokenizer};
+    use crate::landmarks::{dataset_tokens, LandmarkMap, TrainedTokenizer};
+    use crate::quantizer::{GridTokenizer, Tokenizer};
 
     /// Two hand-made episodes on a line: x = 0..5 and x = 5..0, actions = +1 / -1.
     fn line_dataset() -> Dataset {

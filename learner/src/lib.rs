@@ -6,7 +6,9 @@
 //!   registry that names them.
 //! - [`run_dir`]: a training run's folder (stamps, `--resume`, `metrics.csv`, kind file).
 //! - [`config`]: settings as TOML, printed with a comment per knob.
-//! - QPHIL's pieces: [`quantizer`] (landmark tokenizers), [`sequences`] (landmark sequences,
+//! - QPHIL's pieces: [`quantizer`] (landmark tokenizers: the grid and the VQ-VAE model),
+//!   [`tokenizer_training`] (the VQ-VAE's training), [`landmarks`] (tokens on a dataset, the
+//!   landmark map, `tokenizer.safetensors`), [`sequences`] (landmark sequences,
 //!   relabelling targets, stitching), [`landmark_relabel`] (the landmark policy's batches),
 //!   [`planner`] (the GPT over landmarks), [`navigation`] (plan, follow, final approach).
 //! - [`iql`]: goal-conditioned implicit Q-learning, each loss a function with its metrics.
@@ -15,9 +17,11 @@ pub mod agents;
 pub mod config;
 pub mod iql;
 pub mod landmark_relabel;
+pub mod landmarks;
 pub mod navigation;
 pub mod nn;
 pub mod planner;
 pub mod quantizer;
 pub mod run_dir;
 pub mod sequences;
+pub mod tokenizer_training;

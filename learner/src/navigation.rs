@@ -18,9 +18,10 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{EpisodePlan, SlotPolicy};
 
 use crate::iql::GoalPolicy;
+use crate::landmarks::Landmarks;
 use crate::nn::mlp::MlpCache;
 use crate::planner::{Plan, Planner};
-use crate::quantizer::{Landmarks, Tokenizer};
+use crate::quantizer::Tokenizer;
 
 /// When to plan again.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]

@@ -17,15 +17,11 @@
 //! scaled to [-1, 1] over the dataset's extent. Codes unused for `reseed_every` steps are
 //! re-seeded at random encoder outputs of the current batch; how many were is reported.
 
-use std::collections::BTreeSet;
-
 use qphil_data::dataset::Dataset;
-use qphil_data::episodes::Episodes;
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::nn::activation::Activation;
-use crate::nn::adam::{Adam, AdamConfig};
 use crate::nn::checkpoint::{self, CheckpointError, Tensor};
 use crate::nn::loss::mse;
 use crate::nn::mlp::{Mlp, MlpCache, MlpConfig};
@@ -90,80 +86,6 @@ impl Tokenizer for GridTokenizer {
         for (p, o) in xy.iter().zip(out.iter_mut()) {
             *o = (cell(p[1], 1, self.ny) * self.nx + cell(p[0], 0, self.nx)) as u32;
         }
-    }
-}
-
-/// The token of every row of `dataset` (its position: the first two observation entries).
-pub fn dataset_tokens(dataset: &Dataset, tokenizer: &dyn Tokenizer) -> Vec<u32> {
-    let xy: Vec<[f64; 2]> = dataset.positions().collect();
-    let mut out = vec![0; xy.len()];
-    for (c, o) in xy.chunks(4096).zip(out.chunks_mut(4096)) {
-        tokenizer.tokens_of(c, o);
-    }
-    out
-}
-
-/// Each episode of `dataset` as its collapsed landmark sequence.
-pub fn dataset_sequences(dataset: &Dataset, tokenizer: &dyn Tokenizer) -> Vec<Vec<u32>> {
-    let tokens = dataset_tokens(dataset, tokenizer);
-    dataset.episodes().into_iter().map(|range| crate::sequences::collapse(&tokens[range])).collect()
-}
-
-/// What a tokenizer's landmarks look like on a dataset: each token's centroid (the mean
-/// position of the rows in it; how a landmark is fed to the landmark policy) and row count,
-/// and the landmark graph (an edge a -> b where a trajectory steps from a to b).
-#[derive(Clone, Debug, PartialEq)]
-pub struct LandmarkMap {
-    pub centroids: Vec<[f64; 2]>,
-    pub counts: Vec<usize>,
-    pub edges: BTreeSet<(u32, u32)>,
-}
-
-impl LandmarkMap {
-    pub fn new(dataset: &Dataset, tokens: &[u32], vocab: usize) -> LandmarkMap {
-        let mut sums = vec![[0.0f64; 2]; vocab];
-        let mut counts = vec![0usize; vocab];
-        for (p, &t) in dataset.positions().zip(tokens) {
-            sums[t as usize][0] += p[0];
-            sums[t as usize][1] += p[1];
-            counts[t as usize] += 1;
-        }
-        // Rounded to f32, as the checkpoint stores them, so a loaded map equals this one.
-        let centroids =
-            sums.iter()
-                .zip(&counts)
-                .map(|(s, &c)| {
-                    if c > 0 {
-                        [(s[0] / c as f64) as f32 as f64, (s[1] / c as f64) as f32 as f64]
-                    } else {
-                        [f64::NAN; 2]
-                    }
-                })
-                .collect();
-        let mut edges = BTreeSet::new();
-        for range in dataset.episodes() {
-            for w in tokens[range].windows(2) {
-                if w[0] != w[1] {
-                    edges.insert((w[0], w[1]));
-                }
-            }
-        }
-        LandmarkMap { centroids, counts, edges }
-    }
-
-    /// Tokens with at least one dataset row.
-    pub fn used(&self) -> usize {
-        self.counts.iter().filter(|&&c| c > 0).count()
-    }
-
-    /// Whether the data steps directly between landmarks a and b (either way).
-    pub fn adjacent(&self, a: u32, b: u32) -> bool {
-        self.edges.contains(&(a, b)) || self.edges.contains(&(b, a))
-    }
-
-    /// A plan is valid when each consecutive pair of its landmarks is adjacent.
-    pub fn plan_is_valid(&self, plan: &[u32]) -> bool {
-        plan.windows(2).all(|w| self.adjacent(w[0], w[1]))
     }
 }
 
@@ -246,12 +168,12 @@ pub struct VqBatch<T> {
 }
 
 /// A position scaled to [-1, 1] over the extent `min..max`: the VQ-VAE's input.
-fn scale_to_extent(p: [f64; 2], min: [f64; 2], max: [f64; 2]) -> [f32; 2] {
+pub(crate) fn scale_to_extent(p: [f64; 2], min: [f64; 2], max: [f64; 2]) -> [f32; 2] {
     [0, 1].map(|k| (2.0 * (p[k] - min[k]) / (max[k] - min[k]).max(1e-9) - 1.0) as f32)
 }
 
 /// Index of the code nearest to `z` in `codebook` `[latent x codes]`.
-fn nearest<T: Float>(codebook: &[T], latent: usize, z: &[T]) -> usize {
+pub(crate) fn nearest<T: Float>(codebook: &[T], latent: usize, z: &[T]) -> usize {
     let mut best = (0, T::infinity());
     for (k, e) in codebook.chunks_exact(latent).enumerate() {
         let d = e.iter().zip(z).fold(T::zero(), |a, (&u, &v)| a + (u - v) * (u - v));
@@ -381,128 +303,7 @@ impl VqNet {
     }
 }
 
-/// Progress of [`VqTokenizer::train`], every `report_every` steps and at the end.
-#[derive(Clone, Copy, Debug)]
-pub struct VqProgress {
-    pub step: usize,
-    pub losses: VqLosses,
-    /// Codes assigned in the steps since the last report.
-    pub codes_used: usize,
-    /// Codes re-seeded so far.
-    pub reseeded: usize,
-}
-
 impl VqTokenizer {
-    /// Trains a VQ-VAE tokenizer on `dataset`'s positions. Deterministic by `seed`.
-    pub fn train(
-        dataset: &Dataset,
-        config: &VqConfig,
-        seed: u64,
-        report_every: usize,
-        mut progress: impl FnMut(&VqProgress),
-    ) -> Result<VqTokenizer, String> {
-        if config.codes == 0 || config.latent == 0 || config.batch == 0 {
-            return Err("tokenizer: codes, latent and batch must be positive".into());
-        }
-        let episodes = Episodes::new(dataset);
-        if episodes.ranges.is_empty() || dataset.len() < 2 {
-            return Err("tokenizer: the dataset has no episodes".into());
-        }
-        let grid = GridTokenizer::for_dataset(dataset, 1)?;
-        let (min, max) = (grid.min, grid.max);
-        let mut rng = Rng::new(seed);
-        let mut params = Params::<f32>::new();
-        let net = VqNet::new(&mut params, config, &mut rng);
-        let mut opt = Adam::new(AdamConfig { lr: config.lr, ..Default::default() }, &params);
-        let scale = |row: usize| -> [f32; 2] {
-            let o = dataset.observation(row);
-            scale_to_extent([o[0] as f64, o[1] as f64], min, max)
-        };
-        let delta = config.delta.max(1) as i64;
-        let b = config.batch;
-        let mut batch = VqBatch { x: vec![0.0f32; 6 * b], pairs: b };
-        let mut scratch = VqScratch::default();
-        let mut used = vec![0usize; config.codes];
-        let mut window = vec![0usize; config.codes];
-        let mut reseeded = 0;
-        for step in 0..config.steps {
-            for i in 0..b {
-                let a = rng.below(dataset.len());
-                let range = &episodes.ranges[episodes.of_row[a]];
-                let mut p = a;
-                for _ in 0..config.sample_tries {
-                    let off = rng.below(2 * delta as usize + 1) as i64 - delta;
-                    let cand = a as i64 + off;
-                    if off != 0 && cand >= range.start as i64 && cand < range.end as i64 {
-                        p = cand as usize;
-                        break;
-                    }
-                }
-                let mut q = rng.below(dataset.len());
-                for _ in 0..config.sample_tries {
-                    if episodes.of_row[q] != episodes.of_row[a] || (q as i64 - a as i64).abs() > delta {
-                        break;
-                    }
-                    q = rng.below(dataset.len());
-                }
-                for (slot, row) in [(i, a), (b + i, p), (2 * b + i, q)] {
-                    batch.x[2 * slot..2 * slot + 2].copy_from_slice(&scale(row));
-                }
-            }
-            if step == 0 {
-                // Codes start at encoder outputs of random states.
-                let z = scratch_z(&net, &params, &batch, 3 * b);
-                let l = config.latent;
-                for k in 0..config.codes {
-                    let c = rng.below(3 * b);
-                    params.values[net.codebook + k * l..net.codebook + (k + 1) * l]
-                        .copy_from_slice(&z[c * l..(c + 1) * l]);
-                }
-            }
-            params.zero_grad();
-            let losses = net.loss_and_grad(&mut params, &batch, config, &mut scratch);
-            opt.step(&mut params);
-            for &k in &scratch.assigned {
-                used[k] += 1;
-                window[k] += 1;
-            }
-            if config.reseed_every > 0 && (step + 1) % config.reseed_every == 0 && step + 1 < config.steps {
-                let l = config.latent;
-                let zs = scratch_z(&net, &params, &batch, 3 * b);
-                for k in 0..config.codes {
-                    if window[k] == 0 {
-                        let c = rng.below(3 * b);
-                        let z = &zs[c * l..(c + 1) * l];
-                        let e = &mut params.values[net.codebook + k * l..net.codebook + (k + 1) * l];
-                        for (v, &zv) in e.iter_mut().zip(z) {
-                            *v = zv + 0.01 * rng.normal() as f32;
-                        }
-                        reseeded += 1;
-                    }
-                }
-                window.iter_mut().for_each(|w| *w = 0);
-            }
-            if report_every > 0 && ((step + 1) % report_every == 0 || step + 1 == config.steps) {
-                progress(&VqProgress {
-                    step: step + 1,
-                    losses,
-                    codes_used: used.iter().filter(|&&u| u > 0).count(),
-                    reseeded,
-                });
-                used.iter_mut().for_each(|u| *u = 0);
-            }
-        }
-        Ok(VqTokenizer {
-            config: config.clone(),
-            min,
-            max,
-            encoder: net.encoder,
-            decoder: net.decoder,
-            codebook: net.codebook,
-            params,
-        })
-    }
-
     /// Positions scaled to [-1, 1] over the training extent, `[2 x n]`.
     fn scaled(&self, xy: &[[f64; 2]]) -> Vec<f32> {
         xy.iter().flat_map(|&p| scale_to_extent(p, self.min, self.max)).collect()
@@ -560,12 +361,6 @@ impl VqTokenizer {
             .copy_from_slice(&map["tokenizer.codebook"].data);
         Ok(VqTokenizer { config, min, max, encoder: net.encoder, decoder: net.decoder, codebook: net.codebook, params })
     }
-}
-
-/// The encoder output of the batch (for seeding and re-seeding codes).
-fn scratch_z(net: &VqNet, params: &Params<f32>, batch: &VqBatch<f32>, n: usize) -> Vec<f32> {
-    let mut cache = MlpCache::default();
-    net.encoder.forward(&params.values, &batch.x, n, &mut cache).to_vec()
 }
 
 impl Tokenizer for VqTokenizer {
@@ -664,115 +459,5 @@ mod tests {
             worst = worst.max(err);
         }
         assert!(worst < 1e-5, "worst relative error {worst:e}");
-    }
-}
-
-/// The tokenizer a QPHIL agent was trained with.
-// The grid is four numbers beside the VQ-VAE; one tokenizer per run, so no box.
-#[allow(clippy::large_enum_variant)]
-#[derive(Clone, Debug)]
-pub enum TrainedTokenizer {
-    Vq(VqTokenizer),
-    Grid(GridTokenizer),
-}
-
-impl Tokenizer for TrainedTokenizer {
-    fn tokens(&self) -> usize {
-        match self {
-            TrainedTokenizer::Vq(t) => t.tokens(),
-            TrainedTokenizer::Grid(t) => t.tokens(),
-        }
-    }
-    fn tokens_of(&self, xy: &[[f64; 2]], out: &mut [u32]) {
-        match self {
-            TrainedTokenizer::Vq(t) => t.tokens_of(xy, out),
-            TrainedTokenizer::Grid(t) => t.tokens_of(xy, out),
-        }
-    }
-}
-
-/// A tokenizer with its landmark map: the contents of `tokenizer.safetensors`.
-#[derive(Clone, Debug)]
-pub struct Landmarks {
-    pub tokenizer: TrainedTokenizer,
-    pub map: LandmarkMap,
-}
-
-impl Landmarks {
-    /// The centroid of landmark `t` (the position fed to the landmark policy); a token no
-    /// dataset row fell in has none.
-    pub fn centroid(&self, t: u32) -> Option<[f64; 2]> {
-        self.map.centroids.get(t as usize).copied().filter(|c| c[0].is_finite())
-    }
-
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let k = self.map.centroids.len();
-        let (mut tensors, tok_meta) = match &self.tokenizer {
-            TrainedTokenizer::Vq(v) => (v.tensors(), v.meta()),
-            TrainedTokenizer::Grid(g) => {
-                (Vec::new(), serde_json::json!({"kind": "grid", "min": g.min, "max": g.max, "nx": g.nx, "ny": g.ny}))
-            }
-        };
-        tensors.push(Tensor {
-            name: "landmarks.centroids".into(),
-            shape: vec![k, 2],
-            data: self.map.centroids.iter().flat_map(|c| [c[0] as f32, c[1] as f32]).collect(),
-        });
-        tensors.push(Tensor {
-            name: "landmarks.counts".into(),
-            shape: vec![k],
-            data: self.map.counts.iter().map(|&c| c as f32).collect(),
-        });
-        let edges: Vec<[u32; 2]> = self.map.edges.iter().map(|&(a, b)| [a, b]).collect();
-        checkpoint::to_bytes(&tensors, &serde_json::json!({"kind": "landmarks", "tokenizer": tok_meta, "edges": edges}))
-    }
-
-    /// Reads `tokenizer.safetensors`, checking every tensor.
-    pub fn from_bytes(bytes: &[u8]) -> Result<Landmarks, CheckpointError> {
-        let (tensors, meta) = checkpoint::from_bytes(bytes)?;
-        let bad = |m: String| CheckpointError::Config(m);
-        if meta.get("kind").and_then(|k| k.as_str()) != Some("landmarks") {
-            return Err(bad("not a tokenizer checkpoint (metadata kind is not \"landmarks\")".into()));
-        }
-        let tm = &meta["tokenizer"];
-        let (tokenizer_tensors, landmark_tensors): (Vec<Tensor>, Vec<Tensor>) =
-            tensors.into_iter().partition(|t| t.name.starts_with("tokenizer."));
-        let tokenizer = match tm.get("kind").and_then(|k| k.as_str()) {
-            Some("vq") => TrainedTokenizer::Vq(VqTokenizer::from_parts(tokenizer_tensors, tm)?),
-            Some("grid") => {
-                checkpoint::expect_tensors(tokenizer_tensors, &[])?;
-                let g: Result<GridTokenizer, String> = (|| {
-                    let pair =
-                        |k: &str| serde_json::from_value::<[f64; 2]>(tm[k].clone()).map_err(|e| format!("{k}: {e}"));
-                    let n = |k: &str| {
-                        tm[k]
-                            .as_u64()
-                            .filter(|&v| v > 0)
-                            .map(|v| v as usize)
-                            .ok_or(format!("{k}: not a positive count"))
-                    };
-                    Ok(GridTokenizer { min: pair("min")?, max: pair("max")?, nx: n("nx")?, ny: n("ny")? })
-                })();
-                TrainedTokenizer::Grid(g.map_err(|e| bad(format!("grid tokenizer: {e}")))?)
-            }
-            other => return Err(bad(format!("unknown tokenizer kind {other:?}"))),
-        };
-        let k = tokenizer.tokens();
-        let mut lm = checkpoint::expect_tensors(
-            landmark_tensors,
-            &[("landmarks.centroids".into(), vec![k, 2]), ("landmarks.counts".into(), vec![k])],
-        )?;
-        let (c, n) = (lm.remove("landmarks.centroids").unwrap(), lm.remove("landmarks.counts").unwrap());
-        let edges: Vec<[u32; 2]> =
-            serde_json::from_value(meta["edges"].clone()).map_err(|e| bad(format!("edges: {e}")))?;
-        if let Some(e) = edges.iter().find(|e| e[0] as usize >= k || e[1] as usize >= k) {
-            return Err(bad(format!("edge {e:?} names a token beyond {k}")));
-        }
-        let map = LandmarkMap {
-            centroids: c.data.chunks_exact(2).map(|p| [p[0] as f64, p[1] as f64]).collect(),
-            counts: n.data.iter().map(|&v| v as usize).collect(),
-            edges: edges.iter().map(|e| (e[0], e[1])).collect(),
-        };
-        Ok(Landmarks { tokenizer, map })
     }
 }

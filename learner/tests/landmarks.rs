@@ -2,7 +2,8 @@
 //! dataset's extent, collapsed sequences whose consecutive landmarks are neighbouring cells,
 //! and stitching that makes new sequences from shared landmarks.
 
-use learner::quantizer::{dataset_sequences, GridTokenizer, Tokenizer};
+use learner::landmarks::dataset_sequences;
+use learner::quantizer::{GridTokenizer, Tokenizer};
 use learner::sequences::{collapse, landmark_targets, stitch, StitchConfig};
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::EnvSpec;

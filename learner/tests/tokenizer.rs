@@ -1,7 +1,8 @@
 //! The VQ-VAE tokenizer on a collected point-maze dataset: landmarks are connected zones of
 //! free space, training is deterministic by seed, and checkpoints round-trip.
 
-use learner::quantizer::{dataset_tokens, LandmarkMap, Landmarks, Tokenizer, TrainedTokenizer, VqConfig, VqTokenizer};
+use learner::landmarks::{dataset_tokens, LandmarkMap, Landmarks, TrainedTokenizer};
+use learner::quantizer::{Tokenizer, VqConfig, VqTokenizer};
 use sim_workers::collect::{collect, CollectConfig, Style};
 use sim_workers::EnvSpec;
 

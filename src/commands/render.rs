@@ -54,10 +54,10 @@ pub fn run(a: RenderArgs) -> Result<()> {
 }
 
 /// The landmarks of a tokenizer checkpoint file, or of the one in a training folder.
-pub fn load_landmarks(path: &Path) -> Result<learner::quantizer::Landmarks> {
+pub fn load_landmarks(path: &Path) -> Result<learner::landmarks::Landmarks> {
     let file = if path.is_dir() { path.join("tokenizer.safetensors") } else { path.to_path_buf() };
     let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
-    learner::quantizer::Landmarks::from_bytes(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))
+    learner::landmarks::Landmarks::from_bytes(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))
 }
 
 fn render(
@@ -66,7 +66,7 @@ fn render(
     trajectories: &[PathBuf],
     dataset: Option<&Path>,
     results: Option<&Path>,
-    landmarks: Option<&learner::quantizer::Landmarks>,
+    landmarks: Option<&learner::landmarks::Landmarks>,
     plans: usize,
 ) -> Result<()> {
     let mut pic = Picture::of_maze(&spec.maze);

@@ -31,11 +31,10 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{AgentOverrides, Kind, SlotPolicy, TrainedAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::landmark_relabel::LandmarkSampler;
+use crate::landmarks::{dataset_tokens, LandmarkMap, Landmarks, TrainedTokenizer};
 use crate::navigation::{Agent, AgentConfig, SlotAgent};
 use crate::planner::{Planner, PlannerConfig};
-use crate::quantizer::{
-    dataset_tokens, GridTokenizer, LandmarkMap, Landmarks, TrainedTokenizer, VqConfig, VqTokenizer,
-};
+use crate::quantizer::{GridTokenizer, VqConfig, VqTokenizer};
 use crate::run_dir::{Metrics, Rows, RunDir, TrainObserver, TrainOptions};
 use crate::sequences::{collapse, stitch, StitchConfig};
 
