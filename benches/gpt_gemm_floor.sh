@@ -6,10 +6,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 rounds=${1:-2}
 venv=${VENV_PEERS:-../.venv-peers}
-cargo build --release --quiet --example gpt_gemms -p learner
+cargo bench --quiet -p learner --bench gpt_gemms --no-run
 cargo build --release --quiet
 for r in $(seq "$rounds"); do
-  echo "round $r: $(taskset -c 0 target/release/examples/gpt_gemms)"
+  echo "round $r: $(taskset -c 0 cargo bench -q -p learner --bench gpt_gemms --)"
   echo "round $r: $(taskset -c 0 "$venv/bin/python" benches/gpt_gemms_torch.py)"
   echo "round $r qphil step: $(taskset -c 0 target/release/qphil bench nn --json | grep gpt_2l)"
   echo "round $r torch step: $(THREADS=1 taskset -c 0 "$venv/bin/python" ../shared/peers/torch_nn.py 2>/dev/null | grep gpt_2l_d128_b64)"

@@ -1,4 +1,4 @@
-"""The matrix products of one GPT train step of torch_nn.py (the shapes of learner/examples/gpt_gemms.rs), each timed alone with torch.mm, one thread."""
+"""The matrix products of one GPT train step of torch_nn.py (the shapes of learner/benches/gpt_gemms.rs), each timed alone with torch.mm, one thread."""
 import torch, time
 torch.set_num_threads(1)
 n=2048; sh=[]

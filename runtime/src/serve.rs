@@ -1,6 +1,7 @@
-//! The worker's side of the protocol: open the run's services, say hello, then block on the
-//! action listener (never spinning), let the caller step its batch straight into a loaned
-//! shared-memory sample, send, notify; until SIGTERM, or the learner's death.
+//! The worker's side of the protocol: open the run's services, say hello, then wait for the
+//! next action message (polling shared memory for `--spin-us` microseconds, then blocking on
+//! the action listener), let the caller step its batch straight into a loaned shared-memory
+//! sample, send, notify; until SIGTERM, or the learner's death.
 //!
 //! A worker exits when its learner dies: the spawn set SIGTERM as its parent-death signal, and
 //! between waits it also checks that its parent is still the learner. On its way out it runs

@@ -129,3 +129,50 @@ pub fn l2_normalize_backward<T: Float>(x: &[T], dims: usize, radius: f64, dy: &[
         }
     }
 }
+
+/// Softmax cross-entropy over the columns with a target (mean over them), and the argmax
+/// accuracy; masked columns get zero gradient. The planner's loss: unlike [`cross_entropy`]
+/// it skips padding columns and uses the exact `exp` with plain sums, the order of sums the
+/// published planners were trained with (merging the two would change their bits).
+pub fn masked_cross_entropy(logits: &[f32], classes: usize, targets: &[Option<usize>], grad: &mut [f32]) -> (f64, f64) {
+    let count = targets.iter().filter(|t| t.is_some()).count().max(1) as f32;
+    let (mut loss, mut right) = (0.0f64, 0usize);
+    for (b, t) in targets.iter().enumerate() {
+        let col = &logits[b * classes..(b + 1) * classes];
+        let g = &mut grad[b * classes..(b + 1) * classes];
+        let Some(t) = *t else {
+            g.iter_mut().for_each(|v| *v = 0.0);
+            continue;
+        };
+        let max = col.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+        let mut sum = 0.0f32;
+        for (gi, &v) in g.iter_mut().zip(col) {
+            *gi = (v - max).exp();
+            sum += *gi;
+        }
+        loss += (sum.ln() + max - col[t]) as f64;
+        right += (col[t] >= max) as usize;
+        for gi in g.iter_mut() {
+            *gi /= sum * count;
+        }
+        g[t] -= 1.0 / count;
+    }
+    (loss / count as f64, right as f64 / count as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn masked_columns_get_no_gradient() {
+        let logits = [0.5f32, -1.0, 2.0, 0.1, 0.2, 0.3];
+        let mut g = [9.0f32; 6];
+        let (loss, acc) = masked_cross_entropy(&logits, 3, &[Some(2), None], &mut g);
+        assert_eq!(&g[3..], &[0.0, 0.0, 0.0]);
+        assert!((g[..3].iter().sum::<f32>()).abs() < 1e-6, "softmax gradient sums to 0");
+        let expect = -((2.0f64).exp() / ((0.5f64).exp() + (-1.0f64).exp() + (2.0f64).exp())).ln();
+        assert!((loss - expect).abs() < 1e-5, "{loss} vs {expect}");
+        assert_eq!(acc, 1.0);
+    }
+}

@@ -1,12 +1,12 @@
 //! One attention layer's forward and backward (d 128, 4 heads, batch 64 x 32) in a loop,
 //! through faer's products and the fused loops, for profiling and a side-by-side timing:
-//! `taskset -c 0 target/release/examples/attention_step [REPS]`.
+//! `taskset -c 0 cargo bench -q -p learner --bench attention_step -- [REPS]`.
 use learner::nn::attention::{AttentionCache, AttentionProducts, CausalSelfAttention};
 use learner::nn::Params;
 use qphil_data::rng::Rng;
 
 fn main() {
-    let reps: usize = std::env::args().nth(1).map_or(50, |s| s.parse().expect("REPS"));
+    let reps: usize = std::env::args().skip(1).find(|a| a != "--bench").map_or(50, |s| s.parse().expect("REPS"));
     let (d, heads, batch, len) = (128, 4, 64, 32);
     let mut rng = Rng::new(0);
     let mut params = Params::<f32>::new();

@@ -1,5 +1,5 @@
 //! Profiling aid for the int8 inference copy: runs the MLP 58 -> 512x3 -> 8 batch-1 forward
-//! pass N times (`perf record cargo run --release --example int8_infer -p learner -- 200000`)
+//! pass N times (`perf record cargo bench -q -p learner --bench int8_infer -- 200000`)
 //! and prints the median of 200 timed calls.
 use learner::nn::activation::Activation;
 use learner::nn::int8::MlpInt8;
@@ -9,7 +9,11 @@ use qphil_data::rng::Rng;
 use std::time::Instant;
 
 fn main() {
-    let n: usize = std::env::args().nth(1).map(|a| a.parse().expect("N: a number of calls")).unwrap_or(100_000);
+    let n: usize = std::env::args()
+        .skip(1)
+        .find(|a| a != "--bench")
+        .map(|a| a.parse().expect("N: a number of calls"))
+        .unwrap_or(100_000);
     let mut rng = Rng::new(0);
     let mut params = Params::<f32>::new();
     let mlp = Mlp::new(

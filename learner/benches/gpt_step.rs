@@ -1,5 +1,5 @@
 //! GPT train steps in a loop (the shape of `qphil bench nn`), for profiling: `perf record
-//! taskset -c 0 target/release/examples/gpt_step [STEPS]`.
+//! taskset -c 0 cargo bench -q -p learner --bench gpt_step -- [STEPS]`.
 use learner::nn::adam::{Adam, AdamConfig};
 use learner::nn::gpt::{Gpt, GptCache, GptConfig};
 use learner::nn::loss::cross_entropy;
@@ -7,7 +7,7 @@ use learner::nn::Params;
 use qphil_data::rng::Rng;
 
 fn main() {
-    let steps: usize = std::env::args().nth(1).map_or(40, |s| s.parse().expect("STEPS"));
+    let steps: usize = std::env::args().skip(1).find(|a| a != "--bench").map_or(40, |s| s.parse().expect("STEPS"));
     let (batch, ctx) = (64, 32);
     let mut rng = Rng::new(0);
     let mut params = Params::<f32>::new();

@@ -7,7 +7,7 @@
 //! on AVX-512): the summed index in chunks of 512, each chunk one fused multiply-add per
 //! term from zero, the chunks added to the output in order. It packs A (and B where B is
 //! read across rows) and holds a 32 x 12 or 64 x 6 block of the output in registers, where
-//! faer holds 96 x 4. Run: `taskset -c 0 target/release/examples/dense_kernel` (x86-64 with
+//! faer holds 96 x 4. Run: `taskset -c 0 cargo bench -q -p learner --bench dense_kernel --` (x86-64 with
 //! AVX-512F only). Measured in BENCHMARKS.md ("A product kernel of our own").
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};

@@ -1,7 +1,7 @@
 //! The FMA throughput of one core with nothing else to do: 12 independent chains of AVX-512
 //! fused multiply-adds, 100M rounds, three times. A yardstick for how fast the host lets this
 //! core compute right now (it moves with the host's load): `taskset -c 0
-//! target/release/examples/fma_peak`.
+//! cargo bench -q -p learner --bench fma_peak --`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn chains(rounds: usize) -> f32 {

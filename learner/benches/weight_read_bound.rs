@@ -1,7 +1,7 @@
 //! The floor under batch-1 MLP 512x3 inference on this machine: the time to read the
 //! network's weights once (2.2 MB as f32, 1.1 MB as bf16, 0.56 MB as 8 bits) when they sit
 //! in cache from the previous call, by one AVX-512 core summing them with eight
-//! independent chains. `taskset -c 0 cargo run --release --example weight_read_bound -p learner`
+//! independent chains. `taskset -c 0 cargo bench -q -p learner --bench weight_read_bound`
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn sweep(buf: &[f32]) -> f32 {
