@@ -32,7 +32,8 @@ use crate::agents::{AgentOverrides, Kind, SlotPolicy, TrainedAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::landmark_relabel::LandmarkSampler;
 use crate::landmarks::{dataset_tokens, LandmarkMap, Landmarks, TrainedTokenizer};
-use crate::navigation::{Agent, AgentConfig, SlotAgent};
+use crate::navigation::{Agent, AgentConfig, Replan, SlotAgent};
+use crate::nn::activation::Activation;
 use crate::planner::{Planner, PlannerConfig};
 use crate::quantizer::{GridTokenizer, VqConfig, VqTokenizer};
 use crate::run_dir::{Metrics, Rows, RunDir, TrainObserver, TrainOptions};
@@ -84,6 +85,87 @@ const DOCS: &[(&str, &str)] = &[
     ("agent.keep_goal_policy", "once inside the goal's landmark, keep the goal policy even if the agent drifts out"),
 ];
 
+/// The IQL settings of both of QPHIL's policies.
+fn iql_defaults() -> IqlConfig {
+    IqlConfig {
+        hidden: vec![256, 256],
+        discount: 0.99,
+        expectile: 0.7,
+        beta: 3.0,
+        polyak: 0.005,
+        lr: 1e-3,
+        batch: 256,
+        steps: 16000,
+        ensemble: 2,
+        awr_clip: 100.0,
+        actor_std: 1.0,
+        learn_actor_std: false,
+        value_activation: Activation::Gelu,
+        actor_activation: Activation::Gelu,
+    }
+}
+
+impl Default for QphilConfig {
+    /// QPHIL's defaults, every value in this one place (each knob's comment is in [`DOCS`];
+    /// `qphil train qphil --print-config` prints both).
+    fn default() -> Self {
+        QphilConfig {
+            tokenizer: TokenizerConfig {
+                kind: "vq".into(),
+                grid_tokens: 48,
+                vq: VqConfig {
+                    codes: 48,
+                    latent: 8,
+                    hidden: vec![128, 128],
+                    commitment: 0.25,
+                    contrastive: 10.0,
+                    delta: 15,
+                    margin: 1.0,
+                    steps: 3000,
+                    batch: 256,
+                    lr: 1e-3,
+                    reseed_every: 250,
+                    sample_tries: 8,
+                },
+            },
+            augmentation: AugmentConfig { enabled: true, factor: 4.0, tries: 20 },
+            planner: PlannerConfig {
+                layers: 2,
+                dim: 64,
+                heads: 4,
+                context: 32,
+                steps: 2000,
+                batch: 64,
+                lr: 1e-3,
+                weight_decay: 0.01,
+                temperature: 0.0,
+                clip_norm: 1.0,
+            },
+            landmark_policy: iql_defaults(),
+            goal_policy: GoalPolicyConfig {
+                iql: iql_defaults(),
+                actor_goal_horizon: 25,
+                value_p_cur: 0.2,
+                value_p_traj: 0.5,
+                value_p_random: 0.3,
+            },
+            agent: AgentConfig { replan: Replan::Off, constrain_plans: false, keep_goal_policy: false },
+        }
+    }
+}
+
+/// Puts every key of `over` into `base`, section by section.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 /// [`DOCS`] with the IQL knobs of both policies.
 fn docs() -> Vec<(String, &'static str)> {
     let mut d: Vec<(String, &'static str)> = DOCS.iter().map(|&(k, v)| (k.to_string(), v)).collect();
@@ -111,7 +193,7 @@ pub const KIND: Kind = Kind {
 
 /// Which tokenizer, and its settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct TokenizerConfig {
     /// `vq` (QPHIL's) or `grid` (the ablation).
     pub kind: String,
@@ -120,15 +202,9 @@ pub struct TokenizerConfig {
     pub vq: VqConfig,
 }
 
-impl Default for TokenizerConfig {
-    fn default() -> Self {
-        TokenizerConfig { kind: "vq".into(), grid_tokens: 48, vq: VqConfig::default() }
-    }
-}
-
 /// Stitching augmentation of the planner's sequences.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct AugmentConfig {
     pub enabled: bool,
     /// New sequences, as a multiple of the dataset's episode count.
@@ -136,15 +212,9 @@ pub struct AugmentConfig {
     pub tries: usize,
 }
 
-impl Default for AugmentConfig {
-    fn default() -> Self {
-        AugmentConfig { enabled: true, factor: 4.0, tries: 20 }
-    }
-}
-
 /// The goal policy's relabelling beyond IQL's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct GoalPolicyConfig {
     pub iql: IqlConfig,
     pub actor_goal_horizon: usize,
@@ -166,19 +236,6 @@ fn p_random_is_default(v: &f64) -> bool {
     crate::config::hide(*v == 0.3)
 }
 
-impl Default for GoalPolicyConfig {
-    fn default() -> Self {
-        let mix = GoalMix::value(0.99);
-        GoalPolicyConfig {
-            iql: IqlConfig::default(),
-            actor_goal_horizon: 25,
-            value_p_cur: mix.p_cur,
-            value_p_traj: mix.p_traj,
-            value_p_random: mix.p_random,
-        }
-    }
-}
-
 impl GoalPolicyConfig {
     /// The value goals' mix: these shares, trajectory goals at geometric offsets.
     fn value_goals(&self) -> GoalMix {
@@ -191,10 +248,10 @@ impl GoalPolicyConfig {
     }
 }
 
-/// Every setting of a QPHIL training run (`--config FILE.toml`; missing keys keep these
-/// defaults, unknown keys are refused).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
-#[serde(default, deny_unknown_fields)]
+/// Every setting of a QPHIL training run (`--config FILE.toml`; missing keys keep the
+/// defaults of [`QphilConfig::default`], unknown keys are refused).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct QphilConfig {
     pub tokenizer: TokenizerConfig,
     pub augmentation: AugmentConfig,
@@ -208,7 +265,11 @@ impl QphilConfig {
     /// Reads settings (missing keys keep their defaults) and refuses unknown keys and values
     /// no run can use.
     pub fn from_toml(text: &str) -> Result<QphilConfig, String> {
-        let c: QphilConfig = toml::from_str(text).map_err(|e| format!("config: {e}"))?;
+        let given: toml::Table = toml::from_str(text).map_err(|e| format!("config: {e}"))?;
+        let mut all: toml::Table = toml::from_str(&crate::config::with_every_key(|| QphilConfig::default().to_toml()))
+            .expect("defaults parse");
+        merge(&mut all, given);
+        let c = QphilConfig::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))?;
         c.landmark_policy.check().map_err(|e| format!("config: landmark_policy: {e}"))?;
         c.goal_policy.iql.check().map_err(|e| format!("config: goal_policy.iql: {e}"))?;
         c.goal_policy.value_goals().check().map_err(|e| format!("config: goal_policy: {e}"))?;
