@@ -118,6 +118,59 @@ fn batch_writes_in_place_and_checks_buffer_sizes() {
     assert!(st[1].action_error() && st[0].is_active() && st[2].is_active());
 }
 
+/// `EnvBatch::apply` (the stepping path of workers and of in-process evaluation) starts,
+/// steps and idles each env as one `Env` driven by hand would.
+#[test]
+fn batch_commands_start_step_and_idle_like_single_envs() {
+    use ipc_schemas::{command, EnvCommand};
+    for name in ["pointmaze-medium", "antmaze-umaze"] {
+        let s = spec(name);
+        let (od, ad) = (s.obs_dim(), s.act_dim());
+        let tasks = sample_tasks(&s.maze, TaskSet::Random { count: 2 }, 5).unwrap();
+        let mut batch = EnvBatch::new(s.clone(), 2);
+        let mut envs = [Env::new(s.clone()), Env::new(s.clone())];
+        let (mut obs, mut statuses) = (vec![0.0f32; 2 * od], vec![EnvStatus::default(); 2]);
+        let mut rng = Rng::new(1);
+        let cmd = |kind, task| EnvCommand { kind, task, ..Default::default() };
+        // Both start; then env 0 steps while env 1 idles for 3 steps, then both step.
+        batch
+            .apply(
+                &[cmd(command::START, tasks[0]), cmd(command::START, tasks[1])],
+                &vec![0.0; 2 * ad],
+                &mut obs,
+                &mut statuses,
+            )
+            .unwrap();
+        let mut want = vec![0.0f32; od];
+        for (i, env) in envs.iter_mut().enumerate() {
+            env.reset(tasks[i], &mut want);
+            assert_eq!(&obs[i * od..(i + 1) * od], &want[..], "{name}: start of env {i}");
+            assert_eq!((statuses[i].task_id, statuses[i].steps, statuses[i].is_active()), (tasks[i].task_id, 0, true));
+        }
+        for t in 0..6 {
+            let actions: Vec<f32> = (0..2 * ad).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+            let idle = t < 3;
+            let kinds = [command::STEP, if idle { command::IDLE } else { command::STEP }];
+            batch
+                .apply(&[cmd(kinds[0], tasks[0]), cmd(kinds[1], tasks[1])], &actions, &mut obs, &mut statuses)
+                .unwrap();
+            for (i, env) in envs.iter_mut().enumerate() {
+                let st = if kinds[i] == command::STEP {
+                    env.step(&actions[i * ad..(i + 1) * ad], &mut want)
+                } else {
+                    env.observe(&mut want);
+                    EnvStatus { flags: 0, ..env.status() }
+                };
+                assert_eq!(&obs[i * od..(i + 1) * od], &want[..], "{name}: step {t}, env {i}");
+                assert_eq!(statuses[i], st, "{name}: step {t}, env {i}");
+            }
+        }
+        assert_eq!((statuses[0].steps, statuses[1].steps), (6, 3), "{name}: the idle env did not move");
+        let short = batch.apply(&[cmd(command::IDLE, tasks[0])], &vec![0.0; 2 * ad], &mut obs, &mut statuses);
+        assert!(short.unwrap_err().to_string().contains("command buffer has 1 values"));
+    }
+}
+
 #[test]
 fn task_samplers_are_deterministic_and_prefix_stable() {
     let maze = Maze::named("large").unwrap();

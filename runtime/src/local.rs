@@ -121,3 +121,113 @@ where
         stepped = true;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use ipc_schemas::{command, status};
+
+    use super::*;
+
+    /// Envs whose episode of task k lasts k % 5 + 1 steps and succeeds when k is even; the
+    /// observation is [task id, steps, action seen].
+    fn step(commands: &[EnvCommand], actions: &[f32], obs: &mut [f32], statuses: &mut [EnvStatus]) {
+        for (i, c) in commands.iter().enumerate() {
+            let s = &mut statuses[i];
+            match c.kind {
+                command::START => {
+                    *s = EnvStatus { task_id: c.task.task_id, flags: status::ACTIVE, ..Default::default() }
+                }
+                command::STEP => {
+                    s.steps += 1;
+                    if s.steps as u64 == s.task_id % 5 + 1 {
+                        s.flags = if s.task_id.is_multiple_of(2) { status::SUCCESS } else { status::TRUNCATED };
+                    }
+                }
+                _ => s.flags &= !status::DONE,
+            }
+            obs[3 * i..3 * i + 3].copy_from_slice(&[s.task_id as f32, s.steps as f32, actions[i]]);
+        }
+    }
+
+    /// Acts with the slot's task id and counts starts and finishes per task.
+    #[derive(Default)]
+    struct Counting {
+        tasks: HashMap<usize, u64>,
+        started: HashMap<u64, usize>,
+        finished: HashMap<u64, usize>,
+    }
+
+    impl Controller for Counting {
+        fn start(&mut self, slot: usize, task: &TaskSpec) {
+            self.tasks.insert(slot, task.task_id);
+            *self.started.entry(task.task_id).or_default() += 1;
+        }
+        fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
+            assert_eq!(obs[0], self.tasks[&slot] as f32, "the row is the slot's own episode");
+            action[0] = self.tasks[&slot] as f32;
+        }
+        fn finish(&mut self, slot: usize, task: &TaskSpec, s: &EnvStatus, final_obs: &[f32]) {
+            assert_eq!((self.tasks[&slot], s.task_id), (task.task_id, task.task_id));
+            assert_eq!(final_obs[2], task.task_id as f32, "the last action was the controller's");
+            *self.finished.entry(task.task_id).or_default() += 1;
+        }
+    }
+
+    #[test]
+    fn every_task_runs_once_in_task_order_with_one_finish_each() {
+        let tasks: Vec<TaskSpec> = (0..37).map(|k| TaskSpec { task_id: 100 + k, ..Default::default() }).collect();
+        let config = LocalConfig { threads: 3, envs_per_thread: 4, obs_dim: 3, act_dim: 1 };
+        let counts = Mutex::new(Vec::new());
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        let summary = run_in_process(
+            &config,
+            &tasks,
+            |_| {
+                struct Reporting<'a>(Counting, &'a Mutex<Vec<Counting>>);
+                impl Controller for Reporting<'_> {
+                    fn start(&mut self, slot: usize, task: &TaskSpec) {
+                        self.0.start(slot, task)
+                    }
+                    fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
+                        self.0.act(slot, obs, action)
+                    }
+                    fn finish(&mut self, slot: usize, task: &TaskSpec, s: &EnvStatus, obs: &[f32]) {
+                        self.0.finish(slot, task, s, obs)
+                    }
+                }
+                impl Drop for Reporting<'_> {
+                    fn drop(&mut self) {
+                        self.1.lock().unwrap().push(std::mem::take(&mut self.0));
+                    }
+                }
+                (step, Reporting(Counting::default(), &counts))
+            },
+            |_| {
+                calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            },
+        )
+        .unwrap();
+        assert!(summary.complete);
+        let ids: Vec<u64> = summary.outcomes.iter().map(|o| o.task.task_id).collect();
+        assert_eq!(ids, (100..137).collect::<Vec<u64>>(), "results in task order");
+        for o in &summary.outcomes {
+            assert_eq!(o.status.steps as u64, o.task.task_id % 5 + 1);
+            assert_eq!(o.status.success(), o.task.task_id.is_multiple_of(2));
+        }
+        assert_eq!(summary.progress.done, 37);
+        assert_eq!(summary.progress.successes, (100..137u64).filter(|k| k.is_multiple_of(2)).count());
+        assert_eq!(summary.progress.env_steps, (100..137u64).map(|k| k % 5 + 1).sum::<u64>());
+        let counts = counts.into_inner().unwrap();
+        assert_eq!(counts.len(), 3, "one controller per thread");
+        for k in 100..137 {
+            let starts: usize = counts.iter().map(|c| c.started.get(&k).copied().unwrap_or(0)).sum();
+            let finishes: usize = counts.iter().map(|c| c.finished.get(&k).copied().unwrap_or(0)).sum();
+            assert_eq!((starts, finishes), (1, 1), "task {k}");
+        }
+        assert!(calls.load(std::sync::atomic::Ordering::Relaxed) >= 1, "progress is reported at the end");
+        assert!(run_in_process(&LocalConfig { threads: 0, ..config }, &tasks, |_| (step, Counting::default()), |_| {})
+            .is_err());
+    }
+}
