@@ -64,8 +64,11 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     for m in [
         "tokenizer,2000,codes_used",
         "planner,800,next_token_accuracy",
-        "landmark_policy,6000,value_loss",
-        "goal_policy,4000,actor_loss",
+        "landmark_policy,6000,value/loss",
+        "landmark_policy,6000,value/v_mean",
+        "goal_policy,4000,actor/loss",
+        "goal_policy,4000,actor/adv",
+        "goal_policy,4000,actor/bc_log_prob",
     ] {
         assert!(metrics.contains(m), "metrics.csv lacks {m}");
     }
@@ -98,7 +101,8 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     assert!(e["plan"]["landmarks_reached"].is_array(), "the landmarks reached, in order: {e}");
     assert!(r["diagnostics"]["plan_validity"].as_f64().unwrap() > 0.8, "{}", r["diagnostics"]);
 
-    // The same evaluation through two worker processes reaches about the same rate.
+    // The same evaluation through two worker processes gives the same episodes: both paths
+    // share the schedule, the commands and the stepping code.
     let via_workers = dir.join("workers.json");
     let (ok, _, err) = qphil(&[
         "eval",
@@ -119,11 +123,8 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     ]);
     assert!(ok, "{err}");
     let w: serde_json::Value = serde_json::from_slice(&std::fs::read(&via_workers).unwrap()).unwrap();
-    assert!(
-        (w["success_rate"].as_f64().unwrap() - rate).abs() <= 0.05,
-        "workers {} vs in process {rate}",
-        w["success_rate"]
-    );
+    assert_eq!(w["success_rate"].as_f64().unwrap(), rate, "workers vs in process");
+    assert_eq!(w["episodes"], r["episodes"], "the same episodes, plans included");
 
     // Sampled replanning draws from one stream per task, so it gives the same episodes in
     // process and through workers, task for task.
@@ -206,6 +207,24 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     assert_eq!(out.matches("kept from an earlier run").count(), 4, "{out}");
     let (ok, _, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config]);
     assert!(!ok && err.contains("already holds checkpoints"), "{err}");
+
+    // The folder records its kind.
+    let kind_file = ckpt.join("agent.json");
+    assert_eq!(std::fs::read_to_string(&kind_file).unwrap(), "{\"kind\":\"qphil\"}\n");
+    let eval_to = |out: &str| {
+        qphil(&["eval", "--checkpoint", s(&ckpt), "--env", "pointmaze-medium", "--pairs", "3", "--out", out])
+    };
+    let x = dir.join("x.json");
+    // A folder of an unknown kind is refused, naming the kinds there are; one without a kind
+    // file (written before it existed) is QPHIL's.
+    std::fs::write(&kind_file, "{\"kind\": \"nope\"}").unwrap();
+    let (ok, _, err) = eval_to(s(&x));
+    assert!(!ok && err.contains("agent kind `nope`") && err.contains("qphil"), "{err}");
+    let (ok, _, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--resume"]);
+    assert!(!ok && err.contains("holds a `nope` run"), "{err}");
+    std::fs::remove_file(&kind_file).unwrap();
+    let (ok, _, err) = eval_to(s(&x));
+    assert!(ok, "{err}");
 
     // A truncated checkpoint is refused with the file named.
     let planner = ckpt.join("planner.safetensors");
