@@ -153,6 +153,24 @@ pub struct Standardizer {
 }
 
 impl Standardizer {
+    /// A goal-conditioned network's input `[(obs_dim + goal_dim) x B]` for states
+    /// `[obs_dim x B]` and goals `[goal_dim x B]`: the standardised state, then the goal
+    /// standardised like the state's first `goal_dim` entries.
+    pub fn input(&self, obs: &[f32], goals: &[f32], goal_dim: usize, out: &mut Vec<f32>) {
+        let (od, gd) = (self.mean.len(), goal_dim);
+        let n = goals.len() / gd;
+        out.resize((od + gd) * n, 0.0);
+        for b in 0..n {
+            let col = &mut out[b * (od + gd)..(b + 1) * (od + gd)];
+            for d in 0..od {
+                col[d] = (obs[b * od + d] - self.mean[d]) / self.std[d];
+            }
+            for d in 0..gd {
+                col[od + d] = (goals[gd * b + d] - self.mean[d]) / self.std[d];
+            }
+        }
+    }
+
     /// Over the rows of a flat `[n x dims]` buffer (spread floored at 1e-3).
     pub fn fit(rows: &[f32], dims: usize) -> Standardizer {
         let n = (rows.len() / dims).max(1) as f64;
@@ -277,18 +295,7 @@ impl GoalPolicy {
     /// Network input `[(obs_dim + goal_dim) x B]`: the standardised state, then the goal
     /// standardised like the state's first entries.
     fn input(&self, obs: &[f32], goals: &[f32], out: &mut Vec<f32>) {
-        let (od, gd) = (self.obs_dim, self.goal_dim);
-        let n = goals.len() / gd;
-        out.resize((od + gd) * n, 0.0);
-        for b in 0..n {
-            let col = &mut out[b * (od + gd)..(b + 1) * (od + gd)];
-            for d in 0..od {
-                col[d] = (obs[b * od + d] - self.norm.mean[d]) / self.norm.std[d];
-            }
-            for d in 0..gd {
-                col[od + d] = (goals[gd * b + d] - self.norm.mean[d]) / self.norm.std[d];
-            }
-        }
+        self.norm.input(obs, goals, self.goal_dim, out);
     }
 
     /// The value loss L_V on `batch` (module comment): writes the members' gradients into

@@ -26,6 +26,9 @@ pub enum Offset {
     Geometric { discount: f64 },
     /// Uniformly 1 to `horizon` steps ahead.
     Within { horizon: usize },
+    /// Uniformly any later row of the trajectory (OGBench's actor goals without
+    /// `geom_sample`).
+    ToEnd,
 }
 
 /// Where goals come from: the shares of the three sources (summing to 1) and the offset of
@@ -43,6 +46,11 @@ impl GoalMix {
     /// offset, 30% random.
     pub fn value(discount: f64) -> GoalMix {
         GoalMix { p_cur: 0.2, p_traj: 0.5, p_random: 0.3, offset: Offset::Geometric { discount } }
+    }
+
+    /// Actor goals any later row of the trajectory, uniformly.
+    pub fn actor_to_end() -> GoalMix {
+        GoalMix { p_cur: 0.0, p_traj: 1.0, p_random: 0.0, offset: Offset::ToEnd }
     }
 
     /// Actor goals a uniform 1 to `horizon` steps ahead on the trajectory.
@@ -159,6 +167,7 @@ impl GoalSampler {
             let k = match mix.offset {
                 Offset::Geometric { discount } => 1 + ((1.0 - rng.next_f64()).ln() / discount.ln()).floor() as usize,
                 Offset::Within { horizon } => 1 + rng.below(horizon.max(1)),
+                Offset::ToEnd => 1 + rng.below((self.last_row(t) - t).max(1)),
             };
             (t + k).min(self.last_row(t))
         };
@@ -312,6 +321,13 @@ mod tests {
             assert!((1.0..=2.0).contains(&ahead), "x {x} goal {g} action {a}");
             assert_eq!((b.rewards[i], b.masks[i]), (-1.0, 1.0));
         }
+        // Goals anywhere later on the trajectory: every later row, none earlier.
+        let (mut seen, mut rng) = ([0usize; 12], Rng::new(4));
+        for _ in 0..4000 {
+            seen[s.goal_row(1, d.len(), &GoalMix::actor_to_end(), &mut rng)] += 1;
+        }
+        assert_eq!(seen.iter().enumerate().filter(|(_, &n)| n > 0).map(|(r, _)| r).collect::<Vec<_>>(), [2, 3, 4, 5]);
+        assert!(seen[2..6].iter().all(|&n| (850..1150).contains(&n)), "uniform: {seen:?}");
         // Subgoals: `steps` ahead, clamped to the trajectory's last row.
         assert_eq!((s.subgoal_row(0, 3), s.subgoal_row(3, 3), s.subgoal_row(6, 25)), (3, 5, 11));
         // A narrower goal keeps the first entries.

@@ -8,6 +8,7 @@
 //! `NAME::KIND` to [`KINDS`]. `qphil train NAME`, `--print-config` and
 //! `qphil eval --checkpoint DIR` then find it by the name recorded in the folder.
 
+pub mod gcbc;
 pub mod qphil;
 
 use std::path::Path;
@@ -44,7 +45,7 @@ pub struct Kind {
 }
 
 /// Every agent kind.
-pub const KINDS: &[Kind] = &[qphil::KIND];
+pub const KINDS: &[Kind] = &[qphil::KIND, gcbc::KIND];
 
 /// The kind called `name`.
 pub fn kind(name: &str) -> Result<&'static Kind, String> {

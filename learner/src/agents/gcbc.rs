@@ -1,0 +1,409 @@
+//! GCBC (`qphil train gcbc`): goal-conditioned behaviour cloning, as OGBench's `gcbc.py`
+//! does it. One actor pi(a | s, g), a Gaussian with a fixed state-independent std, fitted by
+//! maximum likelihood of the dataset's action; the goal of each transition is a later state
+//! of its own trajectory, drawn uniformly. No value function. At evaluation the action is the
+//! actor's mean clipped to [-1, 1].
+//!
+//! Goals are the first `goal_dim` entries of a state: 2 (the position) by default, which is
+//! what an evaluation task gives. (OGBench conditions on full observations; a goal wider than
+//! the position needs the rest of a goal state at evaluation, which this file does not make
+//! up, so a wider goal is refused at load.)
+//!
+//!   L = mean_b -log N(a_b; pi(s_b, g_b), actor_std^2)          ([`Gcbc::actor_loss`])
+
+use std::path::Path;
+use std::sync::Arc;
+
+use qphil_data::dataset::Dataset;
+use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
+use qphil_data::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::agents::{AgentOverrides, EpisodePlan, Kind, SlotPolicy, TrainedAgent};
+use crate::iql::Standardizer;
+use crate::nn::activation::Activation;
+use crate::nn::adam::{Adam, AdamConfig};
+use crate::nn::checkpoint::{self, CheckpointError};
+use crate::nn::loss::weighted_gaussian_nll;
+use crate::nn::mlp::{Mlp, MlpCache, MlpConfig};
+use crate::nn::Params;
+use crate::run_dir::{Metrics, Rows, RunDir, TrainObserver, TrainOptions};
+
+/// The kind's name, in `qphil train gcbc` and in the run folder's `agent.json`.
+pub const KIND_NAME: &str = "gcbc";
+
+/// GCBC in the registry of agent kinds.
+pub const KIND: Kind = Kind {
+    name: KIND_NAME,
+    about: "GCBC: goal-conditioned behaviour cloning (one actor, no value)",
+    stages: &["actor"],
+    train: |dataset, config, opts, observer| train(dataset, &GcbcConfig::parse(config)?, opts, observer).map(|_| ()),
+    print_config: |text| Ok(GcbcConfig::parse(text)?.documented()),
+    load: |dir, overrides| {
+        if *overrides != AgentOverrides::default() {
+            return Err("gcbc makes no plans: --replan, --constrain-plans and --keep-goal-policy do not apply".into());
+        }
+        Ok(Arc::new(Trained::load(dir)?))
+    },
+};
+
+/// Every setting of GCBC, each with its comment (`--print-config` prints both).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GcbcConfig {
+    /// Hidden widths of the actor MLP.
+    pub hidden: Vec<usize>,
+    /// Activation of its hidden layers: gelu or relu.
+    pub activation: Activation,
+    /// The actor's fixed standard deviation.
+    pub actor_std: f64,
+    /// Goal entries: the first `goal_dim` entries of a state (2: the position).
+    pub goal_dim: usize,
+    /// Adam's learning rate.
+    pub lr: f64,
+    /// Transitions per update.
+    pub batch: usize,
+    /// Updates.
+    pub steps: usize,
+}
+
+const DOCS: &[(&str, &str)] = &[
+    ("hidden", "hidden widths of the actor MLP"),
+    ("activation", "activation of its hidden layers: gelu or relu"),
+    ("actor_std", "the actor's fixed standard deviation"),
+    ("goal_dim", "goal entries: the first goal_dim entries of a state (2: the position)"),
+    ("lr", "Adam's learning rate"),
+    ("batch", "transitions per update"),
+    ("steps", "updates"),
+];
+
+impl Default for GcbcConfig {
+    /// QPHIL's policy size and step budget (256 x 2, batch 256, 16,000 updates), OGBench's
+    /// learning rate, activation and fixed std.
+    fn default() -> Self {
+        GcbcConfig {
+            hidden: vec![256, 256],
+            activation: Activation::Gelu,
+            actor_std: 1.0,
+            goal_dim: 2,
+            lr: 3e-4,
+            batch: 256,
+            steps: 16000,
+        }
+    }
+}
+
+impl GcbcConfig {
+    /// Reads settings (None: the defaults); missing keys keep the defaults, unknown keys and
+    /// impossible values are refused.
+    pub fn parse(text: Option<&str>) -> Result<GcbcConfig, String> {
+        let c: GcbcConfig = match text {
+            None => GcbcConfig::default(),
+            Some(t) => {
+                let mut all: toml::Table = toml::from_str(&GcbcConfig::default().to_toml()).expect("defaults parse");
+                let given: toml::Table = toml::from_str(t).map_err(|e| format!("config: {e}"))?;
+                all.extend(given);
+                GcbcConfig::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))?
+            }
+        };
+        if c.hidden.contains(&0) || c.batch == 0 || c.goal_dim == 0 || !(c.actor_std.is_finite() && c.actor_std > 0.0) {
+            return Err("config: hidden widths, batch, goal_dim and actor_std must be positive".into());
+        }
+        Ok(c)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("settings serialise")
+    }
+
+    /// Every setting with its one-line comment.
+    pub fn documented(&self) -> String {
+        let docs: Vec<(String, &str)> = DOCS.iter().map(|&(k, v)| (k.to_string(), v)).collect();
+        crate::config::annotate(&self.to_toml(), &docs).0
+    }
+}
+
+/// The GCBC actor: an MLP from the standardised (state, goal) to the action's mean.
+#[derive(Clone, Debug)]
+pub struct Gcbc {
+    pub config: GcbcConfig,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub norm: Standardizer,
+    actor: Mlp,
+    params: Params<f32>,
+}
+
+/// Training buffers of [`Gcbc::actor_loss`].
+#[derive(Default)]
+pub struct GcbcScratch {
+    x: Vec<f32>,
+    cache: MlpCache<f32>,
+    dmean: Vec<f32>,
+    dlog_std: Vec<f32>,
+    ones: Vec<f32>,
+}
+
+impl Gcbc {
+    pub fn new(config: &GcbcConfig, obs_dim: usize, act_dim: usize, norm: Standardizer, seed: u64) -> Gcbc {
+        let mut widths = vec![obs_dim + config.goal_dim];
+        widths.extend(&config.hidden);
+        widths.push(act_dim);
+        let mut params = Params::new();
+        let net = MlpConfig { widths, activation: config.activation, layer_norm: false };
+        let actor = Mlp::new(&mut params, net, &mut Rng::new(seed));
+        Gcbc { config: config.clone(), obs_dim, act_dim, norm, actor, params }
+    }
+
+    /// The behaviour-cloning loss on `batch` (module comment): writes the actor's gradients.
+    /// Metrics: `actor/loss`, `actor/bc_log_prob` (its negative), `actor/mse`, `actor/std`.
+    pub fn actor_loss(&mut self, batch: &GoalBatch, s: &mut GcbcScratch) -> (f64, Metrics) {
+        let n = batch.len();
+        self.norm.input(&batch.obs, &batch.goals, self.config.goal_dim, &mut s.x);
+        self.params.zero_grad();
+        let mean = self.actor.forward(&self.params.values, &s.x, n, &mut s.cache).to_vec();
+        let log_std = vec![self.config.actor_std.ln() as f32; self.act_dim];
+        s.ones.resize(n, 1.0);
+        s.dmean.resize(mean.len(), 0.0);
+        s.dlog_std.resize(self.act_dim, 0.0);
+        let loss =
+            weighted_gaussian_nll(&mean, &log_std, &batch.actions, &s.ones, &mut s.dmean, &mut s.dlog_std) as f64;
+        let Params { values, grads } = &mut self.params;
+        self.actor.backward(values, grads, &s.x, n, &mut s.cache, &s.dmean, None);
+        let sq: f64 = mean.iter().zip(&batch.actions).map(|(&m, &a)| ((a - m) as f64).powi(2)).sum();
+        let metrics = vec![
+            ("actor/loss", loss),
+            ("actor/bc_log_prob", -loss),
+            ("actor/mse", sq / mean.len() as f64),
+            ("actor/std", self.config.actor_std),
+        ];
+        (loss, metrics)
+    }
+
+    /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goals `[goal_dim x B]`: the
+    /// actor's mean clipped to [-1, 1].
+    pub fn act(&self, obs: &[f32], goals: &[f32], s: &mut GcbcScratch, actions: &mut [f32]) {
+        let n = goals.len() / self.config.goal_dim;
+        self.norm.input(obs, goals, self.config.goal_dim, &mut s.x);
+        let mean = self.actor.forward(&self.params.values, &s.x, n, &mut s.cache);
+        for (a, &m) in actions.iter_mut().zip(mean) {
+            *a = m.clamp(-1.0, 1.0);
+        }
+    }
+
+    /// Checkpoint: the actor's tensors, the settings, sizes and standardiser in metadata.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let meta = serde_json::json!({"kind": KIND_NAME, "gcbc": self.config, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": self.norm});
+        checkpoint::to_bytes(&self.actor.tensors(&self.params.values, "actor"), &meta)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Gcbc, CheckpointError> {
+        let (tensors, meta) = checkpoint::from_bytes(bytes)?;
+        let bad = |m: String| CheckpointError::Config(m);
+        if meta.get("kind").and_then(|k| k.as_str()) != Some(KIND_NAME) {
+            return Err(bad("not a gcbc checkpoint (metadata kind differs)".into()));
+        }
+        let config: GcbcConfig =
+            serde_json::from_value(meta["gcbc"].clone()).map_err(|e| bad(format!("settings: {e}")))?;
+        let norm: Standardizer =
+            serde_json::from_value(meta["norm"].clone()).map_err(|e| bad(format!("standardizer: {e}")))?;
+        let dim = |k: &str| meta[k].as_u64().map(|v| v as usize).ok_or_else(|| bad(format!("no {k}")));
+        let (od, ad) = (dim("obs_dim")?, dim("act_dim")?);
+        if norm.mean.len() != od || config.goal_dim == 0 || config.goal_dim > od {
+            return Err(bad(format!(
+                "standardizer of {} entries, goal width {}, {od}-d states",
+                norm.mean.len(),
+                config.goal_dim
+            )));
+        }
+        let mut g = Gcbc::new(&config, od, ad, norm, 0);
+        let map = checkpoint::expect_tensors(tensors, &g.actor.tensor_shapes("actor"))?;
+        g.actor.load_tensors(&mut g.params.values, &map, "actor");
+        Ok(g)
+    }
+}
+
+/// Trains GCBC into `opts.out` (one stage, `actor`).
+pub fn train(
+    dataset: &Dataset,
+    config: &GcbcConfig,
+    opts: &TrainOptions,
+    observer: &mut (dyn TrainObserver + Send),
+) -> Result<Gcbc, String> {
+    let stage = "actor";
+    let dir = RunDir::open(opts, KIND_NAME, &[stage], dataset, &config.to_toml())?;
+    let settings = serde_json::to_value(config).expect("settings serialise");
+    if let Some(bytes) = dir.reuse(stage, &settings, |line| observer.note(stage, line))? {
+        return Gcbc::from_bytes(&bytes).map_err(|e| format!("actor.safetensors: {e}"));
+    }
+    let sampler = GoalSampler::new(dataset, config.goal_dim).map_err(|e| format!("gcbc: {e}"))?;
+    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
+    let mut actor = Gcbc::new(config, dataset.obs_dim, dataset.act_dim, norm, opts.seed);
+    let mut optim = Adam::new(AdamConfig { lr: config.lr, ..Default::default() }, &actor.params);
+    let (mut rng, goals) = (Rng::new(opts.seed ^ 0x6763_6263), GoalMix::actor_to_end());
+    let (mut batch, mut scratch, mut rows) = (GoalBatch::default(), GcbcScratch::default(), Rows::default());
+    let every = (config.steps / 50).max(1);
+    for step in 1..=config.steps {
+        sampler.fill(dataset, config.batch, &goals, &mut rng, &mut batch);
+        let (loss, metrics) = actor.actor_loss(&batch, &mut scratch);
+        optim.step(&mut actor.params);
+        if step % every == 0 || step == config.steps {
+            observer.progress(stage, step, config.steps, &format!("actor loss {loss:.3}"));
+            rows.extend(step, &metrics);
+        }
+    }
+    dir.save(stage, &settings, &actor.to_bytes())?;
+    dir.metrics()?.write(stage, &rows)?;
+    Ok(actor)
+}
+
+/// A trained GCBC actor for evaluation.
+pub struct Trained {
+    actor: Gcbc,
+    dir: String,
+}
+
+impl Trained {
+    pub fn load(dir: &Path) -> Result<Trained, String> {
+        let path = dir.join("actor.safetensors");
+        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let actor = Gcbc::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+        if actor.config.goal_dim != 2 {
+            return Err(format!(
+                "{}: goals of {} entries; evaluation tasks give a position (2)",
+                dir.display(),
+                actor.config.goal_dim
+            ));
+        }
+        Ok(Trained { actor, dir: dir.display().to_string() })
+    }
+}
+
+impl TrainedAgent for Trained {
+    fn obs_dim(&self) -> usize {
+        self.actor.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.actor.act_dim
+    }
+    fn describe(&self) -> String {
+        format!("gcbc {}", self.dir)
+    }
+    fn policy(self: Arc<Self>, slots: usize, _seed: u64) -> Box<dyn SlotPolicy> {
+        Box::new(Slots { agent: self, goals: vec![0.0; 2 * slots], scratch: GcbcScratch::default() })
+    }
+}
+
+/// GCBC driving env slots: each slot's goal position, one forward pass per batch.
+struct Slots {
+    agent: Arc<Trained>,
+    goals: Vec<f32>,
+    scratch: GcbcScratch,
+}
+
+impl SlotPolicy for Slots {
+    fn start(&mut self, slot: usize, _task_id: u64, goal: [f64; 2]) {
+        self.goals[2 * slot..2 * slot + 2].copy_from_slice(&[goal[0] as f32, goal[1] as f32]);
+    }
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        // Every row goes through the one forward pass (each column's output depends on that
+        // column alone); the rows not running are ignored by the caller.
+        let goals = &self.goals[2 * first..2 * (first + running.len())];
+        self.agent.actor.act(obs, goals, &mut self.scratch, actions);
+    }
+    fn finish(&mut self, _slot: usize, _final_position: [f32; 2]) -> Option<EpisodePlan> {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One episode on a line, x = 0..=9, always stepping right (+1).
+    fn line() -> Dataset {
+        let mut terminals = vec![0.0; 10];
+        terminals[9] = 1.0;
+        Dataset {
+            obs_dim: 2,
+            act_dim: 1,
+            observations: (0..10).flat_map(|x| [x as f32, 0.0]).collect(),
+            actions: vec![0.6; 10],
+            terminals,
+            goals: vec![0.0; 20],
+            qpos: None,
+            qvel: None,
+            metadata: serde_json::json!({}),
+        }
+    }
+
+    #[test]
+    fn the_loss_is_the_gaussian_likelihood_and_training_fits_the_actions() {
+        let config =
+            GcbcConfig { hidden: vec![16], actor_std: 0.5, lr: 3e-3, batch: 32, steps: 300, ..Default::default() };
+        let d = line();
+        let norm = Standardizer::fit(&d.observations, 2);
+        let mut g = Gcbc::new(&config, 2, 1, norm, 1);
+        let b = GoalBatch {
+            obs: vec![0.0, 0.0, 3.0, 0.0],
+            next_obs: vec![1.0, 0.0, 4.0, 0.0],
+            goals: vec![5.0, 0.0, 9.0, 0.0],
+            actions: vec![0.6, -0.2],
+            rewards: vec![-1.0; 2],
+            masks: vec![1.0; 2],
+        };
+        let mut s = GcbcScratch::default();
+        let (loss, m) = g.actor_loss(&b, &mut s);
+        let mut mean = vec![0.0; 2];
+        g.act(&b.obs, &b.goals, &mut GcbcScratch::default(), &mut mean);
+        let want: f64 = (0..2)
+            .map(|i| {
+                let z = (b.actions[i] - mean[i]) as f64;
+                0.5 * z * z / 0.25 + 0.5f64.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln()
+            })
+            .sum::<f64>()
+            / 2.0;
+        assert!((loss - want).abs() < 1e-5, "{loss} vs {want}");
+        assert_eq!(
+            m.iter().map(|(n, _)| *n).collect::<Vec<_>>(),
+            ["actor/loss", "actor/bc_log_prob", "actor/mse", "actor/std"]
+        );
+        // Trained on the line, it steps right (0.6) from everywhere toward any later goal.
+        let dir = std::env::temp_dir().join(format!("qphil-gcbc-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        struct Quiet;
+        impl TrainObserver for Quiet {
+            fn progress(&mut self, _: &str, _: usize, _: usize, _: &str) {}
+            fn note(&mut self, _: &str, _: &str) {}
+        }
+        let opts = TrainOptions { out: dir.clone(), seed: 2, resume: false, only: None };
+        let g = train(&d, &config, &opts, &mut Quiet).unwrap();
+        let mut a = vec![0.0; 3];
+        g.act(&[1.0, 0.0, 4.0, 0.0, 7.0, 0.0], &[8.0, 0.0, 9.0, 0.0, 9.0, 0.0], &mut GcbcScratch::default(), &mut a);
+        assert!(a.iter().all(|&v| (v - 0.6).abs() < 0.1), "{a:?}");
+        // Its folder loads back as the same actor, by the kind it records.
+        let t = crate::agents::load(&dir, &AgentOverrides::default()).unwrap();
+        assert_eq!((t.obs_dim(), t.act_dim()), (2, 1));
+        let mut p = t.policy(1, 0);
+        p.start(0, 0, [9.0, 0.0]);
+        let mut b = [0.0f32];
+        p.act_batch(0, &[true], &[1.0, 0.0], &mut b);
+        let mut want = [0.0f32];
+        g.act(&[1.0, 0.0], &[9.0, 0.0], &mut GcbcScratch::default(), &mut want);
+        assert_eq!(b, want);
+        let bytes = std::fs::read(dir.join("actor.safetensors")).unwrap();
+        assert!(Gcbc::from_bytes(&bytes[..bytes.len() - 10]).is_err(), "a truncated checkpoint is refused");
+        let planning = AgentOverrides { constrain_plans: true, ..Default::default() };
+        assert!(crate::agents::load(&dir, &planning).err().unwrap().contains("no plans"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn settings_print_with_comments_and_bad_ones_are_refused() {
+        let text = GcbcConfig::parse(Some("steps = 5\n")).unwrap().documented();
+        assert!(text.contains("# updates\nsteps = 5\n"), "{text}");
+        assert_eq!(GcbcConfig::parse(Some(&text)).unwrap().steps, 5);
+        assert!(GcbcConfig::parse(Some("stepz = 5\n")).unwrap_err().contains("stepz"));
+        assert!(GcbcConfig::parse(Some("actor_std = 0.0\n")).is_err());
+    }
+}

@@ -1,0 +1,62 @@
+//! GCBC, the second agent kind, end to end through the `qphil` binary: train on a small
+//! point-maze dataset, record the kind, evaluate in process and through two worker processes
+//! with the same episodes, refuse QPHIL-only flags.
+
+use std::path::Path;
+use std::process::Command;
+
+fn qphil(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_qphil")).args(args).output().expect("run qphil");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn gcbc_trains_and_evaluates_through_both_paths() {
+    let dir = std::env::temp_dir().join(format!("qphil-gcbc-e2e-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("pm.npz");
+    let collect = ["collect", "pointmaze-medium", "--style", "diverse", "--episodes", "100", "--seed", "0"];
+    let (ok, _, err) = qphil(&[&collect[..], &["--out", s(&data)]].concat());
+    assert!(ok, "{err}");
+    let config = dir.join("gcbc.toml");
+    std::fs::write(&config, "steps = 600\n").unwrap();
+    let run = dir.join("run");
+    let (ok, out, err) = qphil(&["train", "gcbc", "--dataset", s(&data), "--out", s(&run), "--config", s(&config)]);
+    assert!(ok, "{out}{err}");
+    assert_eq!(std::fs::read_to_string(run.join("agent.json")).unwrap(), "{\"kind\":\"gcbc\"}\n");
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert!(metrics.contains("actor,600,actor/loss") && metrics.contains("actor/mse"), "{metrics}");
+    let (ok, out, _) =
+        qphil(&["train", "gcbc", "--dataset", s(&data), "--out", s(&run), "--config", s(&config), "--resume"]);
+    assert!(ok && out.contains("actor: kept from an earlier run"), "{out}");
+    let (ok, out, _) = qphil(&["train", "gcbc", "--dataset", "x", "--out", "y", "--print-config"]);
+    assert!(ok && out.contains("# the actor's fixed standard deviation\nactor_std = 1.0"), "{out}");
+
+    let eval = |extra: &[&str], out: &Path| {
+        let base = ["eval", "--checkpoint", s(&run), "--env", "pointmaze-medium", "--pairs", "60", "--seed", "3"];
+        qphil(&[&base[..], extra, &["--out", s(out)]].concat())
+    };
+    let (a, b) = (dir.join("in-process.json"), dir.join("workers.json"));
+    let (ok, _, err) = eval(&[], &a);
+    assert!(ok, "{err}");
+    let (ok, _, err) = eval(&["--workers", "2", "--envs-per-worker", "4"], &b);
+    assert!(ok, "{err}");
+    let read = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };
+    let (ra, rb) = (read(&a), read(&b));
+    assert_eq!(ra["episodes"], rb["episodes"], "the same episodes on both paths");
+    assert!(ra["policy"].as_str().unwrap().starts_with("gcbc "), "{}", ra["policy"]);
+    assert_eq!(ra["episodes"].as_array().unwrap().len(), 60);
+    assert!(ra.get("diagnostics").is_none(), "no plans, no plan diagnostics");
+    let (ok, _, err) = eval(&["--replan", "1"], &a);
+    assert!(!ok && err.contains("gcbc makes no plans"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
