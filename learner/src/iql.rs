@@ -89,6 +89,9 @@ fn activation_is_default(v: &Activation) -> bool {
 }
 
 impl Default for IqlConfig {
+    /// The component's own defaults: what a checkpoint's settings lacking a newer knob are
+    /// read with, and the base of tests. An agent's run defaults are in its file
+    /// (`agents/*.rs`: QPHIL's in `QphilConfig::default`).
     fn default() -> Self {
         IqlConfig {
             hidden: vec![256, 256],

@@ -45,6 +45,9 @@ fn clip_norm_is_default(v: &f64) -> bool {
 }
 
 impl Default for PlannerConfig {
+    /// The component's own defaults: what a checkpoint's settings lacking a newer knob are
+    /// read with, and the base of tests. An agent's run defaults are in its file
+    /// (`agents/*.rs`: QPHIL's in `QphilConfig::default`).
     fn default() -> Self {
         PlannerConfig {
             layers: 2,

@@ -119,6 +119,9 @@ fn sample_tries_is_default(v: &usize) -> bool {
 }
 
 impl Default for VqConfig {
+    /// The component's own defaults: what a checkpoint's settings lacking a newer knob are
+    /// read with, and the base of tests. An agent's run defaults are in its file
+    /// (`agents/*.rs`: QPHIL's in `QphilConfig::default`).
     fn default() -> Self {
         VqConfig {
             codes: 48,
