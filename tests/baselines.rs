@@ -1,6 +1,6 @@
-//! GCBC, the second agent kind, end to end through the `qphil` binary: train on a small
-//! point-maze dataset, record the kind, evaluate in process and through two worker processes
-//! with the same episodes, refuse QPHIL-only flags.
+//! The baseline agent kinds (GCBC, GCIVL) end to end through the `qphil` binary: train each
+//! on a small point-maze dataset, record the kind, keep it on `--resume`, evaluate in process
+//! and through two worker processes with the same episodes, refuse QPHIL-only flags.
 
 use std::path::Path;
 use std::process::Command;
@@ -18,28 +18,29 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-#[test]
-fn gcbc_trains_and_evaluates_through_both_paths() {
-    let dir = std::env::temp_dir().join(format!("qphil-gcbc-e2e-{}", std::process::id()));
+/// Trains `kind` with `config` (TOML) on a small dataset and checks the run and its
+/// evaluation; `metric` must appear in `metrics.csv`.
+fn train_and_evaluate(kind: &str, config: &str, metric: &str) {
+    let dir = std::env::temp_dir().join(format!("qphil-{kind}-e2e-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("pm.npz");
     let collect = ["collect", "pointmaze-medium", "--style", "diverse", "--episodes", "100", "--seed", "0"];
     let (ok, _, err) = qphil(&[&collect[..], &["--out", s(&data)]].concat());
     assert!(ok, "{err}");
-    let config = dir.join("gcbc.toml");
-    std::fs::write(&config, "steps = 600\n").unwrap();
+    let cfg = dir.join("config.toml");
+    std::fs::write(&cfg, config).unwrap();
     let run = dir.join("run");
-    let (ok, out, err) = qphil(&["train", "gcbc", "--dataset", s(&data), "--out", s(&run), "--config", s(&config)]);
+    let train = ["train", kind, "--dataset", s(&data), "--out", s(&run), "--config", s(&cfg)];
+    let (ok, out, err) = qphil(&train);
     assert!(ok, "{out}{err}");
-    assert_eq!(std::fs::read_to_string(run.join("agent.json")).unwrap(), "{\"kind\":\"gcbc\"}\n");
+    assert_eq!(std::fs::read_to_string(run.join("agent.json")).unwrap(), format!("{{\"kind\":\"{kind}\"}}\n"));
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
-    assert!(metrics.contains("actor,600,actor/loss") && metrics.contains("actor/mse"), "{metrics}");
-    let (ok, out, _) =
-        qphil(&["train", "gcbc", "--dataset", s(&data), "--out", s(&run), "--config", s(&config), "--resume"]);
-    assert!(ok && out.contains("actor: kept from an earlier run"), "{out}");
-    let (ok, out, _) = qphil(&["train", "gcbc", "--dataset", "x", "--out", "y", "--print-config"]);
-    assert!(ok && out.contains("# the actor's fixed standard deviation\nactor_std = 1.0"), "{out}");
+    assert!(metrics.contains(metric), "{metrics}");
+    let (ok, out, _) = qphil(&[&train[..], &["--resume"]].concat());
+    assert!(ok && out.contains("kept from an earlier run"), "{out}");
+    let (ok, out, _) = qphil(&["train", kind, "--dataset", "x", "--out", "y", "--print-config"]);
+    assert!(ok && out.contains("# ") && out.contains("actor_std = 1.0"), "{out}");
 
     let eval = |extra: &[&str], out: &Path| {
         let base = ["eval", "--checkpoint", s(&run), "--env", "pointmaze-medium", "--pairs", "60", "--seed", "3"];
@@ -53,10 +54,20 @@ fn gcbc_trains_and_evaluates_through_both_paths() {
     let read = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };
     let (ra, rb) = (read(&a), read(&b));
     assert_eq!(ra["episodes"], rb["episodes"], "the same episodes on both paths");
-    assert!(ra["policy"].as_str().unwrap().starts_with("gcbc "), "{}", ra["policy"]);
+    assert!(ra["policy"].as_str().unwrap().starts_with(&format!("{kind} ")), "{}", ra["policy"]);
     assert_eq!(ra["episodes"].as_array().unwrap().len(), 60);
     assert!(ra.get("diagnostics").is_none(), "no plans, no plan diagnostics");
     let (ok, _, err) = eval(&["--replan", "1"], &a);
-    assert!(!ok && err.contains("gcbc makes no plans"), "{err}");
+    assert!(!ok && err.contains(&format!("{kind} makes no plans")), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn gcbc_trains_and_evaluates_through_both_paths() {
+    train_and_evaluate("gcbc", "steps = 600\n", "actor,600,actor/loss");
+}
+
+#[test]
+fn gcivl_trains_and_evaluates_through_both_paths() {
+    train_and_evaluate("gcivl", "[iql]\nsteps = 400\nhidden = [64, 64]\n", "policy,400,value/loss");
 }

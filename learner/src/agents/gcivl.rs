@@ -1,0 +1,251 @@
+//! GCIVL (`qphil train gcivl`): goal-conditioned implicit V-learning, as OGBench's
+//! `gcivl.py` does it. An action-free value V(s, g), an ensemble with a Polyak target, fitted
+//! by expectile regression on the target's advantage (the IQL value loss of `iql.rs`); an
+//! actor by advantage-weighted regression with A = V(s', g) - V(s, g). Value goals: the state
+//! itself, its trajectory at a geometric offset, or anywhere (20 / 50 / 30%); actor goals: a
+//! uniformly drawn later state of the trajectory. Goals are positions (the first two entries
+//! of a state), what an evaluation task gives.
+//!
+//! OGBench's settings for AntMaze: expectile 0.9, AWR temperature (alpha) 10, discount 0.99,
+//! Polyak 0.005, fixed std 1. The network shape and step budget are QPHIL's policies'.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use qphil_data::dataset::Dataset;
+use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
+use qphil_data::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::agents::{AgentOverrides, EpisodePlan, Kind, SlotPolicy, TrainedAgent};
+use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
+use crate::nn::activation::Activation;
+use crate::nn::mlp::MlpCache;
+use crate::run_dir::{Rows, RunDir, TrainObserver, TrainOptions};
+
+/// The kind's name, in `qphil train gcivl` and in the run folder's `agent.json`.
+pub const KIND_NAME: &str = "gcivl";
+
+/// GCIVL in the registry of agent kinds.
+pub const KIND: Kind = Kind {
+    name: KIND_NAME,
+    about: "GCIVL: goal-conditioned implicit V-learning (value ensemble, AWR actor)",
+    stages: &["policy"],
+    train: |dataset, config, opts, observer| train(dataset, &GcivlConfig::parse(config)?, opts, observer).map(|_| ()),
+    print_config: |text| Ok(GcivlConfig::parse(text)?.documented()),
+    load: |dir, overrides| {
+        if *overrides != AgentOverrides::default() {
+            return Err("gcivl makes no plans: --replan, --constrain-plans and --keep-goal-policy do not apply".into());
+        }
+        Ok(Arc::new(Trained::load(dir)?))
+    },
+};
+
+/// Every setting of GCIVL (`--print-config` prints each with its comment).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GcivlConfig {
+    /// The value and the actor ([`IqlConfig::DOCS`]).
+    pub iql: IqlConfig,
+    /// Share of value goals that are the state itself.
+    pub value_p_cur: f64,
+    /// Share of value goals later on the same trajectory, at a geometric offset.
+    pub value_p_traj: f64,
+    /// Share of value goals drawn from anywhere in the dataset.
+    pub value_p_random: f64,
+}
+
+const DOCS: &[(&str, &str)] = &[
+    ("value_p_cur", "share of value goals that are the state itself"),
+    ("value_p_traj", "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)"),
+    ("value_p_random", "share of value goals drawn from anywhere in the dataset"),
+];
+
+impl Default for GcivlConfig {
+    /// OGBench's GCIVL for AntMaze at QPHIL's policy size and step budget (256 x 2, batch
+    /// 256, 16,000 updates); OGBench's learning rate 3e-4.
+    fn default() -> Self {
+        GcivlConfig {
+            iql: IqlConfig {
+                hidden: vec![256, 256],
+                discount: 0.99,
+                expectile: 0.9,
+                beta: 10.0,
+                polyak: 0.005,
+                lr: 3e-4,
+                batch: 256,
+                steps: 16000,
+                ensemble: 2,
+                awr_clip: 100.0,
+                actor_std: 1.0,
+                learn_actor_std: false,
+                value_activation: Activation::Gelu,
+                actor_activation: Activation::Gelu,
+            },
+            value_p_cur: 0.2,
+            value_p_traj: 0.5,
+            value_p_random: 0.3,
+        }
+    }
+}
+
+impl GcivlConfig {
+    /// Reads settings (None: the defaults); missing keys keep the defaults, unknown keys and
+    /// impossible values are refused.
+    pub fn parse(text: Option<&str>) -> Result<GcivlConfig, String> {
+        let c = match text {
+            None => GcivlConfig::default(),
+            Some(t) => {
+                let defaults = crate::config::with_every_key(|| GcivlConfig::default().to_toml());
+                let mut all: toml::Table = toml::from_str(&defaults).expect("defaults parse");
+                let given: toml::Table = toml::from_str(t).map_err(|e| format!("config: {e}"))?;
+                for (k, v) in given {
+                    match (all.get_mut(&k), v) {
+                        (Some(toml::Value::Table(a)), toml::Value::Table(g)) => a.extend(g),
+                        (_, v) => {
+                            all.insert(k, v);
+                        }
+                    }
+                }
+                GcivlConfig::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))?
+            }
+        };
+        c.iql.check().map_err(|e| format!("config: iql: {e}"))?;
+        c.value_goals().check().map_err(|e| format!("config: {e}"))?;
+        Ok(c)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("settings serialise")
+    }
+
+    /// Every setting, defaults included, with its one-line comment.
+    pub fn documented(&self) -> String {
+        let mut docs: Vec<(String, &str)> = DOCS.iter().map(|&(k, v)| (k.to_string(), v)).collect();
+        docs.extend(IqlConfig::DOCS.iter().map(|&(k, v)| (format!("iql.{k}"), v)));
+        crate::config::annotate(&crate::config::with_every_key(|| self.to_toml()), &docs).0
+    }
+
+    fn value_goals(&self) -> GoalMix {
+        GoalMix {
+            p_cur: self.value_p_cur,
+            p_traj: self.value_p_traj,
+            p_random: self.value_p_random,
+            offset: Offset::Geometric { discount: self.iql.discount },
+        }
+    }
+}
+
+/// The checkpoint's name (the policy's tensors are `policy.value.*`, `policy.actor.*`).
+const STAGE: &str = "policy";
+
+/// Trains GCIVL into `opts.out` (one stage, `policy`).
+pub fn train(
+    dataset: &Dataset,
+    config: &GcivlConfig,
+    opts: &TrainOptions,
+    observer: &mut (dyn TrainObserver + Send),
+) -> Result<GoalPolicy, String> {
+    let dir = RunDir::open(opts, KIND_NAME, &[STAGE], dataset, &config.to_toml())?;
+    let settings = serde_json::to_value(config).expect("settings serialise");
+    if let Some(bytes) = dir.reuse(STAGE, &settings, |line| observer.note(STAGE, line))? {
+        return GoalPolicy::from_bytes(&bytes, STAGE).map_err(|e| format!("{STAGE}.safetensors: {e}"));
+    }
+    let sampler = GoalSampler::new(dataset, 2).map_err(|e| format!("gcivl: {e}"))?;
+    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
+    let c = &config.iql;
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm, opts.seed);
+    let mut trainer = p.trainer();
+    let (value_goals, actor_goals) = (config.value_goals(), GoalMix::actor_to_end());
+    let mut rng = Rng::new(opts.seed ^ 0x6763_6976_6c00);
+    let (mut vb, mut ab, mut rows) = (GoalBatch::default(), GoalBatch::default(), Rows::default());
+    let every = (c.steps / 50).max(1);
+    for step in 1..=c.steps {
+        sampler.fill(dataset, c.batch, &value_goals, &mut rng, &mut vb);
+        sampler.fill(dataset, c.batch, &actor_goals, &mut rng, &mut ab);
+        let metrics = p.update(&vb, &ab, &mut trainer);
+        if step % every == 0 || step == c.steps {
+            let get = |name: &str| metrics.iter().find(|(n, _)| *n == name).map_or(f64::NAN, |m| m.1);
+            let status = format!(
+                "value loss {:.4}  actor loss {:.3}  V {:.1}",
+                get("value/loss"),
+                get("actor/loss"),
+                get("value/v_mean")
+            );
+            observer.progress(STAGE, step, c.steps, &status);
+            rows.extend(step, &metrics);
+        }
+    }
+    dir.save(STAGE, &settings, &p.to_bytes(STAGE))?;
+    dir.metrics()?.write(STAGE, &rows)?;
+    Ok(p)
+}
+
+/// A trained GCIVL policy for evaluation.
+pub struct Trained {
+    policy: GoalPolicy,
+    dir: String,
+}
+
+impl Trained {
+    pub fn load(dir: &Path) -> Result<Trained, String> {
+        let path = dir.join(format!("{STAGE}.safetensors"));
+        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let policy = GoalPolicy::from_bytes(&bytes, STAGE).map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(Trained { policy, dir: dir.display().to_string() })
+    }
+}
+
+impl TrainedAgent for Trained {
+    fn obs_dim(&self) -> usize {
+        self.policy.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.policy.act_dim
+    }
+    fn describe(&self) -> String {
+        format!("gcivl {}", self.dir)
+    }
+    fn policy(self: Arc<Self>, slots: usize, _seed: u64) -> Box<dyn SlotPolicy> {
+        Box::new(Slots { agent: self, goals: vec![0.0; 2 * slots], input: Vec::new(), cache: MlpCache::default() })
+    }
+}
+
+/// GCIVL driving env slots: each slot's goal position, one actor pass per batch.
+struct Slots {
+    agent: Arc<Trained>,
+    goals: Vec<f32>,
+    input: Vec<f32>,
+    cache: MlpCache<f32>,
+}
+
+impl SlotPolicy for Slots {
+    fn start(&mut self, slot: usize, _task_id: u64, goal: [f64; 2]) {
+        self.goals[2 * slot..2 * slot + 2].copy_from_slice(&[goal[0] as f32, goal[1] as f32]);
+    }
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        // One pass over every row (each column's output depends on that column alone).
+        let goals = &self.goals[2 * first..2 * (first + running.len())];
+        self.agent.policy.act(obs, goals, &mut self.input, &mut self.cache, actions);
+    }
+    fn finish(&mut self, _slot: usize, _final_position: [f32; 2]) -> Option<EpisodePlan> {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_print_with_comments_and_read_back() {
+        let c = GcivlConfig::parse(Some("[iql]\nsteps = 5\n")).unwrap();
+        assert_eq!((c.iql.steps, c.iql.expectile, c.iql.beta), (5, 0.9, 10.0), "missing keys keep GCIVL's defaults");
+        let text = c.documented();
+        assert!(text.contains("# AWR inverse temperature: weight exp(beta adv)\nbeta = 10.0\n"), "{text}");
+        assert!(text.contains("# share of value goals drawn from anywhere in the dataset\nvalue_p_random = 0.3\n"));
+        assert_eq!(GcivlConfig::parse(Some(&text)).unwrap(), c);
+        assert!(GcivlConfig::parse(Some("value_p_cur = 0.9\n")).unwrap_err().contains("sum to 1"));
+        assert!(GcivlConfig::parse(Some("[iql]\nbetta = 1.0\n")).unwrap_err().contains("betta"));
+    }
+}
