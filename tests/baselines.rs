@@ -1,4 +1,4 @@
-//! The baseline agent kinds (GCBC, GCIVL) end to end through the `qphil` binary: train each
+//! The baseline agent kinds (GCBC, GCIVL, GCIQL) end to end through the `qphil` binary: train each
 //! on a small point-maze dataset, record the kind, keep it on `--resume`, evaluate in process
 //! and through two worker processes with the same episodes, refuse QPHIL-only flags.
 
@@ -70,4 +70,9 @@ fn gcbc_trains_and_evaluates_through_both_paths() {
 #[test]
 fn gcivl_trains_and_evaluates_through_both_paths() {
     train_and_evaluate("gcivl", "[iql]\nsteps = 400\nhidden = [64, 64]\n", "policy,400,value/loss");
+}
+
+#[test]
+fn gciql_trains_and_evaluates_through_both_paths() {
+    train_and_evaluate("gciql", "steps = 300\nhidden = [64, 64]\n", "policy,300,critic/loss");
 }

@@ -14,7 +14,8 @@ use qphil_data::dataset::Dataset;
 #[derive(Args)]
 pub struct TrainArgs {
     /// The agent kind: qphil (tokenizer, planner, landmark policy, goal policy, in order),
-    /// gcbc (goal-conditioned behaviour cloning) or gcivl (implicit V-learning, AWR actor).
+    /// gcbc (goal-conditioned behaviour cloning), gcivl (implicit V-learning, AWR actor) or
+    /// gciql (implicit Q-learning, DDPG+BC actor).
     kind: String,
     /// The offline dataset (.npz, OGBench's keys; `qphil collect` writes one).
     #[arg(long)]

@@ -9,6 +9,7 @@
 //! `qphil eval --checkpoint DIR` then find it by the name recorded in the folder.
 
 pub mod gcbc;
+pub mod gciql;
 pub mod gcivl;
 pub mod qphil;
 
@@ -46,7 +47,7 @@ pub struct Kind {
 }
 
 /// Every agent kind.
-pub const KINDS: &[Kind] = &[qphil::KIND, gcbc::KIND, gcivl::KIND];
+pub const KINDS: &[Kind] = &[qphil::KIND, gcbc::KIND, gcivl::KIND, gciql::KIND];
 
 /// The kind called `name`.
 pub fn kind(name: &str) -> Result<&'static Kind, String> {
