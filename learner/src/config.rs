@@ -27,6 +27,32 @@ pub fn with_every_key<R>(f: impl FnOnce() -> R) -> R {
     out
 }
 
+/// Reads a settings file's `text` over `defaults` (a full settings struct): each key given
+/// replaces the default's, section by section; missing keys keep the defaults; unknown keys
+/// and wrong types are refused with the section named.
+pub fn read_over_defaults<T: serde::Serialize + serde::de::DeserializeOwned>(
+    defaults: &T,
+    text: &str,
+) -> Result<T, String> {
+    let full = with_every_key(|| toml::to_string(defaults).expect("settings serialise"));
+    let mut all: toml::Table = toml::from_str(&full).expect("serialised settings parse");
+    let given: toml::Table = toml::from_str(text).map_err(|e| format!("config: {e}"))?;
+    merge(&mut all, given);
+    T::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))
+}
+
+/// Puts every key of `over` into `base`, section by section.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 /// `toml` (as `toml::to_string` writes it: `[section.sub]` headers, then `key = value`
 /// lines) with `# comment` lines above each key whose dotted path (`section.sub.key`) `docs`
 /// describes. Returns the text and the keys `docs` does not describe.

@@ -19,7 +19,7 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{AgentOverrides, EpisodePlan, Kind, SlotPolicy, TrainedAgent};
+use crate::agents::{no_plans, read_checkpoint, GoalActor, Kind, PositionAgent};
 use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
@@ -40,10 +40,8 @@ pub const KIND: Kind = Kind {
     train: |dataset, config, opts, observer| train(dataset, &GcbcConfig::parse(config)?, opts, observer).map(|_| ()),
     print_config: |text| Ok(GcbcConfig::parse(text)?.documented()),
     load: |dir, overrides| {
-        if *overrides != AgentOverrides::default() {
-            return Err("gcbc makes no plans: --replan, --constrain-plans and --keep-goal-policy do not apply".into());
-        }
-        Ok(Arc::new(Trained::load(dir)?))
+        no_plans(KIND_NAME, overrides)?;
+        Ok(Arc::new(PositionAgent { actor: load(dir)?, kind: KIND_NAME, dir: dir.display().to_string() }))
     },
 };
 
@@ -99,12 +97,7 @@ impl GcbcConfig {
     pub fn parse(text: Option<&str>) -> Result<GcbcConfig, String> {
         let c: GcbcConfig = match text {
             None => GcbcConfig::default(),
-            Some(t) => {
-                let mut all: toml::Table = toml::from_str(&GcbcConfig::default().to_toml()).expect("defaults parse");
-                let given: toml::Table = toml::from_str(t).map_err(|e| format!("config: {e}"))?;
-                all.extend(given);
-                GcbcConfig::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))?
-            }
+            Some(t) => crate::config::read_over_defaults(&GcbcConfig::default(), t)?,
         };
         if c.hidden.contains(&0) || c.batch == 0 || c.goal_dim == 0 || !(c.actor_std.is_finite() && c.actor_std > 0.0) {
             return Err("config: hidden widths, batch, goal_dim and actor_std must be positive".into());
@@ -182,10 +175,17 @@ impl Gcbc {
 
     /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goals `[goal_dim x B]`: the
     /// actor's mean clipped to [-1, 1].
-    pub fn act(&self, obs: &[f32], goals: &[f32], s: &mut GcbcScratch, actions: &mut [f32]) {
+    pub fn act(
+        &self,
+        obs: &[f32],
+        goals: &[f32],
+        input: &mut Vec<f32>,
+        cache: &mut MlpCache<f32>,
+        actions: &mut [f32],
+    ) {
         let n = goals.len() / self.config.goal_dim;
-        self.norm.input(obs, goals, self.config.goal_dim, &mut s.x);
-        let mean = self.actor.forward(&self.params.values, &s.x, n, &mut s.cache);
+        self.norm.input(obs, goals, self.config.goal_dim, input);
+        let mean = self.actor.forward(&self.params.values, input, n, cache);
         for (a, &m) in actions.iter_mut().zip(mean) {
             *a = m.clamp(-1.0, 1.0);
         }
@@ -257,68 +257,36 @@ pub fn train(
     Ok(actor)
 }
 
-/// A trained GCBC actor for evaluation.
-pub struct Trained {
-    actor: Gcbc,
-    dir: String,
-}
-
-impl Trained {
-    pub fn load(dir: &Path) -> Result<Trained, String> {
-        let path = dir.join("actor.safetensors");
-        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let actor = Gcbc::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
-        if actor.config.goal_dim != 2 {
-            return Err(format!(
-                "{}: goals of {} entries; evaluation tasks give a position (2)",
-                dir.display(),
-                actor.config.goal_dim
-            ));
-        }
-        Ok(Trained { actor, dir: dir.display().to_string() })
+/// The trained actor in `dir`. Evaluation tasks give goal positions, so an actor trained on
+/// wider goals is refused.
+fn load(dir: &Path) -> Result<Gcbc, String> {
+    let actor = read_checkpoint(dir, "actor", Gcbc::from_bytes)?;
+    if actor.config.goal_dim != 2 {
+        return Err(format!(
+            "{}: goals of {} entries; evaluation tasks give a position (2)",
+            dir.display(),
+            actor.config.goal_dim
+        ));
     }
+    Ok(actor)
 }
 
-impl TrainedAgent for Trained {
+impl GoalActor for Gcbc {
     fn obs_dim(&self) -> usize {
-        self.actor.obs_dim
+        self.obs_dim
     }
     fn act_dim(&self) -> usize {
-        self.actor.act_dim
+        self.act_dim
     }
-    fn describe(&self) -> String {
-        format!("gcbc {}", self.dir)
-    }
-    fn policy(self: Arc<Self>, slots: usize, _seed: u64) -> Box<dyn SlotPolicy> {
-        Box::new(Slots { agent: self, goals: vec![0.0; 2 * slots], scratch: GcbcScratch::default() })
-    }
-}
-
-/// GCBC driving env slots: each slot's goal position, one forward pass per batch.
-struct Slots {
-    agent: Arc<Trained>,
-    goals: Vec<f32>,
-    scratch: GcbcScratch,
-}
-
-impl SlotPolicy for Slots {
-    fn start(&mut self, slot: usize, _task_id: u64, goal: [f64; 2]) {
-        self.goals[2 * slot..2 * slot + 2].copy_from_slice(&[goal[0] as f32, goal[1] as f32]);
-    }
-    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
-        // Every row goes through the one forward pass (each column's output depends on that
-        // column alone); the rows not running are ignored by the caller.
-        let goals = &self.goals[2 * first..2 * (first + running.len())];
-        self.agent.actor.act(obs, goals, &mut self.scratch, actions);
-    }
-    fn finish(&mut self, _slot: usize, _final_position: [f32; 2]) -> Option<EpisodePlan> {
-        None
+    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]) {
+        Gcbc::act(self, obs, goals, input, cache, actions)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agents::AgentOverrides;
 
     /// One episode on a line, x = 0..=9, always stepping right (+1).
     fn line() -> Dataset {
@@ -355,7 +323,7 @@ mod tests {
         let mut s = GcbcScratch::default();
         let (loss, m) = g.actor_loss(&b, &mut s);
         let mut mean = vec![0.0; 2];
-        g.act(&b.obs, &b.goals, &mut GcbcScratch::default(), &mut mean);
+        g.act(&b.obs, &b.goals, &mut Vec::new(), &mut MlpCache::default(), &mut mean);
         let want: f64 = (0..2)
             .map(|i| {
                 let z = (b.actions[i] - mean[i]) as f64;
@@ -379,7 +347,13 @@ mod tests {
         let opts = TrainOptions { out: dir.clone(), seed: 2, resume: false, only: None };
         let g = train(&d, &config, &opts, &mut Quiet).unwrap();
         let mut a = vec![0.0; 3];
-        g.act(&[1.0, 0.0, 4.0, 0.0, 7.0, 0.0], &[8.0, 0.0, 9.0, 0.0, 9.0, 0.0], &mut GcbcScratch::default(), &mut a);
+        g.act(
+            &[1.0, 0.0, 4.0, 0.0, 7.0, 0.0],
+            &[8.0, 0.0, 9.0, 0.0, 9.0, 0.0],
+            &mut Vec::new(),
+            &mut MlpCache::default(),
+            &mut a,
+        );
         assert!(a.iter().all(|&v| (v - 0.6).abs() < 0.1), "{a:?}");
         // Its folder loads back as the same actor, by the kind it records.
         let t = crate::agents::load(&dir, &AgentOverrides::default()).unwrap();
@@ -389,7 +363,7 @@ mod tests {
         let mut b = [0.0f32];
         p.act_batch(0, &[true], &[1.0, 0.0], &mut b);
         let mut want = [0.0f32];
-        g.act(&[1.0, 0.0], &[9.0, 0.0], &mut GcbcScratch::default(), &mut want);
+        g.act(&[1.0, 0.0], &[9.0, 0.0], &mut Vec::new(), &mut MlpCache::default(), &mut want);
         assert_eq!(b, want);
         let bytes = std::fs::read(dir.join("actor.safetensors")).unwrap();
         assert!(Gcbc::from_bytes(&bytes[..bytes.len() - 10]).is_err(), "a truncated checkpoint is refused");

@@ -13,7 +13,6 @@
 //! Goals are positions (a state's first two entries), what an evaluation task gives. States
 //! and goals are standardised as in `iql.rs`; actions enter the critic as they are.
 
-use std::path::Path;
 use std::sync::Arc;
 
 use qphil_data::dataset::Dataset;
@@ -21,7 +20,7 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{AgentOverrides, EpisodePlan, Kind, SlotPolicy, TrainedAgent};
+use crate::agents::{no_plans, read_checkpoint, GoalActor, Kind, PositionAgent};
 use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
@@ -42,10 +41,9 @@ pub const KIND: Kind = Kind {
     train: |dataset, config, opts, observer| train(dataset, &GciqlConfig::parse(config)?, opts, observer).map(|_| ()),
     print_config: |text| Ok(GciqlConfig::parse(text)?.documented()),
     load: |dir, overrides| {
-        if *overrides != AgentOverrides::default() {
-            return Err("gciql makes no plans: --replan, --constrain-plans and --keep-goal-policy do not apply".into());
-        }
-        Ok(Arc::new(Trained::load(dir)?))
+        no_plans(KIND_NAME, overrides)?;
+        let actor = read_checkpoint(dir, STAGE, Gciql::from_bytes)?;
+        Ok(Arc::new(PositionAgent { actor, kind: KIND_NAME, dir: dir.display().to_string() }))
     },
 };
 
@@ -123,11 +121,7 @@ impl GciqlConfig {
     pub fn parse(text: Option<&str>) -> Result<GciqlConfig, String> {
         let c = match text {
             None => GciqlConfig::default(),
-            Some(t) => {
-                let mut all: toml::Table = toml::from_str(&GciqlConfig::default().to_toml()).expect("defaults parse");
-                all.extend(toml::from_str::<toml::Table>(t).map_err(|e| format!("config: {e}"))?);
-                GciqlConfig::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))?
-            }
+            Some(t) => crate::config::read_over_defaults(&GciqlConfig::default(), t)?,
         };
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if c.hidden.contains(&0) || c.batch == 0 || !positive(c.actor_std) || !positive(c.lr) || c.alpha < 0.0 {
@@ -524,55 +518,15 @@ pub fn train(
     Ok(agent)
 }
 
-/// A trained GCIQL agent for evaluation.
-pub struct Trained {
-    agent: Gciql,
-    dir: String,
-}
-
-impl Trained {
-    pub fn load(dir: &Path) -> Result<Trained, String> {
-        let path = dir.join(format!("{STAGE}.safetensors"));
-        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let agent = Gciql::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
-        Ok(Trained { agent, dir: dir.display().to_string() })
-    }
-}
-
-impl TrainedAgent for Trained {
+impl GoalActor for Gciql {
     fn obs_dim(&self) -> usize {
-        self.agent.obs_dim
+        self.obs_dim
     }
     fn act_dim(&self) -> usize {
-        self.agent.act_dim
+        self.act_dim
     }
-    fn describe(&self) -> String {
-        format!("gciql {}", self.dir)
-    }
-    fn policy(self: Arc<Self>, slots: usize, _seed: u64) -> Box<dyn SlotPolicy> {
-        Box::new(Slots { agent: self, goals: vec![0.0; 2 * slots], input: Vec::new(), cache: MlpCache::default() })
-    }
-}
-
-/// GCIQL driving env slots: each slot's goal position, one actor pass per batch.
-struct Slots {
-    agent: Arc<Trained>,
-    goals: Vec<f32>,
-    input: Vec<f32>,
-    cache: MlpCache<f32>,
-}
-
-impl SlotPolicy for Slots {
-    fn start(&mut self, slot: usize, _task_id: u64, goal: [f64; 2]) {
-        self.goals[2 * slot..2 * slot + 2].copy_from_slice(&[goal[0] as f32, goal[1] as f32]);
-    }
-    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
-        // One pass over every row (each column's output depends on that column alone).
-        let goals = &self.goals[2 * first..2 * (first + running.len())];
-        self.agent.agent.act(obs, goals, &mut self.input, &mut self.cache, actions);
-    }
-    fn finish(&mut self, _slot: usize, _final_position: [f32; 2]) -> Option<EpisodePlan> {
-        None
+    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]) {
+        Gciql::act(self, obs, goals, input, cache, actions)
     }
 }
 

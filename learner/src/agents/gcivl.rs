@@ -9,7 +9,6 @@
 //! OGBench's settings for AntMaze: expectile 0.9, AWR temperature (alpha) 10, discount 0.99,
 //! Polyak 0.005, fixed std 1. The network shape and step budget are QPHIL's policies'.
 
-use std::path::Path;
 use std::sync::Arc;
 
 use qphil_data::dataset::Dataset;
@@ -17,7 +16,7 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{AgentOverrides, EpisodePlan, Kind, SlotPolicy, TrainedAgent};
+use crate::agents::{no_plans, read_checkpoint, GoalActor, Kind, PositionAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::nn::activation::Activation;
 use crate::nn::mlp::MlpCache;
@@ -34,10 +33,9 @@ pub const KIND: Kind = Kind {
     train: |dataset, config, opts, observer| train(dataset, &GcivlConfig::parse(config)?, opts, observer).map(|_| ()),
     print_config: |text| Ok(GcivlConfig::parse(text)?.documented()),
     load: |dir, overrides| {
-        if *overrides != AgentOverrides::default() {
-            return Err("gcivl makes no plans: --replan, --constrain-plans and --keep-goal-policy do not apply".into());
-        }
-        Ok(Arc::new(Trained::load(dir)?))
+        no_plans(KIND_NAME, overrides)?;
+        let actor = read_checkpoint(dir, STAGE, |b| GoalPolicy::from_bytes(b, STAGE))?;
+        Ok(Arc::new(PositionAgent { actor, kind: KIND_NAME, dir: dir.display().to_string() }))
     },
 };
 
@@ -95,20 +93,7 @@ impl GcivlConfig {
     pub fn parse(text: Option<&str>) -> Result<GcivlConfig, String> {
         let c = match text {
             None => GcivlConfig::default(),
-            Some(t) => {
-                let defaults = crate::config::with_every_key(|| GcivlConfig::default().to_toml());
-                let mut all: toml::Table = toml::from_str(&defaults).expect("defaults parse");
-                let given: toml::Table = toml::from_str(t).map_err(|e| format!("config: {e}"))?;
-                for (k, v) in given {
-                    match (all.get_mut(&k), v) {
-                        (Some(toml::Value::Table(a)), toml::Value::Table(g)) => a.extend(g),
-                        (_, v) => {
-                            all.insert(k, v);
-                        }
-                    }
-                }
-                GcivlConfig::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))?
-            }
+            Some(t) => crate::config::read_over_defaults(&GcivlConfig::default(), t)?,
         };
         c.iql.check().map_err(|e| format!("config: iql: {e}"))?;
         c.value_goals().check().map_err(|e| format!("config: {e}"))?;
@@ -181,55 +166,15 @@ pub fn train(
     Ok(p)
 }
 
-/// A trained GCIVL policy for evaluation.
-pub struct Trained {
-    policy: GoalPolicy,
-    dir: String,
-}
-
-impl Trained {
-    pub fn load(dir: &Path) -> Result<Trained, String> {
-        let path = dir.join(format!("{STAGE}.safetensors"));
-        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let policy = GoalPolicy::from_bytes(&bytes, STAGE).map_err(|e| format!("{}: {e}", path.display()))?;
-        Ok(Trained { policy, dir: dir.display().to_string() })
-    }
-}
-
-impl TrainedAgent for Trained {
+impl GoalActor for GoalPolicy {
     fn obs_dim(&self) -> usize {
-        self.policy.obs_dim
+        self.obs_dim
     }
     fn act_dim(&self) -> usize {
-        self.policy.act_dim
+        self.act_dim
     }
-    fn describe(&self) -> String {
-        format!("gcivl {}", self.dir)
-    }
-    fn policy(self: Arc<Self>, slots: usize, _seed: u64) -> Box<dyn SlotPolicy> {
-        Box::new(Slots { agent: self, goals: vec![0.0; 2 * slots], input: Vec::new(), cache: MlpCache::default() })
-    }
-}
-
-/// GCIVL driving env slots: each slot's goal position, one actor pass per batch.
-struct Slots {
-    agent: Arc<Trained>,
-    goals: Vec<f32>,
-    input: Vec<f32>,
-    cache: MlpCache<f32>,
-}
-
-impl SlotPolicy for Slots {
-    fn start(&mut self, slot: usize, _task_id: u64, goal: [f64; 2]) {
-        self.goals[2 * slot..2 * slot + 2].copy_from_slice(&[goal[0] as f32, goal[1] as f32]);
-    }
-    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
-        // One pass over every row (each column's output depends on that column alone).
-        let goals = &self.goals[2 * first..2 * (first + running.len())];
-        self.agent.policy.act(obs, goals, &mut self.input, &mut self.cache, actions);
-    }
-    fn finish(&mut self, _slot: usize, _final_position: [f32; 2]) -> Option<EpisodePlan> {
-        None
+    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]) {
+        GoalPolicy::act(self, obs, goals, input, cache, actions)
     }
 }
 

@@ -19,6 +19,7 @@ use std::sync::Arc;
 use qphil_data::dataset::Dataset;
 use serde::{Deserialize, Serialize};
 
+use crate::nn::mlp::MlpCache;
 use crate::run_dir::{TrainObserver, TrainOptions};
 
 /// Trains an agent kind: the dataset, the settings file's text (None: the defaults), the
@@ -96,6 +97,80 @@ pub trait SlotPolicy: Send {
     /// Slot `slot`'s episode ended at `final_position`: what the agent adds to its result
     /// (QPHIL: its plan), once per episode.
     fn finish(&mut self, slot: usize, final_position: [f32; 2]) -> Option<EpisodePlan>;
+}
+
+/// Refuses the evaluation overrides (all QPHIL's) for a kind that makes no plans.
+pub fn no_plans(kind: &str, overrides: &AgentOverrides) -> Result<(), String> {
+    if *overrides != AgentOverrides::default() {
+        return Err(format!("{kind} makes no plans: --replan, --constrain-plans and --keep-goal-policy do not apply"));
+    }
+    Ok(())
+}
+
+/// Reads `dir/STAGE.safetensors` through `from_bytes`, naming the file in any error.
+pub fn read_checkpoint<T>(
+    dir: &Path,
+    stage: &str,
+    from_bytes: impl FnOnce(&[u8]) -> Result<T, crate::nn::checkpoint::CheckpointError>,
+) -> Result<T, String> {
+    let path = dir.join(format!("{stage}.safetensors"));
+    let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// A policy that acts from the state and the goal position alone (GCBC, GCIVL, GCIQL): no
+/// plan, no state per episode beyond its goal.
+pub trait GoalActor: Send + Sync + 'static {
+    fn obs_dim(&self) -> usize;
+    fn act_dim(&self) -> usize;
+    /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goal positions `[2 x B]`,
+    /// clipped to [-1, 1]; `input` and `cache` are reused between calls.
+    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]);
+}
+
+/// A trained [`GoalActor`] of kind `kind`, loaded from the folder `dir`.
+pub struct PositionAgent<A> {
+    pub actor: A,
+    pub kind: &'static str,
+    pub dir: String,
+}
+
+impl<A: GoalActor> TrainedAgent for PositionAgent<A> {
+    fn obs_dim(&self) -> usize {
+        self.actor.obs_dim()
+    }
+    fn act_dim(&self) -> usize {
+        self.actor.act_dim()
+    }
+    fn describe(&self) -> String {
+        format!("{} {}", self.kind, self.dir)
+    }
+    fn policy(self: Arc<Self>, slots: usize, _seed: u64) -> Box<dyn SlotPolicy> {
+        Box::new(GoalSlots { agent: self, goals: vec![0.0; 2 * slots], input: Vec::new(), cache: MlpCache::default() })
+    }
+}
+
+/// A [`PositionAgent`] driving env slots: each slot's goal position, one pass per batch.
+struct GoalSlots<A> {
+    agent: Arc<PositionAgent<A>>,
+    goals: Vec<f32>,
+    input: Vec<f32>,
+    cache: MlpCache<f32>,
+}
+
+impl<A: GoalActor> SlotPolicy for GoalSlots<A> {
+    fn start(&mut self, slot: usize, _task_id: u64, goal: [f64; 2]) {
+        self.goals[2 * slot..2 * slot + 2].copy_from_slice(&[goal[0] as f32, goal[1] as f32]);
+    }
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        // One pass over every row (each column's output depends on that column alone); the
+        // rows not running are ignored by the caller.
+        let goals = &self.goals[2 * first..2 * (first + running.len())];
+        self.agent.actor.act(obs, goals, &mut self.input, &mut self.cache, actions);
+    }
+    fn finish(&mut self, _slot: usize, _final_position: [f32; 2]) -> Option<EpisodePlan> {
+        None
+    }
 }
 
 /// One episode's plan: its landmarks, whether consecutive landmarks are neighbours in the

@@ -154,18 +154,6 @@ impl Default for QphilConfig {
     }
 }
 
-/// Puts every key of `over` into `base`, section by section.
-fn merge(base: &mut toml::Table, over: toml::Table) {
-    for (k, v) in over {
-        match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-            (_, v) => {
-                base.insert(k, v);
-            }
-        }
-    }
-}
-
 /// [`DOCS`] with the IQL knobs of both policies.
 fn docs() -> Vec<(String, &'static str)> {
     let mut d: Vec<(String, &'static str)> = DOCS.iter().map(|&(k, v)| (k.to_string(), v)).collect();
@@ -265,11 +253,7 @@ impl QphilConfig {
     /// Reads settings (missing keys keep their defaults) and refuses unknown keys and values
     /// no run can use.
     pub fn from_toml(text: &str) -> Result<QphilConfig, String> {
-        let given: toml::Table = toml::from_str(text).map_err(|e| format!("config: {e}"))?;
-        let mut all: toml::Table = toml::from_str(&crate::config::with_every_key(|| QphilConfig::default().to_toml()))
-            .expect("defaults parse");
-        merge(&mut all, given);
-        let c = QphilConfig::deserialize(toml::Value::Table(all)).map_err(|e| format!("config: {e}"))?;
+        let c = crate::config::read_over_defaults(&QphilConfig::default(), text)?;
         c.landmark_policy.check().map_err(|e| format!("config: landmark_policy: {e}"))?;
         c.goal_policy.iql.check().map_err(|e| format!("config: goal_policy.iql: {e}"))?;
         c.goal_policy.value_goals().check().map_err(|e| format!("config: goal_policy: {e}"))?;
