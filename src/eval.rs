@@ -1,8 +1,9 @@
 //! Evaluation: run a policy over a list of tasks and gather one result per task, either in
 //! this process (batches of envs, one per thread) or through the runtime's worker processes
-//! ([`Execution`]), both on the runtime's one schedule and the simulator's one stepping path. Each task's episode depends only on the task (its reset noise comes from
-//! the task seed) and on the policy, never on which thread, worker or env slot ran it, so
-//! results do not depend on `--jobs`, `--workers` or the batch size.
+//! ([`Execution`]), both on the runtime's one schedule and the simulator's one stepping path.
+//! Each task's episode depends only on the task (its reset noise comes from the task seed)
+//! and on the policy, never on which thread, worker or env slot ran it, so results do not
+//! depend on `--jobs`, `--workers` or the batch size.
 
 use std::collections::HashSet;
 use std::sync::Arc;

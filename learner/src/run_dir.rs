@@ -131,10 +131,6 @@ impl RunDir {
         })
     }
 
-    pub fn path(&self) -> &Path {
-        &self.dir
-    }
-
     fn index(&self, stage: &str) -> usize {
         self.stages
             .iter()
@@ -214,6 +210,11 @@ impl Rows {
 
 /// One step's metrics of a loss or a stage: `(name, value)`, names like `value/loss`.
 pub type Metrics = Vec<(&'static str, f64)>;
+
+/// The value of metric `name` in `metrics` (NaN when it is not there), for progress lines.
+pub fn metric(metrics: &[(&'static str, f64)], name: &str) -> f64 {
+    metrics.iter().find(|(n, _)| *n == name).map_or(f64::NAN, |m| m.1)
+}
 
 /// `metrics.csv` of a run folder.
 pub struct MetricsFile {

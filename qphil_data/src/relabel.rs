@@ -146,10 +146,6 @@ impl GoalSampler {
         &self.starts
     }
 
-    pub fn goal_dim(&self) -> usize {
-        self.goal_dim
-    }
-
     /// The last row of `t`'s trajectory.
     pub fn last_row(&self, t: usize) -> usize {
         self.episodes.end(t) - 1

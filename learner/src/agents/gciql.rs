@@ -28,7 +28,7 @@ use crate::nn::checkpoint::{self, CheckpointError};
 use crate::nn::loss::{expectile, weighted_gaussian_nll};
 use crate::nn::mlp::{Ensemble, Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
-use crate::run_dir::{Metrics, Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{metric, Metrics, Rows, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train gciql` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "gciql";
@@ -502,12 +502,11 @@ pub fn train(
         sampler.fill(dataset, config.batch, &actor_goals, &mut rng, &mut ab);
         let metrics = agent.update(&vb, &ab, &mut trainer);
         if step % every == 0 || step == config.steps {
-            let get = |name: &str| metrics.iter().find(|(n, _)| *n == name).map_or(f64::NAN, |m| m.1);
             let status = format!(
                 "critic loss {:.4}  actor loss {:.3}  V {:.1}",
-                get("critic/loss"),
-                get("actor/loss"),
-                get("value/v_mean")
+                metric(&metrics, "critic/loss"),
+                metric(&metrics, "actor/loss"),
+                metric(&metrics, "value/v_mean")
             );
             observer.progress(STAGE, step, config.steps, &status);
             rows.extend(step, &metrics);

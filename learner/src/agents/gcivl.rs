@@ -20,7 +20,7 @@ use crate::agents::{no_plans, read_checkpoint, GoalActor, Kind, PositionAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::nn::activation::Activation;
 use crate::nn::mlp::MlpCache;
-use crate::run_dir::{Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{metric, Rows, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train gcivl` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "gcivl";
@@ -150,12 +150,11 @@ pub fn train(
         sampler.fill(dataset, c.batch, &actor_goals, &mut rng, &mut ab);
         let metrics = p.update(&vb, &ab, &mut trainer);
         if step % every == 0 || step == c.steps {
-            let get = |name: &str| metrics.iter().find(|(n, _)| *n == name).map_or(f64::NAN, |m| m.1);
             let status = format!(
                 "value loss {:.4}  actor loss {:.3}  V {:.1}",
-                get("value/loss"),
-                get("actor/loss"),
-                get("value/v_mean")
+                metric(&metrics, "value/loss"),
+                metric(&metrics, "actor/loss"),
+                metric(&metrics, "value/v_mean")
             );
             observer.progress(STAGE, step, c.steps, &status);
             rows.extend(step, &metrics);

@@ -114,7 +114,8 @@ pub fn read_checkpoint<T>(
     from_bytes: impl FnOnce(&[u8]) -> Result<T, crate::nn::checkpoint::CheckpointError>,
 ) -> Result<T, String> {
     let path = dir.join(format!("{stage}.safetensors"));
-    let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let bytes = std::fs::read(&path)
+        .map_err(|e| format!("{}: {e} (is {} a `qphil train` output folder?)", path.display(), dir.display()))?;
     from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 

@@ -28,7 +28,7 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{AgentOverrides, Kind, SlotPolicy, TrainedAgent};
+use crate::agents::{read_checkpoint, AgentOverrides, Kind, SlotPolicy, TrainedAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::landmark_relabel::LandmarkSampler;
 use crate::landmarks::{dataset_tokens, LandmarkMap, Landmarks, TrainedTokenizer};
@@ -36,7 +36,7 @@ use crate::navigation::{Agent, AgentConfig, Replan, SlotAgent};
 use crate::nn::activation::Activation;
 use crate::planner::{Planner, PlannerConfig};
 use crate::quantizer::{GridTokenizer, VqConfig, VqTokenizer};
-use crate::run_dir::{Metrics, Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{metric, Metrics, Rows, RunDir, TrainObserver, TrainOptions};
 use crate::sequences::{collapse, stitch, StitchConfig};
 
 /// The kind's name, in `qphil train qphil` and in the run folder's `agent.json`.
@@ -288,12 +288,6 @@ impl Stage {
             Stage::GoalPolicy => "goal_policy",
         }
     }
-    pub fn parse(s: &str) -> Result<Stage, String> {
-        Stage::ALL
-            .into_iter()
-            .find(|st| st.name() == s)
-            .ok_or_else(|| format!("stage `{s}`: expected tokenizer, planner, landmark_policy or goal_policy"))
-    }
     pub fn file(self) -> String {
         format!("{}.safetensors", self.name())
     }
@@ -526,12 +520,11 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
 }
 
 fn report_iql(run: &Run, stage: Stage, step: usize, total: usize, metrics: &Metrics, rows: &mut Rows) {
-    let get = |name: &str| metrics.iter().find(|(n, _)| *n == name).map_or(f64::NAN, |m| m.1);
     let status = format!(
         "value loss {:.4}  actor loss {:.3}  V {:.1}",
-        get("value/loss"),
-        get("actor/loss"),
-        get("value/v_mean")
+        metric(metrics, "value/loss"),
+        metric(metrics, "actor/loss"),
+        metric(metrics, "value/v_mean")
     );
     run.progress(stage, step, total, &status);
     rows.extend(step, metrics);
@@ -540,19 +533,10 @@ fn report_iql(run: &Run, stage: Stage, step: usize, total: usize, metrics: &Metr
 /// Loads a trained agent from the checkpoints in `dir` (its `config.toml` gives the agent's
 /// run-time settings).
 pub fn load_agent(dir: &Path) -> Result<Agent, String> {
-    let read = |stage: Stage| -> Result<Vec<u8>, String> {
-        let path = dir.join(stage.file());
-        std::fs::read(&path)
-            .map_err(|e| format!("{}: {e} (is {} a `qphil train qphil` output folder?)", path.display(), dir.display()))
-    };
-    let ctx =
-        |stage: Stage, e: crate::nn::checkpoint::CheckpointError| format!("{}: {e}", dir.join(stage.file()).display());
-    let landmarks = Landmarks::from_bytes(&read(Stage::Tokenizer)?).map_err(|e| ctx(Stage::Tokenizer, e))?;
-    let planner = Planner::from_bytes(&read(Stage::Planner)?).map_err(|e| ctx(Stage::Planner, e))?;
-    let landmark_policy = GoalPolicy::from_bytes(&read(Stage::LandmarkPolicy)?, Stage::LandmarkPolicy.name())
-        .map_err(|e| ctx(Stage::LandmarkPolicy, e))?;
-    let goal_policy = GoalPolicy::from_bytes(&read(Stage::GoalPolicy)?, Stage::GoalPolicy.name())
-        .map_err(|e| ctx(Stage::GoalPolicy, e))?;
+    let policy = |stage: Stage| read_checkpoint(dir, stage.name(), |b| GoalPolicy::from_bytes(b, stage.name()));
+    let landmarks = read_checkpoint(dir, Stage::Tokenizer.name(), Landmarks::from_bytes)?;
+    let planner = read_checkpoint(dir, Stage::Planner.name(), Planner::from_bytes)?;
+    let (landmark_policy, goal_policy) = (policy(Stage::LandmarkPolicy)?, policy(Stage::GoalPolicy)?);
     let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
     if planner.landmarks != k {
         return Err(format!("{}: the planner knows {} landmarks, the tokenizer {k}", dir.display(), planner.landmarks));
