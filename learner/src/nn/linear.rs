@@ -4,6 +4,7 @@ use faer::linalg::matmul::matmul;
 use faer::Accum;
 use qphil_data::rng::Rng;
 
+use super::products::Product;
 use super::{mat, mat_mut, par_for, uniform_init, Float, Params};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -51,6 +52,8 @@ impl Linear {
     /// as `forward` once it has).
     pub fn forward_without_bias<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
         let (w, _) = self.split(params);
+        let (m, n, k) = (self.outputs, batch, self.inputs);
+        super::products::note(Product { m, n, k, a_transposed: false, b_transposed: false, accumulate: false });
         matmul(
             mat_mut(y, self.outputs, batch),
             Accum::Replace,
@@ -78,6 +81,8 @@ impl Linear {
     ) {
         let wlen = self.inputs * self.outputs;
         let (gw, gb) = grads[self.offset..self.offset + wlen + self.outputs].split_at_mut(wlen);
+        let (m, n, k) = (self.outputs, self.inputs, batch);
+        super::products::note(Product { m, n, k, a_transposed: false, b_transposed: true, accumulate: true });
         matmul(
             mat_mut(gw, self.outputs, self.inputs),
             Accum::Add,
@@ -98,6 +103,8 @@ impl Linear {
         );
         if let Some(dx) = dx {
             let (w, _) = self.split(params);
+            let (m, n, k) = (self.inputs, batch, self.outputs);
+            super::products::note(Product { m, n, k, a_transposed: true, b_transposed: false, accumulate: false });
             matmul(
                 mat_mut(dx, self.inputs, batch),
                 Accum::Replace,

@@ -29,6 +29,8 @@ pub struct Mlp {
 #[derive(Clone, Debug, Default)]
 pub struct MlpCache<T> {
     batch: usize,
+    /// The widths of the MLP the buffers were sized for (a cache may serve several MLPs).
+    widths: Vec<usize>,
     /// Per hidden layer: linear output, activation output, normalised output (with LayerNorm).
     pre: Vec<Vec<T>>,
     normed: Vec<Vec<T>>,
@@ -102,12 +104,13 @@ impl Mlp {
     }
 
     fn ensure<T: Float>(&self, cache: &mut MlpCache<T>, batch: usize) {
-        if cache.batch == batch && cache.pre.len() == self.hidden() {
+        if cache.batch == batch && cache.widths == self.config.widths {
             return;
         }
         let h = self.hidden();
         let widths = &self.config.widths;
         cache.batch = batch;
+        cache.widths.clone_from(widths);
         cache.pre = (0..h).map(|k| vec![T::zero(); widths[k + 1] * batch]).collect();
         cache.normed = if self.config.layer_norm { cache.pre.clone() } else { Vec::new() };
         cache.act = cache.pre.clone();

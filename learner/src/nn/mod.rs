@@ -25,6 +25,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod loss;
 pub mod mlp;
+pub mod products;
 pub mod simd;
 
 use std::sync::atomic::{AtomicUsize, Ordering};
