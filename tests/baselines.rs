@@ -1,4 +1,4 @@
-//! The baseline agent kinds (GCBC, GCIVL, GCIQL) end to end through the `qphil` binary: train each
+//! The baseline agent kinds (GCBC, GCIVL, GCIQL, HIQL) end to end through the `qphil` binary: train each
 //! on a small point-maze dataset, record the kind, keep it on `--resume`, evaluate in process
 //! and through two worker processes with the same episodes, refuse QPHIL-only flags.
 
@@ -19,9 +19,11 @@ fn s(p: &Path) -> &str {
 }
 
 /// Trains `kind` with `config` (TOML) on a small dataset and checks the run and its
-/// evaluation; `metric` must appear in `metrics.csv`.
+/// evaluation; `metric` must appear in `metrics.csv`. Each call has a folder of its own (the
+/// kind and the settings name it), as the tests run side by side.
 fn train_and_evaluate(kind: &str, config: &str, metric: &str) {
-    let dir = std::env::temp_dir().join(format!("qphil-{kind}-e2e-{}", std::process::id()));
+    let tag: u32 = config.bytes().fold(17, |h, b| h.wrapping_mul(31).wrapping_add(b as u32));
+    let dir = std::env::temp_dir().join(format!("qphil-{kind}-{tag:08x}-e2e-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("pm.npz");
@@ -69,10 +71,27 @@ fn gcbc_trains_and_evaluates_through_both_paths() {
 
 #[test]
 fn gcivl_trains_and_evaluates_through_both_paths() {
-    train_and_evaluate("gcivl", "[iql]\nsteps = 400\nhidden = [64, 64]\n", "policy,400,value/loss");
+    train_and_evaluate(
+        "gcivl",
+        "goal = \"observation\"\n[iql]\nsteps = 400\nhidden = [64, 64]\n",
+        "policy,400,value/loss",
+    );
 }
 
 #[test]
 fn gciql_trains_and_evaluates_through_both_paths() {
     train_and_evaluate("gciql", "steps = 300\nhidden = [64, 64]\n", "policy,300,critic/loss");
+}
+
+#[test]
+fn hiql_trains_and_evaluates_through_both_paths() {
+    // Whole-observation goals (OGBench's), so evaluation goals are the resting pose at the goal.
+    let config = "steps = 300\ngoal = \"observation\"\nvalue_hidden = [64, 64]\nactor_hidden = [64, 64]\n";
+    train_and_evaluate("hiql", config, "policy,300,high_actor/loss");
+}
+
+#[test]
+fn hiql_without_representation_trains_and_evaluates_through_both_paths() {
+    let config = "steps = 300\nuse_rep = false\ngoal = \"position\"\nvalue_hidden = [64]\nactor_hidden = [64]\n";
+    train_and_evaluate("hiql", config, "policy,300,low_actor/adv");
 }

@@ -205,6 +205,9 @@ pub struct GoalPolicy {
     pub goal_dim: usize,
     pub act_dim: usize,
     pub norm: Standardizer,
+    /// The observation an evaluation goal stands for, for goals wider than the position
+    /// (`goal_dim` entries, the position first; see `agents::resting_pose`).
+    pub goal_pose: Vec<f32>,
     value: Ensemble,
     value_params: Params<f32>,
     target_params: Params<f32>,
@@ -286,6 +289,7 @@ impl GoalPolicy {
             goal_dim,
             act_dim,
             norm,
+            goal_pose: vec![0.0; goal_dim],
             value,
             value_params,
             target_params,
@@ -464,6 +468,23 @@ impl GoalPolicy {
         (0..n).map(|b| member_mean(&v, b)).collect()
     }
 
+    /// Every network's parameters, or with `grads` their gradients from the last losses,
+    /// as tensors named like the checkpoint's (`NAME.value.K`, `NAME.target_value.K`,
+    /// `NAME.actor`); for the agreement check against OGBench (`agents/trace.rs`).
+    pub fn named(&self, name: &str, grads: bool) -> Vec<Tensor> {
+        let pick = |p: &'_ Params<f32>| if grads { p.grads.clone() } else { p.values.clone() };
+        let (value, target, actor) = (pick(&self.value_params), pick(&self.target_params), pick(&self.actor_params));
+        let mut t = Vec::new();
+        for (k, m) in self.value.members.iter().enumerate() {
+            t.extend(m.tensors(&value, &format!("{name}.value.{k}")));
+            if !grads {
+                t.extend(m.tensors(&target, &format!("{name}.target_value.{k}")));
+            }
+        }
+        t.extend(self.actor.tensors(&actor, &format!("{name}.actor")));
+        t
+    }
+
     /// Checkpoint: value, target value and actor (and a learned log-std) under `name`,
     /// settings in metadata (the goal width only when it is not QPHIL's 2).
     pub fn to_bytes(&self, name: &str) -> Vec<u8> {
@@ -483,6 +504,7 @@ impl GoalPolicy {
         let mut meta = serde_json::json!({"kind": "iql", "name": name, "iql": serde_json::to_value(&self.config).unwrap(), "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": serde_json::to_value(&self.norm).unwrap()});
         if self.goal_dim != 2 {
             meta["goal_dim"] = self.goal_dim.into();
+            meta["goal_pose"] = serde_json::json!(self.goal_pose);
         }
         checkpoint::to_bytes(&t, &meta)
     }
@@ -510,6 +532,9 @@ impl GoalPolicy {
             return Err(bad(format!("goal width {gd} for {od}-d states")));
         }
         let mut p = GoalPolicy::new(&config, od, gd, ad, norm, 0);
+        if meta.get("goal_pose").is_some() {
+            p.goal_pose = crate::agents::goal_pose_of(&meta, gd).map_err(bad)?;
+        }
         let mut shapes = Vec::new();
         for (k, m) in p.value.members.iter().enumerate() {
             shapes.extend(m.tensor_shapes(&format!("{name}.value.{k}")));

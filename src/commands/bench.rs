@@ -43,6 +43,44 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Milliseconds per update of each baseline agent on one thread, ant shapes (29-d states
+    /// and goals, 8-d actions), with each update's FLOPs, GFLOP/s and its products-alone floor.
+    Agents {
+        /// Comma-separated: hiql, gciql, gcivl, gcbc.
+        #[arg(long, value_delimiter = ',', default_values_t = ["hiql".to_string(), "gciql".into(), "gcivl".into(), "gcbc".into()])]
+        agents: Vec<String>,
+        /// Batch 256 and 256 x 2 networks (QPHIL's policy size) instead of OGBench's batch
+        /// 1024 and 512 x 3.
+        #[arg(long)]
+        small: bool,
+        /// Timed blocks (the median is reported).
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Updates per timed block.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// A trace of an agent's first updates on fixed random batches (initial weights, batches,
+    /// first metrics and gradients, final weights) for `benches/ogbench_agreement.py`.
+    Trace {
+        /// hiql, hiql-norep or gcivl.
+        kind: String,
+        /// The safetensors file to write.
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Hidden widths of every network (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = [64usize, 64])]
+        hidden: Vec<usize>,
+        #[arg(long, default_value_t = 128)]
+        batch: usize,
+        #[arg(long, default_value_t = 10)]
+        updates: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Env steps per second of a batch of envs under random actions (one thread).
     Sim {
         #[command(flatten)]
@@ -117,6 +155,38 @@ pub fn run(command: BenchCommand) -> Result<()> {
                 r.env, r.physics, r.envs, r.steps_per_env, r.env_steps_per_s, r.us_per_env_step, r.physics_steps_per_s, r.episodes_reset, r.physics_errors
             );
             }
+            Ok(())
+        }
+        BenchCommand::Agents { agents, small, reps, steps, json: as_json } => {
+            learner::nn::set_threads(1);
+            let (hidden, batch) = if small { (vec![256, 256], 256) } else { (vec![512, 512, 512], 1024) };
+            let spec = learner::agents::speed::SpeedSpec { obs_dim: 29, act_dim: 8, hidden, batch };
+            let mut all = Vec::new();
+            for a in &agents {
+                let r = learner::agents::speed::measure(a, &spec, reps, steps).map_err(anyhow::Error::msg)?;
+                if !as_json {
+                    println!(
+                        "{:<6} batch {} x {:?}, {}-d goals: {:.2} ms per update (min {:.2}, max {:.2}), {:.3} GFLOP, {:.1} GFLOP/s; products alone {:.2} ms ({:.0}% of the update)",
+                        r.agent, spec.batch, spec.hidden, r.goal_dim, r.ms_per_update, r.ms_min, r.ms_max,
+                        r.gflop_per_update, r.gflops, r.floor_ms, 100.0 * r.floor_share
+                    );
+                }
+                all.push(r);
+            }
+            if as_json {
+                println!("{}", serde_json::to_string(&json!({"spec": spec, "agents": all}))?);
+            }
+            Ok(())
+        }
+        BenchCommand::Trace { kind, out, hidden, batch, updates, seed } => {
+            if hidden.contains(&0) || batch == 0 || updates == 0 {
+                bail!("--hidden, --batch and --updates must be positive");
+            }
+            let spec = learner::agents::trace::TraceSpec { obs_dim: 29, act_dim: 8, hidden, batch, updates, seed };
+            let bytes = learner::agents::trace::trace(&kind, &spec).map_err(anyhow::Error::msg)?;
+            qphil_data::files::write_atomically(&out, |w| std::io::Write::write_all(w, &bytes))
+                .map_err(anyhow::Error::msg)?;
+            println!("{kind}: {updates} updates traced into {}", out.display());
             Ok(())
         }
         BenchCommand::Ipc { envs, round_trips, spin_us, json: as_json } => {

@@ -14,15 +14,16 @@ use qphil_data::dataset::Dataset;
 #[derive(Args)]
 pub struct TrainArgs {
     /// The agent kind: qphil (tokenizer, planner, landmark policy, goal policy, in order),
-    /// gcbc (goal-conditioned behaviour cloning), gcivl (implicit V-learning, AWR actor) or
-    /// gciql (implicit Q-learning, DDPG+BC actor).
+    /// hiql (hierarchical IQL; `use_rep = false` in --config: HIQL w/o repr), gcbc
+    /// (goal-conditioned behaviour cloning), gcivl (implicit V-learning, AWR actor) or gciql
+    /// (implicit Q-learning, DDPG+BC actor).
     kind: String,
     /// The offline dataset (.npz, OGBench's keys; `qphil collect` writes one).
-    #[arg(long)]
-    dataset: PathBuf,
+    #[arg(long, required_unless_present = "print_config")]
+    dataset: Option<PathBuf>,
     /// Output folder for checkpoints, agent.json, config.toml and metrics.csv.
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "print_config")]
+    out: Option<PathBuf>,
     /// Settings (TOML; missing keys keep their defaults: `qphil train KIND --print-config`).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -74,23 +75,24 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if let Some(stage) = a.stage.as_deref().filter(|s| !kind.stages.contains(s)) {
         anyhow::bail!("stage `{stage}`: expected {}", kind.stages.join(", "));
     }
-    let dataset = Dataset::read(&a.dataset)?;
+    let (path, out) = (a.dataset.clone().expect("clap requires it"), a.out.clone().expect("clap requires it"));
+    let dataset = Dataset::read(&path)?;
     println!(
         "{}: {} transitions, {} episodes, {}-d states, {}-d actions",
-        a.dataset.display(),
+        path.display(),
         dataset.len(),
         dataset.episodes().len(),
         dataset.obs_dim,
         dataset.act_dim
     );
     let t0 = std::time::Instant::now();
-    let opts = TrainOptions { out: a.out.clone(), seed: a.seed, resume: a.resume, only: a.stage.clone() };
+    let opts = TrainOptions { out: out.clone(), seed: a.seed, resume: a.resume, only: a.stage.clone() };
     (kind.train)(&dataset, text.as_deref(), &opts, &mut Console::default()).map_err(anyhow::Error::msg)?;
     println!(
         "trained {} in {:.0} s; checkpoints, config.toml and metrics.csv in {}",
         kind.name,
         t0.elapsed().as_secs_f64(),
-        a.out.display()
+        out.display()
     );
     Ok(())
 }

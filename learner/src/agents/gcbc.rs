@@ -4,10 +4,10 @@
 //! of its own trajectory, drawn uniformly. No value function. At evaluation the action is the
 //! actor's mean clipped to [-1, 1].
 //!
-//! Goals are the first `goal_dim` entries of a state: 2 (the position) by default, which is
-//! what an evaluation task gives. (OGBench conditions on full observations; a goal wider than
-//! the position needs the rest of a goal state at evaluation, which this file does not make
-//! up, so a wider goal is refused at load.)
+//! Goals (`goal`): the position (a state's first two entries, the default: OGBench's point
+//! maze observes the position alone) or the whole observation (OGBench's ant goals); an
+//! evaluation goal observation is the dataset's resting pose at the goal position
+//! ([`crate::agents::resting_pose`]).
 //!
 //!   L = mean_b -log N(a_b; pi(s_b, g_b), actor_std^2)          ([`Gcbc::actor_loss`])
 
@@ -19,7 +19,10 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{no_plans, read_checkpoint, GoalActor, Kind, PositionAgent};
+use crate::agents::{
+    goal_pose_of, no_plans, pose_at, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind,
+    PositionAgent,
+};
 use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
@@ -55,8 +58,8 @@ pub struct GcbcConfig {
     pub activation: Activation,
     /// The actor's fixed standard deviation.
     pub actor_std: f64,
-    /// Goal entries: the first `goal_dim` entries of a state (2: the position).
-    pub goal_dim: usize,
+    /// Goals: `position` (a state's first two entries) or `observation` (the whole state).
+    pub goal: GoalForm,
     /// Adam's learning rate.
     pub lr: f64,
     /// Transitions per update.
@@ -69,7 +72,7 @@ const DOCS: &[(&str, &str)] = &[
     ("hidden", "hidden widths of the actor MLP"),
     ("activation", "activation of its hidden layers: gelu or relu"),
     ("actor_std", "the actor's fixed standard deviation"),
-    ("goal_dim", "goal entries: the first goal_dim entries of a state (2: the position)"),
+    ("goal", "goals: position (a state's first two entries) or observation (the whole goal state, OGBench's)"),
     ("lr", "Adam's learning rate"),
     ("batch", "transitions per update"),
     ("steps", "updates"),
@@ -83,7 +86,7 @@ impl Default for GcbcConfig {
             hidden: vec![256, 256],
             activation: Activation::Gelu,
             actor_std: 1.0,
-            goal_dim: 2,
+            goal: GoalForm::Position,
             lr: 3e-4,
             batch: 256,
             steps: 16000,
@@ -99,8 +102,8 @@ impl GcbcConfig {
             None => GcbcConfig::default(),
             Some(t) => crate::config::read_over_defaults(&GcbcConfig::default(), t)?,
         };
-        if c.hidden.contains(&0) || c.batch == 0 || c.goal_dim == 0 || !(c.actor_std.is_finite() && c.actor_std > 0.0) {
-            return Err("config: hidden widths, batch, goal_dim and actor_std must be positive".into());
+        if c.hidden.contains(&0) || c.batch == 0 || !(c.actor_std.is_finite() && c.actor_std > 0.0) {
+            return Err("config: hidden widths, batch and actor_std must be positive".into());
         }
         Ok(c)
     }
@@ -121,8 +124,11 @@ impl GcbcConfig {
 pub struct Gcbc {
     pub config: GcbcConfig,
     pub obs_dim: usize,
+    pub goal_dim: usize,
     pub act_dim: usize,
     pub norm: Standardizer,
+    /// The observation an evaluation goal stands for (`goal_dim` entries, the position first).
+    pub goal_pose: Vec<f32>,
     actor: Mlp,
     params: Params<f32>,
 }
@@ -139,20 +145,30 @@ pub struct GcbcScratch {
 
 impl Gcbc {
     pub fn new(config: &GcbcConfig, obs_dim: usize, act_dim: usize, norm: Standardizer, seed: u64) -> Gcbc {
-        let mut widths = vec![obs_dim + config.goal_dim];
+        let goal_dim = config.goal.dims(obs_dim);
+        let mut widths = vec![obs_dim + goal_dim];
         widths.extend(&config.hidden);
         widths.push(act_dim);
         let mut params = Params::new();
         let net = MlpConfig { widths, activation: config.activation, layer_norm: false };
         let actor = Mlp::new(&mut params, net, &mut Rng::new(seed));
-        Gcbc { config: config.clone(), obs_dim, act_dim, norm, actor, params }
+        let goal_pose = vec![0.0; goal_dim];
+        Gcbc { config: config.clone(), obs_dim, goal_dim, act_dim, norm, goal_pose, actor, params }
+    }
+
+    /// The actor's parameters (for an optimiser outside [`train`]).
+    pub fn params(&self) -> &Params<f32> {
+        &self.params
+    }
+    pub fn params_mut(&mut self) -> &mut Params<f32> {
+        &mut self.params
     }
 
     /// The behaviour-cloning loss on `batch` (module comment): writes the actor's gradients.
     /// Metrics: `actor/loss`, `actor/bc_log_prob` (its negative), `actor/mse`, `actor/std`.
     pub fn actor_loss(&mut self, batch: &GoalBatch, s: &mut GcbcScratch) -> (f64, Metrics) {
         let n = batch.len();
-        self.norm.input(&batch.obs, &batch.goals, self.config.goal_dim, &mut s.x);
+        self.norm.input(&batch.obs, &batch.goals, self.goal_dim, &mut s.x);
         self.params.zero_grad();
         let mean = self.actor.forward(&self.params.values, &s.x, n, &mut s.cache).to_vec();
         let log_std = vec![self.config.actor_std.ln() as f32; self.act_dim];
@@ -183,8 +199,8 @@ impl Gcbc {
         cache: &mut MlpCache<f32>,
         actions: &mut [f32],
     ) {
-        let n = goals.len() / self.config.goal_dim;
-        self.norm.input(obs, goals, self.config.goal_dim, input);
+        let n = goals.len() / self.goal_dim;
+        self.norm.input(obs, goals, self.goal_dim, input);
         let mean = self.actor.forward(&self.params.values, input, n, cache);
         for (a, &m) in actions.iter_mut().zip(mean) {
             *a = m.clamp(-1.0, 1.0);
@@ -193,7 +209,10 @@ impl Gcbc {
 
     /// Checkpoint: the actor's tensors, the settings, sizes and standardiser in metadata.
     pub fn to_bytes(&self) -> Vec<u8> {
-        let meta = serde_json::json!({"kind": KIND_NAME, "gcbc": self.config, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": self.norm});
+        let mut meta = serde_json::json!({"kind": KIND_NAME, "gcbc": self.config, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": self.norm});
+        if self.goal_dim != 2 {
+            meta["goal_pose"] = serde_json::json!(self.goal_pose);
+        }
         checkpoint::to_bytes(&self.actor.tensors(&self.params.values, "actor"), &meta)
     }
 
@@ -209,14 +228,12 @@ impl Gcbc {
             serde_json::from_value(meta["norm"].clone()).map_err(|e| bad(format!("standardizer: {e}")))?;
         let dim = |k: &str| meta[k].as_u64().map(|v| v as usize).ok_or_else(|| bad(format!("no {k}")));
         let (od, ad) = (dim("obs_dim")?, dim("act_dim")?);
-        if norm.mean.len() != od || config.goal_dim == 0 || config.goal_dim > od {
-            return Err(bad(format!(
-                "standardizer of {} entries, goal width {}, {od}-d states",
-                norm.mean.len(),
-                config.goal_dim
-            )));
+        if norm.mean.len() != od || od < 2 {
+            return Err(bad(format!("standardizer of {} entries, {od}-d states", norm.mean.len())));
         }
+        let pose = goal_pose_of(&meta, config.goal.dims(od)).map_err(bad)?;
         let mut g = Gcbc::new(&config, od, ad, norm, 0);
+        g.goal_pose = pose;
         let map = checkpoint::expect_tensors(tensors, &g.actor.tensor_shapes("actor"))?;
         g.actor.load_tensors(&mut g.params.values, &map, "actor");
         Ok(g)
@@ -236,9 +253,10 @@ pub fn train(
     if let Some(bytes) = dir.reuse(stage, &settings, |line| observer.note(stage, line))? {
         return Gcbc::from_bytes(&bytes).map_err(|e| format!("actor.safetensors: {e}"));
     }
-    let sampler = GoalSampler::new(dataset, config.goal_dim).map_err(|e| format!("gcbc: {e}"))?;
     let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
     let mut actor = Gcbc::new(config, dataset.obs_dim, dataset.act_dim, norm, opts.seed);
+    actor.goal_pose = resting_pose(dataset)[..actor.goal_dim].to_vec();
+    let sampler = GoalSampler::new(dataset, actor.goal_dim).map_err(|e| format!("gcbc: {e}"))?;
     let mut optim = Adam::new(AdamConfig { lr: config.lr, ..Default::default() }, &actor.params);
     let (mut rng, goals) = (Rng::new(opts.seed ^ 0x6763_6263), GoalMix::actor_to_end());
     let (mut batch, mut scratch, mut rows) = (GoalBatch::default(), GcbcScratch::default(), Rows::default());
@@ -257,18 +275,9 @@ pub fn train(
     Ok(actor)
 }
 
-/// The trained actor in `dir`. Evaluation tasks give goal positions, so an actor trained on
-/// wider goals is refused.
+/// The trained actor in `dir`.
 fn load(dir: &Path) -> Result<Gcbc, String> {
-    let actor = read_checkpoint(dir, "actor", Gcbc::from_bytes)?;
-    if actor.config.goal_dim != 2 {
-        return Err(format!(
-            "{}: goals of {} entries; evaluation tasks give a position (2)",
-            dir.display(),
-            actor.config.goal_dim
-        ));
-    }
-    Ok(actor)
+    read_checkpoint(dir, "actor", Gcbc::from_bytes)
 }
 
 impl GoalActor for Gcbc {
@@ -278,8 +287,14 @@ impl GoalActor for Gcbc {
     fn act_dim(&self) -> usize {
         self.act_dim
     }
-    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]) {
-        Gcbc::act(self, obs, goals, input, cache, actions)
+    fn goal_dim(&self) -> usize {
+        self.goal_dim
+    }
+    fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
+        pose_at(&self.goal_pose, position, goal)
+    }
+    fn act(&self, obs: &[f32], goals: &[f32], scratch: &mut ActScratch, actions: &mut [f32]) {
+        Gcbc::act(self, obs, goals, &mut scratch.input, &mut scratch.cache, actions)
     }
 }
 

@@ -10,7 +10,9 @@
 //!
 //! Value and critic goals: the state itself, its trajectory at a geometric offset, or
 //! anywhere (20 / 50 / 30%); actor goals: a uniformly drawn later state of the trajectory.
-//! Goals are positions (a state's first two entries), what an evaluation task gives. States
+//! Goals (`goal`) are positions (a state's first two entries, the default: OGBench's point
+//! maze observes the position alone) or whole observations (OGBench's ant goals; at
+//! evaluation the dataset's resting pose at the goal position). States
 //! and goals are standardised as in `iql.rs`; actions enter the critic as they are.
 
 use std::sync::Arc;
@@ -20,7 +22,10 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{no_plans, read_checkpoint, GoalActor, Kind, PositionAgent};
+use crate::agents::{
+    goal_pose_of, no_plans, pose_at, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind,
+    PositionAgent,
+};
 use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
@@ -71,6 +76,8 @@ pub struct GciqlConfig {
     pub batch: usize,
     /// Updates.
     pub steps: usize,
+    /// Goals: `position` (a state's first two entries) or `observation` (the whole state).
+    pub goal: GoalForm,
     /// Shares of value goals that are the state itself, later on its trajectory, anywhere.
     pub value_p_cur: f64,
     pub value_p_traj: f64,
@@ -88,6 +95,7 @@ const DOCS: &[(&str, &str)] = &[
     ("lr", "Adam's learning rate, for all three networks"),
     ("batch", "transitions per update"),
     ("steps", "updates"),
+    ("goal", "goals: position (a state's first two entries) or observation (the whole goal state, OGBench's)"),
     ("value_p_cur", "share of value goals that are the state itself"),
     ("value_p_traj", "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)"),
     ("value_p_random", "share of value goals drawn from anywhere in the dataset"),
@@ -108,6 +116,7 @@ impl Default for GciqlConfig {
             lr: 3e-4,
             batch: 256,
             steps: 16000,
+            goal: GoalForm::Position,
             value_p_cur: 0.2,
             value_p_traj: 0.5,
             value_p_random: 0.3,
@@ -159,7 +168,10 @@ impl GciqlConfig {
 pub struct Gciql {
     pub config: GciqlConfig,
     pub obs_dim: usize,
+    pub goal_dim: usize,
     pub act_dim: usize,
+    /// The observation an evaluation goal stands for (`goal_dim` entries, the position first).
+    pub goal_pose: Vec<f32>,
     pub norm: Standardizer,
     value: Mlp,
     value_params: Params<f32>,
@@ -192,7 +204,8 @@ pub struct GciqlTrainer {
     scratch_grads: Vec<f32>,
 }
 
-/// `[(obs_dim + 2 + act_dim) x B]`: each column of `x` (`[(obs_dim + 2) x B]`) then its action.
+/// `[(obs_dim + goal_dim + act_dim) x B]`: each column of `x` (`[(obs_dim + goal_dim) x B]`)
+/// then its action.
 fn with_actions(x: &[f32], actions: &[f32], act_dim: usize, out: &mut Vec<f32>) {
     let n = actions.len() / act_dim;
     let w = x.len() / n.max(1);
@@ -213,14 +226,17 @@ impl Gciql {
             MlpConfig { widths, activation: config.activation, layer_norm }
         };
         let (mut value_params, mut critic_params, mut actor_params) = (Params::new(), Params::new(), Params::new());
-        let value = Mlp::new(&mut value_params, net(obs_dim + 2, 1, true), &mut rng);
-        let critic = Ensemble::new(&mut critic_params, net(obs_dim + 2 + act_dim, 1, true), 2, &mut rng);
-        let actor = Mlp::new(&mut actor_params, net(obs_dim + 2, act_dim, false), &mut rng);
+        let goal_dim = config.goal.dims(obs_dim);
+        let value = Mlp::new(&mut value_params, net(obs_dim + goal_dim, 1, true), &mut rng);
+        let critic = Ensemble::new(&mut critic_params, net(obs_dim + goal_dim + act_dim, 1, true), 2, &mut rng);
+        let actor = Mlp::new(&mut actor_params, net(obs_dim + goal_dim, act_dim, false), &mut rng);
         let target_params = critic_params.clone();
         Gciql {
             config: config.clone(),
             obs_dim,
+            goal_dim,
             act_dim,
+            goal_pose: vec![0.0; goal_dim],
             norm,
             value,
             value_params,
@@ -260,7 +276,7 @@ impl Gciql {
     /// `value/v_mean`, `value/v_max`, `value/v_min`.
     pub fn value_loss(&mut self, batch: &GoalBatch, s: &mut GciqlTrainer) -> (f64, Metrics) {
         let n = batch.len();
-        self.norm.input(&batch.obs, &batch.goals, 2, &mut s.x);
+        self.norm.input(&batch.obs, &batch.goals, self.goal_dim, &mut s.x);
         with_actions(&s.x, &batch.actions, self.act_dim, &mut s.xa);
         let q = self.critic.forward(&self.target_params.values, &s.xa, n, &mut s.q);
         s.targets.clear();
@@ -285,8 +301,8 @@ impl Gciql {
     /// critic's gradients. Metrics: `critic/loss`, `critic/q_mean`, `critic/q_max`, `critic/q_min`.
     pub fn critic_loss(&mut self, batch: &GoalBatch, s: &mut GciqlTrainer) -> (f64, Metrics) {
         let n = batch.len();
-        self.norm.input(&batch.obs, &batch.goals, 2, &mut s.x);
-        self.norm.input(&batch.next_obs, &batch.goals, 2, &mut s.x_next);
+        self.norm.input(&batch.obs, &batch.goals, self.goal_dim, &mut s.x);
+        self.norm.input(&batch.next_obs, &batch.goals, self.goal_dim, &mut s.x_next);
         with_actions(&s.x, &batch.actions, self.act_dim, &mut s.xa);
         let next_v = self.value.forward(&self.value_params.values, &s.x_next, n, &mut s.v_next);
         let gamma = self.config.discount as f32;
@@ -325,7 +341,7 @@ impl Gciql {
     /// `actor/q_abs_mean`, `actor/bc_log_prob`, `actor/mse`, `actor/std`.
     pub fn actor_loss(&mut self, batch: &GoalBatch, s: &mut GciqlTrainer) -> (f64, Metrics) {
         let (n, ad) = (batch.len(), self.act_dim);
-        self.norm.input(&batch.obs, &batch.goals, 2, &mut s.x);
+        self.norm.input(&batch.obs, &batch.goals, self.goal_dim, &mut s.x);
         self.actor_params.zero_grad();
         let mean = self.actor.forward(&self.actor_params.values, &s.x, n, &mut s.actor).to_vec();
         let clipped: Vec<f32> = mean.iter().map(|m| m.clamp(-1.0, 1.0)).collect();
@@ -421,8 +437,8 @@ impl Gciql {
         cache: &mut MlpCache<f32>,
         actions: &mut [f32],
     ) {
-        let n = goals.len() / 2;
-        self.norm.input(obs, goals, 2, input);
+        let n = goals.len() / self.goal_dim;
+        self.norm.input(obs, goals, self.goal_dim, input);
         let mean = self.actor.forward(&self.actor_params.values, input, n, cache);
         for (a, &m) in actions.iter_mut().zip(mean) {
             *a = m.clamp(-1.0, 1.0);
@@ -437,7 +453,10 @@ impl Gciql {
             t.extend(m.tensors(&self.target_params.values, &format!("target_critic.{k}")));
         }
         t.extend(self.actor.tensors(&self.actor_params.values, "actor"));
-        let meta = serde_json::json!({"kind": KIND_NAME, "gciql": self.config, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": self.norm});
+        let mut meta = serde_json::json!({"kind": KIND_NAME, "gciql": self.config, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "norm": self.norm});
+        if self.goal_dim != 2 {
+            meta["goal_pose"] = serde_json::json!(self.goal_pose);
+        }
         checkpoint::to_bytes(&t, &meta)
     }
 
@@ -456,7 +475,9 @@ impl Gciql {
         if norm.mean.len() != od || od < 2 {
             return Err(bad(format!("standardizer of {} entries for {od}-d states", norm.mean.len())));
         }
+        let pose = goal_pose_of(&meta, config.goal.dims(od)).map_err(bad)?;
         let mut g = Gciql::new(&config, od, ad, norm, 0);
+        g.goal_pose = pose;
         let mut shapes = g.value.tensor_shapes("value");
         for (k, m) in g.critic.members.iter().enumerate() {
             shapes.extend(m.tensor_shapes(&format!("critic.{k}")));
@@ -489,9 +510,10 @@ pub fn train(
     if let Some(bytes) = dir.reuse(STAGE, &settings, |line| observer.note(STAGE, line))? {
         return Gciql::from_bytes(&bytes).map_err(|e| format!("{STAGE}.safetensors: {e}"));
     }
-    let sampler = GoalSampler::new(dataset, 2).map_err(|e| format!("gciql: {e}"))?;
     let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
     let mut agent = Gciql::new(config, dataset.obs_dim, dataset.act_dim, norm, opts.seed);
+    agent.goal_pose = resting_pose(dataset)[..agent.goal_dim].to_vec();
+    let sampler = GoalSampler::new(dataset, agent.goal_dim).map_err(|e| format!("gciql: {e}"))?;
     let mut trainer = agent.trainer();
     let (value_goals, actor_goals) = (config.value_goals(), GoalMix::actor_to_end());
     let mut rng = Rng::new(opts.seed ^ 0x6763_6971_6c00);
@@ -524,8 +546,14 @@ impl GoalActor for Gciql {
     fn act_dim(&self) -> usize {
         self.act_dim
     }
-    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]) {
-        Gciql::act(self, obs, goals, input, cache, actions)
+    fn goal_dim(&self) -> usize {
+        self.goal_dim
+    }
+    fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
+        pose_at(&self.goal_pose, position, goal)
+    }
+    fn act(&self, obs: &[f32], goals: &[f32], scratch: &mut ActScratch, actions: &mut [f32]) {
+        Gciql::act(self, obs, goals, &mut scratch.input, &mut scratch.cache, actions)
     }
 }
 

@@ -3,8 +3,15 @@
 //! by expectile regression on the target's advantage (the IQL value loss of `iql.rs`); an
 //! actor by advantage-weighted regression with A = V(s', g) - V(s, g). Value goals: the state
 //! itself, its trajectory at a geometric offset, or anywhere (20 / 50 / 30%); actor goals: a
-//! uniformly drawn later state of the trajectory. Goals are positions (the first two entries
-//! of a state), what an evaluation task gives.
+//! uniformly drawn later state of the trajectory. Goals (`goal`) are positions (the first two
+//! entries of a state, the default: OGBench's point maze observes the position alone) or
+//! whole observations (OGBench's ant goals; at evaluation the dataset's resting pose at the
+//! goal position, [`crate::agents::resting_pose`]).
+//!
+//! One difference from OGBench's order, kept because QPHIL's policies share this code: the
+//! target value takes its Polyak step after the update's Adam step (OGBench: before, toward
+//! the value as it was). The agreement check measures its effect: 1.5e-5 in the target's
+//! weights after 10 updates.
 //!
 //! OGBench's settings for AntMaze: expectile 0.9, AWR temperature (alpha) 10, discount 0.99,
 //! Polyak 0.005, fixed std 1. The network shape and step budget are QPHIL's policies'.
@@ -16,10 +23,11 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{no_plans, read_checkpoint, GoalActor, Kind, PositionAgent};
+use crate::agents::{
+    no_plans, pose_at, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind, PositionAgent,
+};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::nn::activation::Activation;
-use crate::nn::mlp::MlpCache;
 use crate::run_dir::{metric, Rows, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train gcivl` and in the run folder's `agent.json`.
@@ -45,6 +53,8 @@ pub const KIND: Kind = Kind {
 pub struct GcivlConfig {
     /// The value and the actor ([`IqlConfig::DOCS`]).
     pub iql: IqlConfig,
+    /// Goals: `position` (a state's first two entries) or `observation` (the whole state).
+    pub goal: GoalForm,
     /// Share of value goals that are the state itself.
     pub value_p_cur: f64,
     /// Share of value goals later on the same trajectory, at a geometric offset.
@@ -54,6 +64,7 @@ pub struct GcivlConfig {
 }
 
 const DOCS: &[(&str, &str)] = &[
+    ("goal", "goals: position (a state's first two entries) or observation (the whole goal state, OGBench's)"),
     ("value_p_cur", "share of value goals that are the state itself"),
     ("value_p_traj", "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)"),
     ("value_p_random", "share of value goals drawn from anywhere in the dataset"),
@@ -80,6 +91,7 @@ impl Default for GcivlConfig {
                 value_activation: Activation::Gelu,
                 actor_activation: Activation::Gelu,
             },
+            goal: GoalForm::Position,
             value_p_cur: 0.2,
             value_p_traj: 0.5,
             value_p_random: 0.3,
@@ -136,10 +148,12 @@ pub fn train(
     if let Some(bytes) = dir.reuse(STAGE, &settings, |line| observer.note(STAGE, line))? {
         return GoalPolicy::from_bytes(&bytes, STAGE).map_err(|e| format!("{STAGE}.safetensors: {e}"));
     }
-    let sampler = GoalSampler::new(dataset, 2).map_err(|e| format!("gcivl: {e}"))?;
+    let goal_dim = config.goal.dims(dataset.obs_dim);
+    let sampler = GoalSampler::new(dataset, goal_dim).map_err(|e| format!("gcivl: {e}"))?;
     let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
     let c = &config.iql;
-    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm, opts.seed);
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, goal_dim, dataset.act_dim, norm, opts.seed);
+    p.goal_pose = resting_pose(dataset)[..goal_dim].to_vec();
     let mut trainer = p.trainer();
     let (value_goals, actor_goals) = (config.value_goals(), GoalMix::actor_to_end());
     let mut rng = Rng::new(opts.seed ^ 0x6763_6976_6c00);
@@ -172,8 +186,14 @@ impl GoalActor for GoalPolicy {
     fn act_dim(&self) -> usize {
         self.act_dim
     }
-    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]) {
-        GoalPolicy::act(self, obs, goals, input, cache, actions)
+    fn goal_dim(&self) -> usize {
+        self.goal_dim
+    }
+    fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
+        pose_at(&self.goal_pose, position, goal)
+    }
+    fn act(&self, obs: &[f32], goals: &[f32], scratch: &mut ActScratch, actions: &mut [f32]) {
+        GoalPolicy::act(self, obs, goals, &mut scratch.input, &mut scratch.cache, actions)
     }
 }
 

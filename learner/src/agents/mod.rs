@@ -11,7 +11,10 @@
 pub mod gcbc;
 pub mod gciql;
 pub mod gcivl;
+pub mod hiql;
 pub mod qphil;
+pub mod speed;
+pub mod trace;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -48,7 +51,7 @@ pub struct Kind {
 }
 
 /// Every agent kind.
-pub const KINDS: &[Kind] = &[qphil::KIND, gcbc::KIND, gcivl::KIND, gciql::KIND];
+pub const KINDS: &[Kind] = &[qphil::KIND, hiql::KIND, gcbc::KIND, gcivl::KIND, gciql::KIND];
 
 /// The kind called `name`.
 pub fn kind(name: &str) -> Result<&'static Kind, String> {
@@ -119,14 +122,93 @@ pub fn read_checkpoint<T>(
     from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 
-/// A policy that acts from the state and the goal position alone (GCBC, GCIVL, GCIQL): no
-/// plan, no state per episode beyond its goal.
+/// What a goal-conditioned baseline takes as its goal, the choice OGBench's agents leave to
+/// the dataset: the goal state's position, or the whole goal observation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GoalForm {
+    /// The first two entries of the goal state (what an evaluation task gives).
+    Position,
+    /// The whole goal observation, as OGBench's agents take it; at evaluation the entries
+    /// after the position are the dataset's resting pose ([`resting_pose`]).
+    Observation,
+}
+
+impl GoalForm {
+    /// Goal entries on `obs_dim`-d states.
+    pub fn dims(self, obs_dim: usize) -> usize {
+        match self {
+            GoalForm::Position => 2,
+            GoalForm::Observation => obs_dim,
+        }
+    }
+}
+
+/// The observation an evaluation goal stands for, beyond its position: the mean of the
+/// dataset's episode-start observations (episodes start at rest, the ant in its initial pose
+/// and still), as OGBench builds a goal observation by placing the robot at the goal in its
+/// initial pose with zero velocity. Its first two entries are replaced by the goal position.
+pub fn resting_pose(dataset: &Dataset) -> Vec<f32> {
+    let starts: Vec<usize> = dataset.episodes().iter().map(|r| r.start).collect();
+    let mut mean = vec![0.0f64; dataset.obs_dim];
+    for &t in &starts {
+        for (m, &v) in mean.iter_mut().zip(dataset.observation(t)) {
+            *m += v as f64 / starts.len().max(1) as f64;
+        }
+    }
+    mean.into_iter().map(|v| v as f32).collect()
+}
+
+/// The goal `[pose.len()]` an evaluation task's position stands for: the pose with the
+/// position in its first two entries.
+pub fn pose_at(pose: &[f32], position: [f64; 2], goal: &mut [f32]) {
+    goal.copy_from_slice(pose);
+    goal[0] = position[0] as f32;
+    goal[1] = position[1] as f32;
+}
+
+/// A checkpoint's goal pose (`goal_pose` in its metadata) for goals of `goal_dim` entries;
+/// position goals need none.
+pub fn goal_pose_of(meta: &serde_json::Value, goal_dim: usize) -> Result<Vec<f32>, String> {
+    match meta.get("goal_pose") {
+        None if goal_dim == 2 => Ok(vec![0.0; 2]),
+        None => Err(format!("goals of {goal_dim} entries but no goal_pose")),
+        Some(v) => {
+            let pose: Vec<f32> = serde_json::from_value(v.clone()).map_err(|e| format!("goal_pose: {e}"))?;
+            if pose.len() != goal_dim {
+                return Err(format!("goal_pose of {} entries for goals of {goal_dim}", pose.len()));
+            }
+            Ok(pose)
+        }
+    }
+}
+
+/// Buffers a [`GoalActor`] reuses between calls.
+#[derive(Default)]
+pub struct ActScratch {
+    pub input: Vec<f32>,
+    pub cache: MlpCache<f32>,
+    /// A hierarchical actor's high level (HIQL's subgoal).
+    pub high: MlpCache<f32>,
+    pub subgoal: Vec<f32>,
+}
+
+/// A policy that acts from the state and a goal alone (GCBC, GCIVL, GCIQL, HIQL): no plan, no
+/// state per episode beyond its goal.
 pub trait GoalActor: Send + Sync + 'static {
     fn obs_dim(&self) -> usize;
     fn act_dim(&self) -> usize;
-    /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goal positions `[2 x B]`,
-    /// clipped to [-1, 1]; `input` and `cache` are reused between calls.
-    fn act(&self, obs: &[f32], goals: &[f32], input: &mut Vec<f32>, cache: &mut MlpCache<f32>, actions: &mut [f32]);
+    /// Entries of a goal (2: the position).
+    fn goal_dim(&self) -> usize {
+        2
+    }
+    /// The goal `[goal_dim]` an evaluation task's goal position stands for.
+    fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
+        goal.copy_from_slice(&[position[0] as f32, position[1] as f32]);
+    }
+    /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goals `[goal_dim x B]`,
+    /// clipped to [-1, 1]; `scratch` is reused between calls.
+    fn act(&self, obs: &[f32], goals: &[f32], scratch: &mut ActScratch, actions: &mut [f32]);
 }
 
 /// A trained [`GoalActor`] of kind `kind`, loaded from the folder `dir`.
@@ -147,27 +229,29 @@ impl<A: GoalActor> TrainedAgent for PositionAgent<A> {
         format!("{} {}", self.kind, self.dir)
     }
     fn policy(self: Arc<Self>, slots: usize, _seed: u64) -> Box<dyn SlotPolicy> {
-        Box::new(GoalSlots { agent: self, goals: vec![0.0; 2 * slots], input: Vec::new(), cache: MlpCache::default() })
+        let goals = vec![0.0; self.actor.goal_dim() * slots];
+        Box::new(GoalSlots { agent: self, goals, scratch: ActScratch::default() })
     }
 }
 
-/// A [`PositionAgent`] driving env slots: each slot's goal position, one pass per batch.
+/// A [`PositionAgent`] driving env slots: each slot's goal, one pass per batch.
 struct GoalSlots<A> {
     agent: Arc<PositionAgent<A>>,
     goals: Vec<f32>,
-    input: Vec<f32>,
-    cache: MlpCache<f32>,
+    scratch: ActScratch,
 }
 
 impl<A: GoalActor> SlotPolicy for GoalSlots<A> {
     fn start(&mut self, slot: usize, _task_id: u64, goal: [f64; 2]) {
-        self.goals[2 * slot..2 * slot + 2].copy_from_slice(&[goal[0] as f32, goal[1] as f32]);
+        let gd = self.agent.actor.goal_dim();
+        self.agent.actor.goal_at(goal, &mut self.goals[gd * slot..gd * (slot + 1)]);
     }
     fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
         // One pass over every row (each column's output depends on that column alone); the
         // rows not running are ignored by the caller.
-        let goals = &self.goals[2 * first..2 * (first + running.len())];
-        self.agent.actor.act(obs, goals, &mut self.input, &mut self.cache, actions);
+        let gd = self.agent.actor.goal_dim();
+        let goals = &self.goals[gd * first..gd * (first + running.len())];
+        self.agent.actor.act(obs, goals, &mut self.scratch, actions);
     }
     fn finish(&mut self, _slot: usize, _final_position: [f32; 2]) -> Option<EpisodePlan> {
         None
