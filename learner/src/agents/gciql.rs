@@ -23,8 +23,7 @@ use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::agents::{
-    goal_pose_of, no_plans, pose_at, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind,
-    PositionAgent,
+    goal_pose_of, no_plans, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind, PositionAgent,
 };
 use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
@@ -546,11 +545,8 @@ impl GoalActor for Gciql {
     fn act_dim(&self) -> usize {
         self.act_dim
     }
-    fn goal_dim(&self) -> usize {
-        self.goal_dim
-    }
-    fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
-        pose_at(&self.goal_pose, position, goal)
+    fn goal_pose(&self) -> &[f32] {
+        &self.goal_pose
     }
     fn act(&self, obs: &[f32], goals: &[f32], scratch: &mut ActScratch, actions: &mut [f32]) {
         Gciql::act(self, obs, goals, &mut scratch.input, &mut scratch.cache, actions)

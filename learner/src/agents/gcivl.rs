@@ -23,9 +23,7 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler, Offset};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{
-    no_plans, pose_at, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind, PositionAgent,
-};
+use crate::agents::{no_plans, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind, PositionAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::nn::activation::Activation;
 use crate::run_dir::{metric, Rows, RunDir, TrainObserver, TrainOptions};
@@ -186,11 +184,8 @@ impl GoalActor for GoalPolicy {
     fn act_dim(&self) -> usize {
         self.act_dim
     }
-    fn goal_dim(&self) -> usize {
-        self.goal_dim
-    }
-    fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
-        pose_at(&self.goal_pose, position, goal)
+    fn goal_pose(&self) -> &[f32] {
+        &self.goal_pose
     }
     fn act(&self, obs: &[f32], goals: &[f32], scratch: &mut ActScratch, actions: &mut [f32]) {
         GoalPolicy::act(self, obs, goals, &mut scratch.input, &mut scratch.cache, actions)

@@ -926,13 +926,8 @@ impl GoalActor for Hiql {
     fn act_dim(&self) -> usize {
         self.act_dim
     }
-    fn goal_dim(&self) -> usize {
-        self.goal_dim
-    }
-    fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
-        goal.copy_from_slice(&self.goal_pose);
-        goal[0] = position[0] as f32;
-        goal[1] = position[1] as f32;
+    fn goal_pose(&self) -> &[f32] {
+        &self.goal_pose
     }
     fn act(&self, obs: &[f32], goals: &[f32], scratch: &mut ActScratch, actions: &mut [f32]) {
         Hiql::act(self, obs, goals, scratch, actions)

@@ -198,13 +198,16 @@ pub struct ActScratch {
 pub trait GoalActor: Send + Sync + 'static {
     fn obs_dim(&self) -> usize;
     fn act_dim(&self) -> usize;
+    /// The observation an evaluation goal stands for (`goal_dim` entries; the position first,
+    /// replaced by each task's goal position).
+    fn goal_pose(&self) -> &[f32];
     /// Entries of a goal (2: the position).
     fn goal_dim(&self) -> usize {
-        2
+        self.goal_pose().len()
     }
     /// The goal `[goal_dim]` an evaluation task's goal position stands for.
     fn goal_at(&self, position: [f64; 2], goal: &mut [f32]) {
-        goal.copy_from_slice(&[position[0] as f32, position[1] as f32]);
+        pose_at(self.goal_pose(), position, goal)
     }
     /// Actions `[act_dim x B]` for states `[obs_dim x B]` and goals `[goal_dim x B]`,
     /// clipped to [-1, 1]; `scratch` is reused between calls.
