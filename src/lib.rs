@@ -3,6 +3,7 @@
 pub mod agents;
 pub mod bench;
 pub mod eval;
+pub mod finetune;
 pub mod progress;
 pub mod render;
 pub mod sim_worker;

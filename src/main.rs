@@ -6,7 +6,7 @@ mod commands;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
-use commands::{bench, collect, demo, eval, info, render, train};
+use commands::{bench, collect, demo, eval, finetune, info, render, train};
 
 #[derive(Parser)]
 #[command(
@@ -47,6 +47,9 @@ enum Command {
     /// Evaluate a policy over tasks and write results.json (success rate with a 95% interval,
     /// one entry per episode).
     Eval(eval::EvalArgs),
+    /// Fine-tune a trained QPHIL agent online through the simulator workers (replay of
+    /// online episodes, mixed offline/online batches, periodic evaluation, checkpoints).
+    Finetune(finetune::FinetuneArgs),
     /// The trivial worker of `qphil bench ipc` (started by the bench, not by hand).
     #[command(hide = true)]
     IpcEchoWorker {
@@ -83,6 +86,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Dataset { command } => info::dataset_command(command),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Finetune(a) => finetune::run(a),
         Command::Bench { command } => bench::run(command),
         Command::IpcEchoWorker { args } => std::process::exit(qphil::bench::ipc::echo_worker(&args)),
         Command::SimWorker { args } => std::process::exit(qphil::sim_worker::main_with_args(&args)),

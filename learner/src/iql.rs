@@ -255,6 +255,61 @@ pub struct IqlTrainer {
     weights: Vec<f32>,
 }
 
+impl IqlTrainer {
+    /// The optimisers' moments as tensors `NAME.adam.NET.m` / `.v` (NET: value, actor and a
+    /// learned log-std) and their step counts in that order: what a training run needs
+    /// beside the policy's checkpoint to continue bit for bit.
+    pub fn state_tensors(&self, name: &str) -> (Vec<Tensor>, Vec<u64>) {
+        let (mut tensors, mut steps) = (Vec::new(), Vec::new());
+        for (net, o) in self.optimisers() {
+            let (m, v, t) = o.state();
+            for (part, data) in [("m", m), ("v", v)] {
+                tensors.push(Tensor {
+                    name: format!("{name}.adam.{net}.{part}"),
+                    shape: vec![data.len()],
+                    data: data.to_vec(),
+                });
+            }
+            steps.push(t);
+        }
+        (tensors, steps)
+    }
+
+    /// Continues from [`IqlTrainer::state_tensors`] (taken out of `tensors` by name).
+    pub fn load_state(
+        &mut self,
+        tensors: &mut std::collections::BTreeMap<String, Tensor>,
+        name: &str,
+        steps: &[u64],
+    ) -> Result<(), String> {
+        let nets = self.optimisers().len();
+        if steps.len() != nets {
+            return Err(format!("{name}: {} optimiser step counts, expected {nets}", steps.len()));
+        }
+        for (k, (net, o)) in self.optimisers_mut().into_iter().enumerate() {
+            let mut take = |part: &str| {
+                let key = format!("{name}.adam.{net}.{part}");
+                tensors.remove(&key).map(|t| t.data).ok_or_else(|| format!("optimiser state: no tensor {key}"))
+            };
+            let (m, v) = (take("m")?, take("v")?);
+            o.set_state(m, v, steps[k]).map_err(|e| format!("{name}.adam.{net}: {e}"))?;
+        }
+        Ok(())
+    }
+
+    fn optimisers(&self) -> Vec<(&'static str, &Adam<f32>)> {
+        let mut o = vec![("value", &self.optim_value), ("actor", &self.optim_actor)];
+        o.extend(self.optim_log_std.as_ref().map(|a| ("log_std", a)));
+        o
+    }
+
+    fn optimisers_mut(&mut self) -> Vec<(&'static str, &mut Adam<f32>)> {
+        let mut o = vec![("value", &mut self.optim_value), ("actor", &mut self.optim_actor)];
+        o.extend(self.optim_log_std.as_mut().map(|a| ("log_std", a)));
+        o
+    }
+}
+
 impl GoalPolicy {
     /// A fresh policy on `obs_dim`-d states, goals of the states' first `goal_dim` entries
     /// and `act_dim`-d actions.

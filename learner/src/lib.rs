@@ -11,10 +11,13 @@
 //!   landmark map, `tokenizer.safetensors`), [`sequences`] (landmark sequences,
 //!   relabelling targets, stitching), [`landmark_relabel`] (the landmark policy's batches),
 //!   [`planner`] (the GPT over landmarks), [`navigation`] (plan, follow, final approach).
+//! - [`finetune`]: QPHIL's online fine-tuning, the learner's half (replay, mixed batches,
+//!   snapshots, training state).
 //! - [`iql`]: goal-conditioned implicit Q-learning, each loss a function with its metrics.
 
 pub mod agents;
 pub mod config;
+pub mod finetune;
 pub mod iql;
 pub mod landmark_relabel;
 pub mod landmarks;

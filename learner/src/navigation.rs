@@ -281,6 +281,14 @@ impl SlotAgent {
     }
 }
 
+impl SlotAgent {
+    /// Acts with `agent` from now on, keeping every slot's episode (fine-tuning's policy
+    /// snapshots: the tokenizer and the planner are the same, so the plans stay valid).
+    pub fn set_agent(&mut self, agent: Arc<Agent>) {
+        self.agent = agent;
+    }
+}
+
 impl SlotPolicy for SlotAgent {
     fn start(&mut self, slot: usize, task_id: u64, goal: [f64; 2]) {
         self.episodes[slot] = self.agent.begin(goal);

@@ -111,6 +111,16 @@ impl GoalBatch {
         self.rewards.is_empty()
     }
 
+    /// Appends the rows of `other` (a batch of the same widths).
+    pub fn append(&mut self, other: &GoalBatch) {
+        self.obs.extend_from_slice(&other.obs);
+        self.next_obs.extend_from_slice(&other.next_obs);
+        self.goals.extend_from_slice(&other.goals);
+        self.actions.extend_from_slice(&other.actions);
+        self.rewards.extend_from_slice(&other.rewards);
+        self.masks.extend_from_slice(&other.masks);
+    }
+
     /// Appends row `t`'s state, next state and action.
     pub fn push_transition(&mut self, dataset: &Dataset, t: usize) {
         self.obs.extend_from_slice(dataset.observation(t));

@@ -34,6 +34,20 @@ impl Rng {
         Rng { s, spare_normal: None }
     }
 
+    /// The generator's whole state (for a checkpoint): its four words and the spare normal
+    /// of Box-Muller as bits.
+    pub fn state(&self) -> [u64; 5] {
+        let spare = self.spare_normal.map_or(u64::MAX, |v| v.to_bits());
+        [self.s[0], self.s[1], self.s[2], self.s[3], spare]
+    }
+
+    /// A generator continuing from [`Rng::state`]. (A spare normal whose bits are all ones,
+    /// a NaN the generator never makes, stands for none.)
+    pub fn from_state(state: [u64; 5]) -> Rng {
+        let spare = (state[4] != u64::MAX).then(|| f64::from_bits(state[4]));
+        Rng { s: [state[0], state[1], state[2], state[3]], spare_normal: spare }
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         let result = self.s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
         let t = self.s[1] << 17;

@@ -5,6 +5,7 @@ pub mod bench;
 pub mod collect;
 pub mod demo;
 pub mod eval;
+pub mod finetune;
 pub mod info;
 pub mod render;
 pub mod train;

@@ -226,7 +226,7 @@ fn p_random_is_default(v: &f64) -> bool {
 
 impl GoalPolicyConfig {
     /// The value goals' mix: these shares, trajectory goals at geometric offsets.
-    fn value_goals(&self) -> GoalMix {
+    pub fn value_goals(&self) -> GoalMix {
         GoalMix {
             p_cur: self.value_p_cur,
             p_traj: self.value_p_traj,

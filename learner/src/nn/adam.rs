@@ -38,6 +38,25 @@ impl<T: Float> Adam<T> {
         self.t
     }
 
+    /// The moments and the step count (for a checkpoint of a training run).
+    pub fn state(&self) -> (&[T], &[T], u64) {
+        (&self.m, &self.v, self.t)
+    }
+
+    /// Continues from [`Adam::state`]; refuses moments of another size.
+    pub fn set_state(&mut self, m: Vec<T>, v: Vec<T>, t: u64) -> Result<(), String> {
+        if m.len() != self.m.len() || v.len() != self.v.len() {
+            return Err(format!(
+                "optimiser state of {} / {} entries, the parameters have {}",
+                m.len(),
+                v.len(),
+                self.m.len()
+            ));
+        }
+        (self.m, self.v, self.t) = (m, v, t);
+        Ok(())
+    }
+
     /// One update from `params.grads` (which it leaves as they are).
     pub fn step(&mut self, params: &mut Params<T>) {
         assert_eq!(self.m.len(), params.len(), "optimizer and parameters differ in size");
