@@ -48,7 +48,7 @@ fn main() -> anyhow::Result<()> {
     config.planner.steps = 300;
     config.landmark_policy.steps = 2000;
     config.goal_policy.iql.steps = 2000;
-    let opts = TrainOptions { out: out.clone(), seed: 0, resume: true, only: None };
+    let opts = TrainOptions { out: out.clone(), seed: 0, resume: true, only: None, save_every: None };
     learner::agents::qphil::train(&data, &config, &opts, &mut Print).map_err(anyhow::Error::msg)?;
 
     // 3. Evaluate the run folder as `qphil eval --checkpoint` does, on 2 threads.

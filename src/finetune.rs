@@ -104,6 +104,8 @@ pub struct RunLog {
     pub wall_s: f64,
     /// Rollouts of the training rounds.
     pub rollout_s: f64,
+    /// Updates (the training thread's busy time in the default mode).
+    pub update_s: f64,
     pub eval_s: f64,
     /// The wall time of each evaluation of the curve.
     pub eval_wall_s: Vec<f64>,
@@ -645,9 +647,11 @@ fn run_sync(
         counters.update_credit += s.config.updates_per_step * run.results.iter().map(|r| r.steps as f64).sum::<f64>();
         let owed = counters.update_credit.floor();
         counters.update_credit -= owed;
+        let t = Instant::now();
         for _ in 0..owed as u64 {
             last_metrics = Some(learner.update(offline, &replay));
         }
+        counters.log.update_s += t.elapsed().as_secs_f64();
         published.set(Arc::new(learner.snapshot(&s.base)));
         counters.snapshots += 1;
         if s.show {
@@ -684,8 +688,9 @@ fn train_online(
     env_steps: u64,
     rx: Receiver<Msg>,
     published: &Published,
-) -> Result<u64> {
+) -> Result<(u64, f64)> {
     let mut received = env_steps;
+    let mut busy = 0.0;
     let mut dirty = false;
     let mut snapshots = 0;
     let mut last: Metrics = Metrics::new();
@@ -727,9 +732,11 @@ fn train_online(
             Some(Msg::WaitUpdates(steps, reply)) => waiters.push((steps, reply)),
             Some(Msg::Stop(finish)) => {
                 learner.refresh(replay, &s.base.landmarks);
+                let t = Instant::now();
                 while finish && owed(received, learner.updates) {
                     learner.update(offline, replay);
                 }
+                busy += t.elapsed().as_secs_f64();
                 break;
             }
             None => {}
@@ -739,7 +746,9 @@ fn train_online(
                 learner.refresh(replay, &s.base.landmarks);
                 dirty = false;
             }
+            let t = Instant::now();
             last = learner.update(offline, replay);
+            busy += t.elapsed().as_secs_f64();
             if learner.updates.is_multiple_of(s.config.snapshot_every) {
                 published.set(Arc::new(learner.snapshot(&s.base)));
                 snapshots += 1;
@@ -747,7 +756,7 @@ fn train_online(
         }
     }
     published.set(Arc::new(learner.snapshot(&s.base)));
-    Ok(snapshots + 1)
+    Ok((snapshots + 1, busy))
 }
 
 fn run_async(
@@ -820,8 +829,9 @@ fn run_async(
             Ok(())
         })();
         let _ = tx.send(Msg::Stop(complete && outcome.is_ok()));
-        let snapshots = trainer.join().expect("training thread")?;
+        let (snapshots, busy) = trainer.join().expect("training thread")?;
         counters.snapshots += snapshots;
+        counters.log.update_s += busy;
         outcome
     });
     result?;

@@ -95,3 +95,54 @@ fn hiql_without_representation_trains_and_evaluates_through_both_paths() {
     let config = "steps = 300\nuse_rep = false\ngoal = \"position\"\nvalue_hidden = [64]\nactor_hidden = [64]\n";
     train_and_evaluate("hiql", config, "policy,300,low_actor/adv");
 }
+
+/// `--save-every N` keeps run folders of the checkpoints at N, 2N, ... that evaluation reads,
+/// each the checkpoint a run of that many steps trains (the schedule does not depend on the
+/// step count), so one run gives a learning curve.
+#[test]
+fn save_every_keeps_the_checkpoints_a_shorter_run_trains() {
+    let dir = std::env::temp_dir().join(format!("qphil-save-every-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("pm.npz");
+    let collect = ["collect", "pointmaze-medium", "--style", "diverse", "--episodes", "50", "--seed", "0"];
+    let (ok, _, err) = qphil(&[&collect[..], &["--out", s(&data)]].concat());
+    assert!(ok, "{err}");
+    let train = |steps: usize, out: &Path, extra: &[&str]| {
+        let cfg = dir.join(format!("gcbc-{steps}.toml"));
+        std::fs::write(&cfg, format!("steps = {steps}\nhidden = [32, 32]\n")).unwrap();
+        let args = ["train", "gcbc", "--dataset", s(&data), "--out", s(out), "--config", s(&cfg)];
+        let (ok, out, err) = qphil(&[&args[..], extra].concat());
+        assert!(ok, "{out}{err}");
+    };
+    let long = dir.join("long");
+    train(300, &long, &["--save-every", "100"]);
+    let short = dir.join("short");
+    train(200, &short, &[]);
+    let names: Vec<String> = {
+        let mut v: Vec<String> = std::fs::read_dir(&long)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with("steps-"))
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(names, ["steps-100", "steps-200"], "the last step is the folder's own checkpoint");
+    let snap = long.join("steps-200");
+    // The same tensors (the metadata differs: it records each run's step count).
+    let tensors = |p: &Path| {
+        let b = std::fs::read(p).unwrap();
+        let header = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+        b[8 + header..].to_vec()
+    };
+    let (a, b) = (tensors(&snap.join("actor.safetensors")), tensors(&short.join("actor.safetensors")));
+    assert!(a == b && !a.is_empty(), "the 200-step snapshot differs from a 200-step run");
+    assert_eq!(std::fs::read(snap.join("agent.json")).unwrap(), std::fs::read(long.join("agent.json")).unwrap());
+    let results = dir.join("r.json");
+    let eval = ["eval", "--checkpoint", s(&snap), "--env", "pointmaze-medium", "--pairs", "10", "--out", s(&results)];
+    let (ok, _, err) = qphil(&eval);
+    assert!(ok, "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -6,7 +6,10 @@
 //! - per stage, `STAGE.safetensors` and its stamp `STAGE.settings.json`: what the checkpoint
 //!   was trained from (a fingerprint of the dataset's contents, the seed, the stage's
 //!   settings), so `--resume` keeps exactly the stages that would be trained again the same;
-//! - `metrics.csv`: `stage,step,metric,value`, appended per stage.
+//! - `metrics.csv`: `stage,step,metric,value`, appended per stage;
+//! - with `--save-every N`, `steps-N/`, `steps-2N/`, ...: run folders of the checkpoints at
+//!   those steps (a stage saves its own; the stages without one there, such as QPHIL's
+//!   tokenizer and planner, are copied in when training ends), for learning curves.
 //!
 //! Every file is written whole (temporary name, flush, rename). An agent's training code
 //! names its stages in order; `--stage NAME` reruns one (the stages before it must be in the
@@ -33,6 +36,9 @@ pub struct TrainOptions {
     pub resume: bool,
     /// Rerun this stage alone (by name).
     pub only: Option<String>,
+    /// Also save each stage's checkpoint every this many of its steps, as run folders
+    /// `steps-N/` that evaluation reads (learning curves).
+    pub save_every: Option<usize>,
 }
 
 /// What the caller sees of a run: progress per stage and notes (counts, skips).
@@ -78,6 +84,7 @@ pub struct RunDir {
     seed: u64,
     resume: bool,
     only: Option<usize>,
+    save_every: Option<usize>,
 }
 
 impl RunDir {
@@ -128,6 +135,7 @@ impl RunDir {
             seed: opts.seed,
             resume: opts.resume,
             only,
+            save_every: opts.save_every.filter(|&n| n > 0),
         })
     }
 
@@ -185,6 +193,50 @@ impl RunDir {
         self.index(stage);
         save_atomically(&self.checkpoint(stage), bytes)?;
         save_atomically(&self.stamp_file(stage), self.stamp(settings).to_string().as_bytes())
+    }
+
+    /// Saves `bytes()` as `steps-STEP/STAGE.safetensors` when `step` is a multiple of
+    /// `--save-every` (and not the stage's last step, which is the folder's own checkpoint).
+    pub fn snapshot(
+        &self,
+        stage: &str,
+        step: usize,
+        last: usize,
+        bytes: impl FnOnce() -> Vec<u8>,
+    ) -> Result<(), String> {
+        match self.save_every {
+            Some(n) if step.is_multiple_of(n) && step < last => {
+                let folder = self.dir.join(format!("steps-{step}"));
+                std::fs::create_dir_all(&folder).map_err(|e| format!("{}: {e}", folder.display()))?;
+                save_atomically(&folder.join(format!("{stage}.safetensors")), &bytes())
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Completes every `steps-N/` folder with `agent.json`, `config.toml` and the final
+    /// checkpoints of the stages it has none of; call once every stage is saved.
+    pub fn finish_snapshots(&self) -> Result<(), String> {
+        if self.save_every.is_none() {
+            return Ok(());
+        }
+        let entries = std::fs::read_dir(&self.dir).map_err(|e| format!("{}: {e}", self.dir.display()))?;
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if !(name.starts_with("steps-") && e.path().is_dir()) {
+                continue;
+            }
+            let mut files: Vec<String> = vec![KIND_FILE.into(), "config.toml".into()];
+            files.extend(self.stages.iter().map(|s| format!("{s}.safetensors")));
+            for f in files {
+                let (from, to) = (self.dir.join(&f), e.path().join(&f));
+                if !to.exists() && from.exists() {
+                    let bytes = std::fs::read(&from).map_err(|e| format!("{}: {e}", from.display()))?;
+                    save_atomically(&to, &bytes)?;
+                }
+            }
+        }
+        Ok(())
     }
 
     /// `metrics.csv`, opened for appending (its header written when new).
@@ -263,7 +315,7 @@ mod tests {
     }
 
     fn opts(dir: &Path, resume: bool, only: Option<&str>) -> TrainOptions {
-        TrainOptions { out: dir.to_path_buf(), seed: 3, resume, only: only.map(str::to_string) }
+        TrainOptions { out: dir.to_path_buf(), seed: 3, resume, only: only.map(str::to_string), save_every: None }
     }
 
     #[test]

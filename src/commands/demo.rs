@@ -59,7 +59,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     // QPHIL with its default settings.
     let agent_dir = out.join("qphil-pointmaze-medium");
     let config = QphilConfig::default();
-    let opts = TrainOptions { out: agent_dir.clone(), seed, resume: true, only: None };
+    let opts = TrainOptions { out: agent_dir.clone(), seed, resume: true, only: None, save_every: None };
     let t_train = std::time::Instant::now();
     learner::agents::qphil::train(&data, &config, &opts, &mut super::train::Console::default())
         .map_err(anyhow::Error::msg)?;

@@ -131,12 +131,13 @@ pub fn run(a: FinetuneArgs) -> Result<()> {
     let c = &summary.counters;
     let rate = |n: f64, s: f64| if s > 0.0 { n / s } else { 0.0 };
     println!(
-        "{} env steps ({:.0}/s in rollouts, {:.0}/s overall), {} updates ({:.1}/s), {} policy snapshots, {} episodes in the replay ({} dropped on physics errors), {} worker restarts, {:.0}s",
+        "{} env steps ({:.0}/s in rollouts, {:.0}/s overall), {} updates ({:.1}/s overall, {:.1}/s while updating), {} policy snapshots, {} episodes in the replay ({} dropped on physics errors), {} worker restarts, {:.0}s",
         c.env_steps,
         rate(c.env_steps as f64, c.log.rollout_s),
         rate(c.env_steps as f64, c.log.wall_s),
         summary.updates,
         rate(summary.updates as f64, c.log.wall_s),
+        rate(summary.updates as f64, c.log.update_s),
         c.snapshots,
         c.replay_episodes,
         c.dropped,

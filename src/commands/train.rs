@@ -36,6 +36,10 @@ pub struct TrainArgs {
     /// stages before it must be in --out.
     #[arg(long)]
     stage: Option<String>,
+    /// Also save the checkpoints every N steps of each stage as run folders DIR/steps-N/
+    /// (`qphil eval --checkpoint DIR/steps-N`): learning curves from one run.
+    #[arg(long)]
+    save_every: Option<usize>,
     /// Print the settings in use (defaults merged with --config) and exit.
     #[arg(long)]
     print_config: bool,
@@ -86,7 +90,13 @@ pub fn run(a: TrainArgs) -> Result<()> {
         dataset.act_dim
     );
     let t0 = std::time::Instant::now();
-    let opts = TrainOptions { out: out.clone(), seed: a.seed, resume: a.resume, only: a.stage.clone() };
+    let opts = TrainOptions {
+        out: out.clone(),
+        seed: a.seed,
+        resume: a.resume,
+        only: a.stage.clone(),
+        save_every: a.save_every,
+    };
     (kind.train)(&dataset, text.as_deref(), &opts, &mut Console::default()).map_err(anyhow::Error::msg)?;
     println!(
         "trained {} in {:.0} s; checkpoints, config.toml and metrics.csv in {}",

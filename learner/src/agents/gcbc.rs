@@ -268,9 +268,11 @@ pub fn train(
             observer.progress(stage, step, config.steps, &format!("actor loss {loss:.3}"));
             rows.extend(step, &metrics);
         }
+        dir.snapshot(stage, step, config.steps, || actor.to_bytes())?;
     }
     dir.save(stage, &settings, &actor.to_bytes())?;
     dir.metrics()?.write(stage, &rows)?;
+    dir.finish_snapshots()?;
     Ok(actor)
 }
 
@@ -355,7 +357,7 @@ mod tests {
             fn progress(&mut self, _: &str, _: usize, _: usize, _: &str) {}
             fn note(&mut self, _: &str, _: &str) {}
         }
-        let opts = TrainOptions { out: dir.clone(), seed: 2, resume: false, only: None };
+        let opts = TrainOptions { out: dir.clone(), seed: 2, resume: false, only: None, save_every: None };
         let g = train(&d, &config, &opts, &mut Quiet).unwrap();
         let mut a = vec![0.0; 3];
         g.act(

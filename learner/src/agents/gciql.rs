@@ -532,9 +532,11 @@ pub fn train(
             observer.progress(STAGE, step, config.steps, &status);
             rows.extend(step, &metrics);
         }
+        dir.snapshot(STAGE, step, config.steps, || agent.to_bytes())?;
     }
     dir.save(STAGE, &settings, &agent.to_bytes())?;
     dir.metrics()?.write(STAGE, &rows)?;
+    dir.finish_snapshots()?;
     Ok(agent)
 }
 

@@ -171,9 +171,11 @@ pub fn train(
             observer.progress(STAGE, step, c.steps, &status);
             rows.extend(step, &metrics);
         }
+        dir.snapshot(STAGE, step, c.steps, || p.to_bytes(STAGE))?;
     }
     dir.save(STAGE, &settings, &p.to_bytes(STAGE))?;
     dir.metrics()?.write(STAGE, &rows)?;
+    dir.finish_snapshots()?;
     Ok(p)
 }
 

@@ -368,13 +368,9 @@ pub fn train(
     for (stage, rows) in [Stage::Planner, Stage::LandmarkPolicy, Stage::GoalPolicy].into_iter().zip(&r) {
         metrics.write(stage.name(), rows)?;
     }
-    Ok(Agent {
-        landmarks,
-        planner: planner?,
-        landmark_policy: landmark_policy?,
-        goal_policy: goal_policy?,
-        config: config.agent.clone(),
-    })
+    let (planner, landmark_policy, goal_policy) = (planner?, landmark_policy?, goal_policy?);
+    dir.finish_snapshots()?;
+    Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config: config.agent.clone() })
 }
 
 fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<Landmarks, String> {
@@ -485,6 +481,7 @@ fn landmark_stage(
         if (step + 1) % every == 0 || step + 1 == c.steps {
             report_iql(run, stage, step + 1, c.steps, &l, rows);
         }
+        run.dir.snapshot(stage.name(), step + 1, c.steps, || p.to_bytes(stage.name()))?;
     }
     run.save(stage, &p.to_bytes(stage.name()))?;
     Ok(p)
@@ -514,6 +511,7 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
         if (step + 1) % every == 0 || step + 1 == c.steps {
             report_iql(run, stage, step + 1, c.steps, &l, rows);
         }
+        run.dir.snapshot(stage.name(), step + 1, c.steps, || p.to_bytes(stage.name()))?;
     }
     run.save(stage, &p.to_bytes(stage.name()))?;
     Ok(p)
