@@ -7,7 +7,9 @@
 //! taken only when the version changed) and records each slot's transitions; an episode goes
 //! to the replay only when it ended (`Controller::finish`), so an episode cut short by a
 //! worker's death (the runtime runs it again from its start) is never half-appended, and an
-//! episode that ended on a physics error is dropped.
+//! episode that ended on a physics error is dropped. Training episodes may add Gaussian
+//! noise (`explore_noise`, seeded by the task) to the actions they execute and record;
+//! evaluation acts deterministically.
 //!
 //! - default: a training thread owns the learner ([`learner::finetune::OnlineQphil`]) and
 //!   the replay, receives finished episodes, updates while it owes updates
@@ -148,6 +150,8 @@ struct Partial {
     task: Option<TaskSpec>,
     obs: Vec<f32>,
     actions: Vec<f32>,
+    /// The episode's exploration noise, seeded by its task.
+    noise: Option<Rng>,
 }
 
 /// The agent on env slots, switching to newer snapshots, recording episodes when `sink` is
@@ -159,7 +163,13 @@ struct OnlineController {
     sink: Option<Sender<Msg>>,
     partial: Vec<Partial>,
     dims: (usize, usize),
+    /// The std of the Gaussian noise added to the recorded episodes' actions (0: none).
+    noise: f32,
+    seed: u64,
 }
+
+/// The stream of the training episodes' exploration noise.
+const NOISE: u64 = 0x6e6f_6973;
 
 impl OnlineController {
     fn new(
@@ -168,10 +178,12 @@ impl OnlineController {
         seed: u64,
         sink: Option<Sender<Msg>>,
         dims: (usize, usize),
+        noise: f32,
     ) -> Self {
         let (version, agent) = published.get();
         let partial = (0..slots).map(|_| Partial::default()).collect();
-        OnlineController { agent: SlotAgent::new(agent, slots, seed), published, version, sink, partial, dims }
+        let agent = SlotAgent::new(agent, slots, seed);
+        OnlineController { agent, published, version, sink, partial, dims, noise, seed: derive_seed(seed, NOISE) }
     }
 }
 
@@ -183,6 +195,7 @@ impl Controller for OnlineController {
         p.task = Some(*task);
         p.obs.clear();
         p.actions.clear();
+        p.noise = (self.noise > 0.0).then(|| Rng::new(derive_seed(self.seed, task.task_id)));
     }
     fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
         self.act_batch(slot, &[true], obs, action);
@@ -198,8 +211,14 @@ impl Controller for OnlineController {
             let (od, ad) = self.dims;
             for (i, _) in running.iter().enumerate().filter(|(_, r)| **r) {
                 let p = &mut self.partial[first + i];
+                let a = &mut actions[i * ad..(i + 1) * ad];
+                if let Some(rng) = p.noise.as_mut() {
+                    for v in a.iter_mut() {
+                        *v = (*v + self.noise * rng.normal() as f32).clamp(-1.0, 1.0);
+                    }
+                }
                 p.obs.extend_from_slice(&obs[i * od..(i + 1) * od]);
-                p.actions.extend_from_slice(&actions[i * ad..(i + 1) * ad]);
+                p.actions.extend_from_slice(a);
             }
         }
     }
@@ -228,16 +247,14 @@ fn rollout(
     published: &Arc<Published>,
     sink: Option<Sender<Msg>>,
     seed: u64,
+    noise: f64,
 ) -> Result<EvalRun> {
     let dims = (spec.obs_dim(), spec.act_dim());
     let sink = Mutex::new(sink);
-    crate::eval::evaluate(
-        spec.clone(),
-        tasks,
-        execution,
-        |_, slots| OnlineController::new(published.clone(), slots, seed, sink.lock().unwrap().clone(), dims),
-        false,
-    )
+    let make = |_: &EnvSpec, slots| {
+        OnlineController::new(published.clone(), slots, seed, sink.lock().unwrap().clone(), dims, noise as f32)
+    };
+    crate::eval::evaluate(spec.clone(), tasks, execution, make, false)
 }
 
 /// Streams of the run's seed.
@@ -328,7 +345,7 @@ impl Session {
     /// Evaluates the published policy on the fixed pairs; None when interrupted.
     fn evaluate(&self, published: &Arc<Published>, counters: &mut Counters, updates: u64) -> Result<Option<Report>> {
         let t = Instant::now();
-        let run = rollout(&self.spec, &self.eval_tasks, &self.execution, published, None, self.seed)?;
+        let run = rollout(&self.spec, &self.eval_tasks, &self.execution, published, None, self.seed, 0.0)?;
         counters.log.eval_s += t.elapsed().as_secs_f64();
         counters.log.worker_restarts += run.worker_restarts as u64;
         if !run.complete {
@@ -623,7 +640,7 @@ fn run_sync(
         let tasks = training_tasks(&s.spec, offline, &s.config, s.seed, counters.rounds, counters.episodes, n)?;
         let (tx, rx) = channel();
         let t = Instant::now();
-        let run = rollout(&s.spec, &tasks, &s.execution, &published, Some(tx), s.seed)?;
+        let run = rollout(&s.spec, &tasks, &s.execution, &published, Some(tx), s.seed, s.config.explore_noise)?;
         if !run.complete || runtime::process::termination_requested() {
             // The round is dropped whole: a resumed run replays it from its start.
             complete = false;
@@ -649,7 +666,7 @@ fn run_sync(
         counters.update_credit -= owed;
         let t = Instant::now();
         for _ in 0..owed as u64 {
-            last_metrics = Some(learner.update(offline, &replay));
+            last_metrics = Some(learner.update(offline, &replay).map_err(anyhow::Error::msg)?);
         }
         counters.log.update_s += t.elapsed().as_secs_f64();
         published.set(Arc::new(learner.snapshot(&s.base)));
@@ -734,7 +751,7 @@ fn train_online(
                 learner.refresh(replay, &s.base.landmarks);
                 let t = Instant::now();
                 while finish && owed(received, learner.updates) {
-                    learner.update(offline, replay);
+                    learner.update(offline, replay).map_err(anyhow::Error::msg)?;
                 }
                 busy += t.elapsed().as_secs_f64();
                 break;
@@ -747,7 +764,7 @@ fn train_online(
                 dirty = false;
             }
             let t = Instant::now();
-            last = learner.update(offline, replay);
+            last = learner.update(offline, replay).map_err(anyhow::Error::msg)?;
             busy += t.elapsed().as_secs_f64();
             if learner.updates.is_multiple_of(s.config.snapshot_every) {
                 published.set(Arc::new(learner.snapshot(&s.base)));
@@ -804,7 +821,15 @@ fn run_async(
                 let n = round_episodes(s);
                 let tasks = training_tasks(&s.spec, offline, &s.config, s.seed, counters.rounds, counters.episodes, n)?;
                 let t = Instant::now();
-                let run = rollout(&s.spec, &tasks, &s.execution, &published, Some(tx.clone()), s.seed)?;
+                let run = rollout(
+                    &s.spec,
+                    &tasks,
+                    &s.execution,
+                    &published,
+                    Some(tx.clone()),
+                    s.seed,
+                    s.config.explore_noise,
+                )?;
                 counters.log.rollout_s += t.elapsed().as_secs_f64();
                 counters.log.worker_restarts += run.worker_restarts as u64;
                 let steps: u64 = run.results.iter().map(|r| r.steps as u64).sum();

@@ -35,10 +35,12 @@ use crate::run_dir::Metrics;
 pub struct FinetuneConfig {
     pub online_steps: u64,
     pub online_ratio: f64,
+    pub mix: String,
     pub updates_per_step: f64,
     pub snapshot_every: u64,
     pub round_episodes: usize,
     pub tasks: String,
+    pub explore_noise: f64,
     pub eval_every: u64,
     pub eval_pairs: usize,
     pub checkpoint_every: u64,
@@ -49,10 +51,15 @@ pub struct FinetuneConfig {
 pub const DOCS: &[(&str, &str)] = &[
     ("online_steps", "env steps to collect online (rounds of whole episodes: the last round may pass it)"),
     ("online_ratio", "share of every batch drawn from the online episodes (RLPD's 0.5); the rest is offline data"),
+    (
+        "mix",
+        "proportional: the online share is the replay's share of all rows, up to online_ratio; fixed: online_ratio from the first episode",
+    ),
     ("updates_per_step", "updates of both low-level policies per online env step (the update-to-data ratio)"),
     ("snapshot_every", "updates between the policy snapshots the rollouts switch to"),
     ("round_episodes", "training episodes per rollout round (0: 4 per env slot)"),
     ("tasks", "training tasks: random (random start/goal pairs) or dataset (start and end of random offline episodes)"),
+    ("explore_noise", "std of the Gaussian noise added to the training episodes' actions (clipped to [-1, 1]); 0: the deterministic policy"),
     ("eval_every", "online env steps between evaluations (at the end of a round)"),
     ("eval_pairs", "random pairs of every evaluation: one fixed set, drawn apart from the training tasks"),
     ("checkpoint_every", "online env steps between checkpoints (policies, training state, replay buffer)"),
@@ -64,10 +71,12 @@ impl Default for FinetuneConfig {
         FinetuneConfig {
             online_steps: 200_000,
             online_ratio: 0.5,
+            mix: "proportional".into(),
             updates_per_step: 0.05,
             snapshot_every: 50,
             round_episodes: 0,
             tasks: "random".into(),
+            explore_noise: 0.0,
             eval_every: 50_000,
             eval_pairs: 200,
             checkpoint_every: 100_000,
@@ -94,8 +103,14 @@ impl FinetuneConfig {
         if self.snapshot_every == 0 || self.eval_every == 0 || self.checkpoint_every == 0 || self.eval_pairs == 0 {
             return Err("config: snapshot_every, eval_every, checkpoint_every and eval_pairs must be positive".into());
         }
+        if !(self.explore_noise.is_finite() && self.explore_noise >= 0.0) {
+            return Err(format!("config: explore_noise {} must be finite and >= 0", self.explore_noise));
+        }
         if !(self.lr.is_finite() && self.lr >= 0.0) {
             return Err(format!("config: lr {} must be finite and >= 0", self.lr));
+        }
+        if self.mix != "proportional" && self.mix != "fixed" {
+            return Err(format!("config: mix `{}`: expected proportional or fixed", self.mix));
         }
         if self.tasks != "random" && self.tasks != "dataset" {
             return Err(format!("config: tasks `{}`: expected random or dataset", self.tasks));
@@ -223,6 +238,10 @@ pub struct OnlineQphil {
     /// The replay's rows when `online` was built.
     online_rows: usize,
     online_ratio: f64,
+    /// The share follows the replay's size (`mix = "proportional"`).
+    proportional: bool,
+    /// Rows of the offline dataset.
+    offline_rows: usize,
     value_goals: GoalMix,
     actor_goals: GoalMix,
     rng: Rng,
@@ -269,6 +288,8 @@ impl OnlineQphil {
             online: None,
             online_rows: 0,
             online_ratio: finetune.online_ratio,
+            proportional: finetune.mix == "proportional",
+            offline_rows: offline.len(),
             value_goals: config.goal_policy.value_goals(),
             actor_goals: GoalMix::actor_within(actor_goal_horizon),
             rng: Rng::new(qphil_data::rng::derive_seed(seed, FINETUNE_STREAM)),
@@ -286,20 +307,28 @@ impl OnlineQphil {
         }
     }
 
-    /// Rows of a batch of `n` drawn from the replay: `online_ratio` of them once the replay
-    /// has samplers, else none.
+    /// Rows of a batch of `n` drawn from the replay once it has samplers (else none):
+    /// `online_ratio` of them, or with `mix = "proportional"` the replay's share of all
+    /// rows when that is smaller (a small replay is not drawn from as often as half the
+    /// batch would: measured on pointmaze-medium, RESULTS.md).
     fn online_rows_of(&self, n: usize) -> usize {
-        if self.online.is_some() {
-            (n as f64 * self.online_ratio).round() as usize
-        } else {
-            0
+        if self.online.is_none() {
+            return 0;
         }
+        let share = if self.proportional {
+            let own = self.online_rows as f64 / (self.online_rows + self.offline_rows) as f64;
+            own.min(self.online_ratio)
+        } else {
+            self.online_ratio
+        };
+        (n as f64 * share).round() as usize
     }
 
     /// One update of both policies on mixed batches (the replay as at the last
     /// [`OnlineQphil::refresh`]). Metrics: the landmark policy's as `landmark/...`, the goal
-    /// policy's as `goal/...`, and `batch/online_share`.
-    pub fn update(&mut self, offline: &Dataset, replay: &Replay) -> Metrics {
+    /// policy's as `goal/...`, and `batch/online_share`. A loss that is not finite is an
+    /// error (training stops rather than act with broken policies).
+    pub fn update(&mut self, offline: &Dataset, replay: &Replay) -> Result<Metrics, String> {
         let mut metrics = Metrics::new();
         // The landmark policy: one batch for its value and its actor.
         let n = self.landmark_policy.config.batch;
@@ -327,7 +356,13 @@ impl OnlineQphil {
         metrics.extend(m.into_iter().map(|(name, v)| (prefixed("goal", name), v)));
         metrics.push(("batch/online_share", k as f64 / n as f64));
         self.updates += 1;
-        metrics
+        for name in ["landmark/value/loss", "landmark/actor/loss", "goal/value/loss", "goal/actor/loss"] {
+            let v = crate::run_dir::metric(&metrics, name);
+            if !v.is_finite() {
+                return Err(format!("fine-tuning diverged: {name} is {v} at update {}", self.updates));
+            }
+        }
+        Ok(metrics)
     }
 
     /// The agent the rollouts act with: `base`'s tokenizer, planner and run-time settings
@@ -467,17 +502,17 @@ mod tests {
     #[test]
     fn batches_mix_offline_and_online_rows_by_the_ratio() {
         let (data, agent, config) = line_world();
-        let ft = FinetuneConfig { online_ratio: 0.25, ..Default::default() };
+        let ft = FinetuneConfig { online_ratio: 0.25, mix: "fixed".into(), ..Default::default() };
         let mut learner = OnlineQphil::new(&agent, &config, &data, &ft, 0).unwrap();
         let mut replay = Replay::new(2, 1);
         // No online data yet: whole offline batches.
-        let m = learner.update(&data, &replay);
+        let m = learner.update(&data, &replay).unwrap();
         assert_eq!(crate::run_dir::metric(&m, "batch/online_share"), 0.0);
         // Online episodes at y = 0.5 (no offline row has it): a quarter of each batch.
         let obs: Vec<f32> = (0..11).flat_map(|i| [i as f32 * 0.5, 0.5]).collect();
         replay.push_episode(&obs, &[1.0; 10], [5.0, 0.5], &agent.landmarks.tokenizer).unwrap();
         learner.refresh(&replay, &agent.landmarks);
-        let m = learner.update(&data, &replay);
+        let m = learner.update(&data, &replay).unwrap();
         assert_eq!(crate::run_dir::metric(&m, "batch/online_share"), 0.25);
         for b in &learner.batches {
             let online = b.obs.chunks(2).filter(|o| o[1] == 0.5).count();
@@ -488,6 +523,12 @@ mod tests {
             assert!(crate::run_dir::metric(&m, name).is_finite(), "{name}");
         }
         assert_eq!(learner.updates, 2);
+        // Proportional: the replay's 11 of 231 rows give 1 of 16 rows (not the ratio's 4).
+        let ft = FinetuneConfig { online_ratio: 0.25, ..Default::default() };
+        let mut learner = OnlineQphil::new(&agent, &config, &data, &ft, 0).unwrap();
+        learner.refresh(&replay, &agent.landmarks);
+        let m = learner.update(&data, &replay).unwrap();
+        assert_eq!(crate::run_dir::metric(&m, "batch/online_share"), 1.0 / 16.0);
     }
 
     #[test]
@@ -497,7 +538,7 @@ mod tests {
         let mut a = OnlineQphil::new(&agent, &config, &data, &ft, 7).unwrap();
         let replay = Replay::new(2, 1);
         for _ in 0..3 {
-            a.update(&data, &replay);
+            a.update(&data, &replay).unwrap();
         }
         let state = a.state_bytes(&serde_json::json!({"env_steps": 42}));
         // A second learner from the policies as saved and the state continues identically.
@@ -506,8 +547,8 @@ mod tests {
         assert_eq!(b.restore_state(&state).unwrap()["env_steps"], 42);
         assert_eq!(b.updates, 3);
         for _ in 0..2 {
-            a.update(&data, &replay);
-            b.update(&data, &replay);
+            a.update(&data, &replay).unwrap();
+            b.update(&data, &replay).unwrap();
         }
         assert_eq!(a.landmark_policy.to_bytes("landmark_policy"), b.landmark_policy.to_bytes("landmark_policy"));
         assert_eq!(a.goal_policy.to_bytes("goal_policy"), b.goal_policy.to_bytes("goal_policy"));
@@ -520,7 +561,9 @@ mod tests {
         let c = FinetuneConfig::from_toml("online_ratio = 0.3\n").unwrap();
         assert_eq!(c.online_ratio, 0.3);
         assert_eq!(FinetuneConfig::from_toml(&c.documented()).unwrap(), c);
-        for bad in ["online_ratio = 1.5\n", "tasks = \"mine\"\n", "eval_every = 0\n", "unknown = 1\n"] {
+        for bad in
+            ["online_ratio = 1.5\n", "mix = \"half\"\n", "tasks = \"mine\"\n", "eval_every = 0\n", "unknown = 1\n"]
+        {
             assert!(FinetuneConfig::from_toml(bad).is_err(), "{bad}");
         }
     }

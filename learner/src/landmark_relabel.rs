@@ -11,7 +11,9 @@ use crate::sequences::landmark_targets;
 
 /// The landmark policy's relabelled transitions.
 pub struct LandmarkSampler {
-    /// The rows with a next row in their episode and a later landmark.
+    /// The rows with a next row in their episode and a later landmark that has a centroid
+    /// (a landmark the tokenizer's own data never fell in has none: data of another source,
+    /// such as fine-tuning's online episodes, can reach one).
     pub rows: Vec<usize>,
     /// Each row's target: the first later landmark that differs from its own.
     pub targets: Vec<u32>,
@@ -26,7 +28,8 @@ impl LandmarkSampler {
         for r in dataset.episodes() {
             let tg = landmark_targets(&tokens[r.clone()]);
             for (k, t) in r.clone().enumerate() {
-                if let (Some(w), true) = (tg[k], t + 1 < r.end) {
+                let target = tg[k].filter(|&w| landmarks.centroid(w).is_some());
+                if let (Some(w), true) = (target, t + 1 < r.end) {
                     rows.push(t);
                     targets.push(w);
                     reached.push(tokens[t + 1] == w);
@@ -107,5 +110,25 @@ mod tests {
         // Landmark 1's centroid is the mean of x = 2, 3, 3, 2.
         assert_eq!(landmarks.map.centroids[1], [2.5, 0.0]);
         assert!(landmarks.map.adjacent(0, 1) && landmarks.map.adjacent(1, 2) && !landmarks.map.adjacent(0, 2));
+    }
+
+    #[test]
+    fn a_target_landmark_without_data_is_not_a_goal() {
+        let d = line_dataset();
+        let grid = GridTokenizer { min: [0.0, -1.0], max: [5.0, 1.0], nx: 3, ny: 1 };
+        // The landmark map of x = 0, 1, 2 alone: landmark 2 has no centroid.
+        let mut first = d.clone();
+        first.observations.truncate(6);
+        first.actions.truncate(3);
+        first.goals.truncate(6);
+        first.terminals = vec![0.0, 0.0, 1.0];
+        let map = LandmarkMap::new(&first, &dataset_tokens(&first, &grid), grid.tokens());
+        let landmarks = Landmarks { map, tokenizer: TrainedTokenizer::Grid(grid.clone()) };
+        assert!(landmarks.centroid(2).is_none());
+        let s = LandmarkSampler::new(&d, &dataset_tokens(&d, &grid), &landmarks);
+        assert_eq!(s.rows, vec![0, 1, 6, 7, 8, 9], "rows 2 and 3, toward landmark 2, are left out");
+        let mut b = GoalBatch::default();
+        s.fill(&d, 32, &mut Rng::new(1), &mut b);
+        assert!(b.goals.iter().all(|g| g.is_finite()));
     }
 }
