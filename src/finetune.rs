@@ -470,6 +470,20 @@ pub fn finetune(run: FinetuneRun) -> Result<FinetuneSummary> {
             out.display()
         );
     }
+    // The agent (the offline run's, or the fine-tuned policies of the folder being resumed),
+    // checked against the env and the dataset before anything is written.
+    let base = Arc::new(load_agent(if resume { &out } else { &checkpoint }).map_err(anyhow::Error::msg)?);
+    if base.goal_policy.obs_dim != spec.obs_dim() || base.goal_policy.act_dim != spec.act_dim() {
+        bail!(
+            "the agent was trained on {}-d states and {}-d actions; {} has {} and {}",
+            base.goal_policy.obs_dim,
+            base.goal_policy.act_dim,
+            spec.name,
+            spec.obs_dim(),
+            spec.act_dim()
+        );
+    }
+    let mut learner = OnlineQphil::new(&base, &qconfig, &offline, &config, seed).map_err(anyhow::Error::msg)?;
     if !resume {
         std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
         for f in COPIED {
@@ -492,19 +506,6 @@ pub fn finetune(run: FinetuneRun) -> Result<FinetuneSummary> {
         }
         save(&out, SETTINGS, config.to_toml().as_bytes())?;
     }
-    // The agent: the offline run's, or the fine-tuned policies of the folder being resumed.
-    let base = Arc::new(load_agent(if resume { &out } else { &checkpoint }).map_err(anyhow::Error::msg)?);
-    if base.goal_policy.obs_dim != spec.obs_dim() || base.goal_policy.act_dim != spec.act_dim() {
-        bail!(
-            "the agent was trained on {}-d states and {}-d actions; {} has {} and {}",
-            base.goal_policy.obs_dim,
-            base.goal_policy.act_dim,
-            spec.name,
-            spec.obs_dim(),
-            spec.act_dim()
-        );
-    }
-    let mut learner = OnlineQphil::new(&base, &qconfig, &offline, &config, seed).map_err(anyhow::Error::msg)?;
     let mut replay = Replay::new(spec.obs_dim(), spec.act_dim());
     let mut counters = Counters { next_eval: 0, next_checkpoint: config.checkpoint_every, ..Default::default() };
     if resume {

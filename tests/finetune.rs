@@ -6,6 +6,8 @@
 //! policy snapshots) runs, stops on SIGINT with a checkpoint and resumes; the fine-tuned
 //! folder is a QPHIL run folder `qphil eval` reads.
 
+mod common;
+use common::children;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
@@ -154,29 +156,18 @@ fn sync_finetuning_keeps_its_score_and_resumes_bit_for_bit() {
     run_ok("ftsync", &[&sync_args(&parts, &config, "30000")[..], &["--resume"]].concat());
     same_files(&whole, &parts);
 
+    // A truncated training state is refused by name.
+    let state = parts.join("finetune_state.safetensors");
+    let bytes = std::fs::read(&state).unwrap();
+    std::fs::write(&state, &bytes[..bytes.len() / 2]).unwrap();
+    let bad = qphil("ftsync").args(sync_args(&parts, &config, "40000")).arg("--resume").output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("finetune_state.safetensors"), "{err}");
+
     // Another seed gives other bytes (the check above can fail).
     let other = dir.join("other");
     run_ok("ftsync", &[&sync_args(&other, &config, "3000")[..], &["--seed", "1"]].concat());
     assert!(std::fs::read(other.join("replay.npz")).unwrap() != std::fs::read(parts.join("replay.npz")).unwrap());
-}
-
-/// Pids whose parent is `pid` (from /proc), not counting zombies.
-fn children(pid: u32) -> Vec<u32> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(p) = entry.file_name().to_string_lossy().parse::<u32>() else { continue };
-        let Ok(stat) = std::fs::read_to_string(format!("/proc/{p}/stat")) else { continue };
-        let rest: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
-        if rest[0] != "Z" && rest[1].parse::<u32>().ok() == Some(pid) {
-            out.push(p);
-        }
-    }
-    out
-}
-
-extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
 }
 
 #[test]
@@ -204,8 +195,7 @@ fn a_worker_killed_mid_round_changes_no_byte() {
     }
     assert_eq!(seen.len(), 2, "no second worker appeared");
     std::thread::sleep(Duration::from_millis(20));
-    // SAFETY: signalling the worker this test's child started.
-    unsafe { libc_kill(seen[1] as i32, 9) };
+    common::signal(seen[1], 9);
     let output = child.wait_with_output().unwrap();
     let out = format!("{}{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
     assert!(output.status.success(), "{out}");
@@ -248,8 +238,7 @@ fn default_mode_trains_beside_the_rollouts_and_resumes_after_sigint() {
     while curve_points(&out) < 2 && t0.elapsed() < Duration::from_secs(120) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    // SAFETY: signalling the child this test started.
-    unsafe { libc_kill(child.id() as i32, 2) };
+    common::signal(child.id(), 2);
     let output = child.wait_with_output().unwrap();
     let text = format!("{}{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
     assert_eq!(output.status.code(), Some(130), "{text}");
@@ -271,4 +260,25 @@ fn curve_points(dir: &Path) -> usize {
     std::fs::read_to_string(dir.join("metrics.csv"))
         .map(|t| t.lines().filter(|l| l.starts_with("finetune,") && l.contains(",eval/success,")).count())
         .unwrap_or(0)
+}
+
+#[test]
+fn bad_requests_are_refused_before_anything_is_written() {
+    let dir = fresh("refuse");
+    let config = settings(&dir, SYNC);
+    let out = dir.join("never");
+    let mut args = sync_args(&out, &config, "1000");
+    let env = args.iter().position(|a| *a == "pointmaze-medium").unwrap();
+    args[env] = "antmaze-medium";
+    let bad = qphil("ftrefuse").args(&args).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("4-d states and 2-d actions; antmaze-medium has 29 and 8"), "{err}");
+    assert!(!out.exists(), "nothing written");
+    let bad = qphil("ftrefuse").args(sync_args(&out, &config, "1000")).arg("--resume").output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("holds no fine-tuning state"), "{err}");
+    let bad_config = settings(&dir, "online_ratio = 2.0\n");
+    let bad = qphil("ftrefuse").args(sync_args(&out, &bad_config, "1000")).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("online_ratio 2"), "{err}");
 }

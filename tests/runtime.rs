@@ -5,6 +5,8 @@
 //! completes. Each test runs in its own iceoryx2 domain (QPHIL_IPC_DOMAIN), so parallel tests
 //! never meet and each can count its own files.
 
+mod common;
+use common::children;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -34,20 +36,6 @@ fn run_ok(domain: &str, args: &[&str]) -> String {
 
 fn report(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-/// Pids whose parent is `pid` (from /proc), not counting zombies.
-fn children(pid: u32) -> Vec<u32> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(p) = entry.file_name().to_string_lossy().parse::<u32>() else { continue };
-        let Ok(stat) = std::fs::read_to_string(format!("/proc/{p}/stat")) else { continue };
-        let rest: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
-        if rest[0] != "Z" && rest[1].parse::<u32>().ok() == Some(pid) {
-            out.push(p);
-        }
-    }
-    out
 }
 
 /// Alive and not a zombie (an orphan's zombie waits for init to reap it).
@@ -178,8 +166,7 @@ fn a_killed_worker_is_replaced_and_every_task_runs_once() {
         .unwrap();
     let workers = wait_for_children(&child, 1);
     std::thread::sleep(Duration::from_millis(700));
-    // SAFETY: signalling the worker this test started.
-    unsafe { libc_kill(workers[0] as i32, 9) };
+    common::signal(workers[0], 9);
     let output = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "{err}");
@@ -226,7 +213,7 @@ fn a_stuck_worker_is_treated_as_dead() {
     let workers = wait_for_children(&child, 1);
     std::thread::sleep(Duration::from_millis(300));
     // SIGSTOP: alive, but silent.
-    unsafe { libc_kill(workers[0] as i32, 19) };
+    common::signal(workers[0], 19);
     let output = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "{err}");
@@ -297,7 +284,7 @@ fn sigint_writes_partial_results_and_resume_finishes_them() {
         .unwrap();
     wait_for_children(&child, 1);
     std::thread::sleep(Duration::from_millis(800));
-    unsafe { libc_kill(child.id() as i32, 2) };
+    common::signal(child.id(), 2);
     let output = child.wait_with_output().unwrap();
     assert_eq!(output.status.code(), Some(130), "{}", String::from_utf8_lossy(&output.stderr));
     let partial = report(&out);
@@ -386,11 +373,6 @@ fn bad_worker_settings_fail_clearly() {
     let (_, err) = worker(&["--run", "a/b"]);
     assert!(err.contains("bad run id"), "{err}");
     forget_domain(&d);
-}
-
-extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
 }
 
 #[test]

@@ -53,6 +53,13 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
+/// `toml` with each key's one-line comment from `docs` (key, comment) above it: what
+/// `--print-config` prints for a settings struct with a flat `DOCS` table.
+pub fn documented(toml: &str, docs: &[(&str, &str)]) -> String {
+    let docs: Vec<(String, &str)> = docs.iter().map(|&(k, v)| (k.to_string(), v)).collect();
+    annotate(toml, &docs).0
+}
+
 /// `toml` (as `toml::to_string` writes it: `[section.sub]` headers, then `key = value`
 /// lines) with `# comment` lines above each key whose dotted path (`section.sub.key`) `docs`
 /// describes. Returns the text and the keys `docs` does not describe.

@@ -148,8 +148,7 @@ impl GciqlConfig {
 
     /// Every setting with its one-line comment.
     pub fn documented(&self) -> String {
-        let docs: Vec<(String, &str)> = DOCS.iter().map(|&(k, v)| (k.to_string(), v)).collect();
-        crate::config::annotate(&self.to_toml(), &docs).0
+        crate::config::documented(&self.to_toml(), DOCS)
     }
 
     fn value_goals(&self) -> GoalMix {
