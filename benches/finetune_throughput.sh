@@ -3,7 +3,10 @@
 #   1. evaluation only: `qphil eval` of the checkpoint through W workers of M envs (env steps/s),
 #   2. `--sync`: rollouts and updates one after the other, each timed alone,
 #   3. the default: the training thread updating while the workers step,
-# and the ratios: (3)'s env steps/s over (1)'s, (3)'s updates/s over (2)'s update phase.
+# and the ratios: (3)'s env steps/s over (1)'s, (3)'s updates/s over (2)'s update phase
+# (over the run's wall time, which the update-to-data ratio caps, and over the training
+# thread's busy time: its speed while the workers step). A UTD near (2)'s updates/s over
+# (1)'s env steps/s keeps both sides busy.
 # Usage: CHECKPOINT=DIR DATASET=FILE.npz ENV=ENV [STEPS=100000] [UTD=0.02] [W="1 2"] [M=16]
 #        [PAIRS=200] [QPHIL_BIN=...] benches/finetune_throughput.sh
 set -euo pipefail
@@ -46,9 +49,11 @@ row = {
     "sync_wall_s": round(s["wall_s"] - s["eval_s"], 1),
     "default_env_steps_per_s": round(d_steps / d_wall),
     "default_updates_per_s": round(d_updates / d_wall, 1),
+    "default_updates_per_busy_s": round(d_updates / d["update_s"], 1),
     "default_wall_s": round(d_wall, 1),
     "env_ratio_vs_eval_only": round(d_steps / d_wall / eval_rate, 3),
     "update_ratio_vs_updates_alone": round(d_updates / d_wall / (s_updates / s["update_s"]), 3),
+    "busy_update_ratio_vs_updates_alone": round(d_updates / d["update_s"] / (s_updates / s["update_s"]), 3),
 }
 print(json.dumps(row), flush=True)
 PY
