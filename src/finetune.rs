@@ -17,8 +17,9 @@
 //!   `snapshot_every` updates; rollouts never wait for it.
 //! - `--sync`: a fixed schedule for tests and for bit-exact runs: one round of episodes with
 //!   the policy of the round's start, the round's episodes appended in task order, then the
-//!   updates owed, then the next round. The same seed, W and M give identical bytes, and a
-//!   resumed run the bytes of an uninterrupted one.
+//!   updates owed, then the next round. The same seed gives identical bytes whatever W and
+//!   M (with a fixed `round_episodes`) or the path, and a resumed run the bytes of an
+//!   uninterrupted one.
 //!
 //! Every `eval_every` env steps (at a round's end) the snapshot is evaluated on one fixed set
 //! of random pairs drawn apart from the training tasks; the curve goes to `metrics.csv`

@@ -1,7 +1,8 @@
 //! `qphil finetune` end to end at CI size: a short offline QPHIL run on pointmaze-medium,
 //! then online fine-tuning through one simulator worker process. The fixed schedule
-//! (`--sync`) gives the same bytes when resumed and when a worker is killed mid-round (its
-//! partial episodes are dropped, never half-appended); success on the 200 evaluation pairs
+//! (`--sync`) gives the same bytes when resumed, when a worker is killed mid-round (its
+//! partial episodes are dropped, never half-appended) and for any worker count, envs per
+//! worker or the in-process path; success on the 200 evaluation pairs
 //! ends at least at the offline score minus 5 points; the default mode (training thread,
 //! policy snapshots) runs, stops on SIGINT with a checkpoint and resumes; the fine-tuned
 //! folder is a QPHIL run folder `qphil eval` reads.
@@ -201,6 +202,18 @@ fn a_worker_killed_mid_round_changes_no_byte() {
     assert!(output.status.success(), "{out}");
     assert_eq!(count_before(&out, "worker restarts"), 1, "{out}");
     same_files(&whole, &killed);
+
+    // Nor do the worker count, the envs per worker or running in this process: rounds are
+    // task lists, their episodes depend on their tasks alone, and --sync appends them in
+    // task order.
+    for (workers, envs) in [("2", "4"), ("0", "4")] {
+        let other = dir.join(format!("w{workers}"));
+        let mut args = sync_args(&other, &config, "12000");
+        let w = args.iter().position(|a| *a == "--workers").unwrap();
+        (args[w + 1], args[w + 3]) = (workers, envs);
+        run_ok("ftkill", &args);
+        same_files(&whole, &other);
+    }
 }
 
 #[test]
