@@ -195,6 +195,37 @@ impl RunDir {
         save_atomically(&self.stamp_file(stage), self.stamp(settings).to_string().as_bytes())
     }
 
+    /// The training of a one-stage kind after its setup: `steps` calls of `update` on
+    /// `agent`, a progress line (`status` of the metrics) and a `metrics.csv` row every
+    /// fiftieth of the run and at its end, the `--save-every` snapshots; then the stage's
+    /// checkpoint (`to_bytes`), its metrics and the snapshot folders.
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_stage<A>(
+        &self,
+        stage: &str,
+        settings: &serde_json::Value,
+        steps: usize,
+        agent: &mut A,
+        observer: &mut (dyn TrainObserver + Send),
+        mut update: impl FnMut(&mut A) -> Metrics,
+        status: impl Fn(&Metrics) -> String,
+        to_bytes: impl Fn(&A) -> Vec<u8>,
+    ) -> Result<(), String> {
+        let mut rows = Rows::default();
+        let every = (steps / 50).max(1);
+        for step in 1..=steps {
+            let metrics = update(agent);
+            if step % every == 0 || step == steps {
+                observer.progress(stage, step, steps, &status(&metrics));
+                rows.extend(step, &metrics);
+            }
+            self.snapshot(stage, step, steps, || to_bytes(agent))?;
+        }
+        self.save(stage, settings, &to_bytes(agent))?;
+        self.metrics()?.write(stage, &rows)?;
+        self.finish_snapshots()
+    }
+
     /// Saves `bytes()` as `steps-STEP/STAGE.safetensors` when `step` is a multiple of
     /// `--save-every` (and not the stage's last step, which is the folder's own checkpoint).
     pub fn snapshot(

@@ -29,7 +29,7 @@ use crate::nn::checkpoint::{self, CheckpointError};
 use crate::nn::loss::weighted_gaussian_nll;
 use crate::nn::mlp::{Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
-use crate::run_dir::{Metrics, Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{metric, Metrics, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train gcbc` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "gcbc";
@@ -257,21 +257,15 @@ pub fn train(
     let sampler = GoalSampler::new(dataset, actor.goal_dim).map_err(|e| format!("gcbc: {e}"))?;
     let mut optim = Adam::new(AdamConfig { lr: config.lr, ..Default::default() }, &actor.params);
     let (mut rng, goals) = (Rng::new(opts.seed ^ 0x6763_6263), GoalMix::actor_to_end());
-    let (mut batch, mut scratch, mut rows) = (GoalBatch::default(), GcbcScratch::default(), Rows::default());
-    let every = (config.steps / 50).max(1);
-    for step in 1..=config.steps {
+    let (mut batch, mut scratch) = (GoalBatch::default(), GcbcScratch::default());
+    let update = |actor: &mut Gcbc| {
         sampler.fill(dataset, config.batch, &goals, &mut rng, &mut batch);
-        let (loss, metrics) = actor.actor_loss(&batch, &mut scratch);
+        let (_, metrics) = actor.actor_loss(&batch, &mut scratch);
         optim.step(&mut actor.params);
-        if step % every == 0 || step == config.steps {
-            observer.progress(stage, step, config.steps, &format!("actor loss {loss:.3}"));
-            rows.extend(step, &metrics);
-        }
-        dir.snapshot(stage, step, config.steps, || actor.to_bytes())?;
-    }
-    dir.save(stage, &settings, &actor.to_bytes())?;
-    dir.metrics()?.write(stage, &rows)?;
-    dir.finish_snapshots()?;
+        metrics
+    };
+    let status = |m: &Metrics| format!("actor loss {:.3}", metric(m, "actor/loss"));
+    dir.train_stage(stage, &settings, config.steps, &mut actor, observer, update, status, Gcbc::to_bytes)?;
     Ok(actor)
 }
 

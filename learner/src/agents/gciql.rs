@@ -32,7 +32,7 @@ use crate::nn::checkpoint::{self, CheckpointError};
 use crate::nn::loss::{expectile, weighted_gaussian_nll};
 use crate::nn::mlp::{Ensemble, Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
-use crate::run_dir::{metric, Metrics, Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{metric, Metrics, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train gciql` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "gciql";
@@ -515,27 +515,21 @@ pub fn train(
     let mut trainer = agent.trainer();
     let (value_goals, actor_goals) = (config.value_goals(), GoalMix::actor_to_end());
     let mut rng = Rng::new(opts.seed ^ 0x6763_6971_6c00);
-    let (mut vb, mut ab, mut rows) = (GoalBatch::default(), GoalBatch::default(), Rows::default());
-    let every = (config.steps / 50).max(1);
-    for step in 1..=config.steps {
+    let (mut vb, mut ab) = (GoalBatch::default(), GoalBatch::default());
+    let update = |agent: &mut Gciql| {
         sampler.fill(dataset, config.batch, &value_goals, &mut rng, &mut vb);
         sampler.fill(dataset, config.batch, &actor_goals, &mut rng, &mut ab);
-        let metrics = agent.update(&vb, &ab, &mut trainer);
-        if step % every == 0 || step == config.steps {
-            let status = format!(
-                "critic loss {:.4}  actor loss {:.3}  V {:.1}",
-                metric(&metrics, "critic/loss"),
-                metric(&metrics, "actor/loss"),
-                metric(&metrics, "value/v_mean")
-            );
-            observer.progress(STAGE, step, config.steps, &status);
-            rows.extend(step, &metrics);
-        }
-        dir.snapshot(STAGE, step, config.steps, || agent.to_bytes())?;
-    }
-    dir.save(STAGE, &settings, &agent.to_bytes())?;
-    dir.metrics()?.write(STAGE, &rows)?;
-    dir.finish_snapshots()?;
+        agent.update(&vb, &ab, &mut trainer)
+    };
+    let status = |m: &Metrics| {
+        format!(
+            "critic loss {:.4}  actor loss {:.3}  V {:.1}",
+            metric(m, "critic/loss"),
+            metric(m, "actor/loss"),
+            metric(m, "value/v_mean")
+        )
+    };
+    dir.train_stage(STAGE, &settings, config.steps, &mut agent, observer, update, status, Gciql::to_bytes)?;
     Ok(agent)
 }
 

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{no_plans, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind, PositionAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::nn::activation::Activation;
-use crate::run_dir::{metric, Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{metric, Metrics, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train gcivl` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "gcivl";
@@ -155,27 +155,22 @@ pub fn train(
     let mut trainer = p.trainer();
     let (value_goals, actor_goals) = (config.value_goals(), GoalMix::actor_to_end());
     let mut rng = Rng::new(opts.seed ^ 0x6763_6976_6c00);
-    let (mut vb, mut ab, mut rows) = (GoalBatch::default(), GoalBatch::default(), Rows::default());
-    let every = (c.steps / 50).max(1);
-    for step in 1..=c.steps {
+    let (mut vb, mut ab) = (GoalBatch::default(), GoalBatch::default());
+    let update = |p: &mut GoalPolicy| {
         sampler.fill(dataset, c.batch, &value_goals, &mut rng, &mut vb);
         sampler.fill(dataset, c.batch, &actor_goals, &mut rng, &mut ab);
-        let metrics = p.update(&vb, &ab, &mut trainer);
-        if step % every == 0 || step == c.steps {
-            let status = format!(
-                "value loss {:.4}  actor loss {:.3}  V {:.1}",
-                metric(&metrics, "value/loss"),
-                metric(&metrics, "actor/loss"),
-                metric(&metrics, "value/v_mean")
-            );
-            observer.progress(STAGE, step, c.steps, &status);
-            rows.extend(step, &metrics);
-        }
-        dir.snapshot(STAGE, step, c.steps, || p.to_bytes(STAGE))?;
-    }
-    dir.save(STAGE, &settings, &p.to_bytes(STAGE))?;
-    dir.metrics()?.write(STAGE, &rows)?;
-    dir.finish_snapshots()?;
+        p.update(&vb, &ab, &mut trainer)
+    };
+    let status = |m: &Metrics| {
+        format!(
+            "value loss {:.4}  actor loss {:.3}  V {:.1}",
+            metric(m, "value/loss"),
+            metric(m, "actor/loss"),
+            metric(m, "value/v_mean")
+        )
+    };
+    let to_bytes = |p: &GoalPolicy| p.to_bytes(STAGE);
+    dir.train_stage(STAGE, &settings, c.steps, &mut p, observer, update, status, to_bytes)?;
     Ok(p)
 }
 

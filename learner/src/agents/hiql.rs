@@ -50,7 +50,7 @@ use crate::nn::checkpoint::{self, CheckpointError, Tensor};
 use crate::nn::loss::{expectile, l2_normalize, l2_normalize_backward, weighted_gaussian_nll};
 use crate::nn::mlp::{Ensemble, Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
-use crate::run_dir::{metric, Metrics, Rows, RunDir, TrainObserver, TrainOptions};
+use crate::run_dir::{metric, Metrics, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train hiql` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "hiql";
@@ -896,27 +896,21 @@ pub fn train(
     let mut agent = Hiql::new(config, dims, norm, pose, opts.seed);
     let mut trainer = agent.trainer();
     let mut rng = Rng::new(opts.seed ^ 0x6869_716c);
-    let (mut batch, mut rows) = (HiqlBatch::default(), Rows::default());
-    let every = (config.steps / 50).max(1);
-    for step in 1..=config.steps {
+    let mut batch = HiqlBatch::default();
+    let update = |agent: &mut Hiql| {
         batch.fill(dataset, &sampler, config, config.batch, &mut rng);
-        let metrics = agent.update(&batch, &mut trainer);
-        if step % every == 0 || step == config.steps {
-            let status = format!(
-                "value loss {:.4}  low {:.3}  high {:.3}  V {:.1}",
-                metric(&metrics, "value/loss"),
-                metric(&metrics, "low_actor/loss"),
-                metric(&metrics, "high_actor/loss"),
-                metric(&metrics, "value/v_mean")
-            );
-            observer.progress(STAGE, step, config.steps, &status);
-            rows.extend(step, &metrics);
-        }
-        dir.snapshot(STAGE, step, config.steps, || agent.to_bytes())?;
-    }
-    dir.save(STAGE, &settings, &agent.to_bytes())?;
-    dir.metrics()?.write(STAGE, &rows)?;
-    dir.finish_snapshots()?;
+        agent.update(&batch, &mut trainer)
+    };
+    let status = |m: &Metrics| {
+        format!(
+            "value loss {:.4}  low {:.3}  high {:.3}  V {:.1}",
+            metric(m, "value/loss"),
+            metric(m, "low_actor/loss"),
+            metric(m, "high_actor/loss"),
+            metric(m, "value/v_mean")
+        )
+    };
+    dir.train_stage(STAGE, &settings, config.steps, &mut agent, observer, update, status, Hiql::to_bytes)?;
     Ok(agent)
 }
 
