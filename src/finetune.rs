@@ -352,11 +352,12 @@ impl Session {
         if !run.complete {
             return Ok(None);
         }
+        // The pairs' seed is the one `qphil eval --pairs N --seed S` draws them with.
         let report = Report::new(
             &self.spec,
             "qphil finetune",
-            "random pairs",
-            self.seed,
+            &crate::eval::set_name(TaskSet::Random { count: self.eval_tasks.len() }),
+            derive_seed(self.seed, EVAL_TASKS),
             run.results,
             t.elapsed().as_secs_f64(),
         );
@@ -795,11 +796,6 @@ fn run_async(
             let (learner, replay, published) = (&mut learner, &mut replay, &*published);
             scope.spawn(move || train_online(s, offline, learner, replay, start_steps, rx, published))
         };
-        let ask_metrics = || -> Option<Metrics> {
-            let (r, a) = channel();
-            tx.send(Msg::Metrics(r)).ok()?;
-            a.recv().ok().map(|(_, m)| m)
-        };
         let checkpoint = |c: &Counters| -> Result<()> {
             let (r, a) = channel();
             tx.send(Msg::Checkpoint(Box::new(c.clone()), r)).map_err(|_| anyhow!("the training thread stopped"))?;
@@ -807,7 +803,7 @@ fn run_async(
         };
         let mut previous_round_end = counters.env_steps;
         let outcome = (|| -> Result<()> {
-            let (ok, r) = milestones(s, &published, &mut counters, learner_updates(&tx), false, None, |_| Ok(()))?;
+            let (ok, r) = milestones(s, &published, &mut counters, learner_state(&tx).0, false, None, |_| Ok(()))?;
             report = r.or(report.take());
             if !ok {
                 complete = false;
@@ -844,9 +840,8 @@ fn run_async(
                     return Ok(());
                 }
                 let done = counters.env_steps >= s.config.online_steps;
-                let metrics = ask_metrics();
-                let (ok, r) =
-                    milestones(s, &published, &mut counters, learner_updates(&tx), done, metrics.as_ref(), checkpoint)?;
+                let (updates, metrics) = learner_state(&tx);
+                let (ok, r) = milestones(s, &published, &mut counters, updates, done, metrics.as_ref(), checkpoint)?;
                 report = r.or(report.take());
                 if !ok {
                     complete = false;
@@ -870,11 +865,12 @@ fn run_async(
     Ok(FinetuneSummary { updates: learner.updates, counters, complete, final_report: report })
 }
 
-/// The training thread's update count (0 when it has stopped).
-fn learner_updates(tx: &Sender<Msg>) -> u64 {
+/// The training thread's update count and the metrics of its last update (0 and none
+/// when it has stopped).
+fn learner_state(tx: &Sender<Msg>) -> (u64, Option<Metrics>) {
     let (r, a) = channel();
     if tx.send(Msg::Metrics(r)).is_err() {
-        return 0;
+        return (0, None);
     }
-    a.recv().map_or(0, |(u, _)| u)
+    a.recv().map_or((0, None), |(u, m)| (u, Some(m)))
 }

@@ -142,12 +142,19 @@ fn sync_finetuning_keeps_its_score_and_resumes_bit_for_bit() {
     assert!(last.1 >= first.1 - 0.05, "fine-tuning lost more than 5 points: {success:?}");
     assert!(curve(&whole).iter().any(|r| r.1 == "goal/value/loss" && r.2.is_finite()));
     assert!(std::fs::read(whole.join("curve.png")).unwrap().starts_with(b"\x89PNG"));
-    // The folder is a QPHIL run folder `qphil eval` reads.
+    // The folder is a QPHIL run folder: `qphil eval` with the seed the last evaluation
+    // records runs the same 200 episodes.
+    let read = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };
+    let last = read(&whole.join("results.json"));
+    let seed = last["seed"].to_string();
     let results = dir.join("results.json");
-    run_ok(
-        "ftsync",
-        &["eval", "--checkpoint", s(&whole), "--env", "pointmaze-medium", "--pairs", "20", "--out", s(&results)],
-    );
+    let eval = ["eval", "--checkpoint", s(&whole), "--env", "pointmaze-medium", "--pairs", "200", "--seed", &seed];
+    run_ok("ftsync", &[&eval[..], &["--out", s(&results)]].concat());
+    let again = read(&results);
+    assert_eq!(again["success_rate"], last["success_rate"]);
+    let episode = |e: &serde_json::Value| (e["task_id"].clone(), e["success"].clone(), e["steps"].clone());
+    let episodes = |r: &serde_json::Value| r["episodes"].as_array().unwrap().iter().map(episode).collect::<Vec<_>>();
+    assert_eq!(episodes(&again), episodes(&last));
 
     // Stopped part-way and resumed: the same bytes.
     let parts = dir.join("parts");
