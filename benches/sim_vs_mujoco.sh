@@ -18,7 +18,7 @@ run() { taskset -c 0 "$@" 2>/dev/null | tr -d '\n' >> "$out"; echo >> "$out"; }
 for _ in $(seq "$rounds"); do
   for maze in medium large; do
     run $q bench sim antmaze-$maze --envs 1 --steps 2000 --json
-    run $q bench sim antmaze-$maze --envs 1 --steps 2000 --solver-iterations 2 --json
+    run $q bench sim antmaze-$maze --envs 1 --steps 2000 --solver-iterations 3 --json
     run $q bench sim antmaze-$maze --physics gymnasium --envs 1 --steps 2000 --json
     run $q bench sim antmaze-$maze --envs 64 --steps 40 --json
     run $q bench sim antmaze-$maze --envs 1 --steps 2000 --no-merge-walls --json

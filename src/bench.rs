@@ -16,6 +16,8 @@ pub struct SimBench {
     pub envs: usize,
     pub steps_per_env: usize,
     pub solver_iterations: Option<usize>,
+    pub pgs_iterations: Option<usize>,
+    pub stabilization_iterations: Option<usize>,
     pub merge_walls: Option<bool>,
     pub wall_boxes: Option<usize>,
     pub seconds: f64,
@@ -27,6 +29,11 @@ pub struct SimBench {
     /// Ant fidelity over the run: worst joint-limit overshoot (deg), torso height band (m)
     /// after the first 20 steps of each episode, and steps with the torso upside down.
     pub max_limit_overshoot_deg: Option<f32>,
+    /// 99th and 99.9th percentiles of the per-step worst overshoot (deg, 0 within limits).
+    pub overshoot_p99_deg: Option<f32>,
+    pub overshoot_p999_deg: Option<f32>,
+    /// Steps whose worst overshoot exceeds 5 degrees.
+    pub steps_over_5_deg: Option<usize>,
     pub torso_z_band: Option<[f32; 2]>,
     pub flipped_steps: Option<usize>,
 }
@@ -84,6 +91,8 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
         envs,
         steps_per_env: steps,
         solver_iterations: is_ant.then_some(spec.ant.solver_iterations),
+        pgs_iterations: is_ant.then_some(spec.ant.pgs_iterations),
+        stabilization_iterations: is_ant.then_some(spec.ant.stabilization_iterations),
         merge_walls: is_ant.then_some(spec.ant.merge_walls),
         wall_boxes,
         seconds,
@@ -93,14 +102,27 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
         episodes_reset: resets,
         physics_errors: errors,
         max_limit_overshoot_deg: is_ant.then_some(fidelity.overshoot.to_degrees()),
+        overshoot_p99_deg: is_ant.then(|| fidelity.percentile_deg(0.99)),
+        overshoot_p999_deg: is_ant.then(|| fidelity.percentile_deg(0.999)),
+        steps_over_5_deg: is_ant.then(|| fidelity.per_step.iter().filter(|o| o.to_degrees() > 5.0).count()),
         torso_z_band: is_ant.then_some([fidelity.z_min, fidelity.z_max]),
         flipped_steps: is_ant.then_some(fidelity.flipped),
     })
 }
 
+/// The `q` quantile of sorted values by nearest rank (0 for none).
+pub(crate) fn quantile(sorted: &[f32], q: f64) -> f32 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
+}
+
 /// Running fidelity figures of ant observations.
 struct AntFidelity {
     overshoot: f32,
+    /// Worst overshoot of each observed step (rad, 0 within limits).
+    per_step: Vec<f32>,
     z_min: f32,
     z_max: f32,
     flipped: usize,
@@ -108,20 +130,24 @@ struct AntFidelity {
 
 impl Default for AntFidelity {
     fn default() -> Self {
-        AntFidelity { overshoot: 0.0, z_min: f32::INFINITY, z_max: f32::NEG_INFINITY, flipped: 0 }
+        AntFidelity { overshoot: 0.0, per_step: Vec::new(), z_min: f32::INFINITY, z_max: f32::NEG_INFINITY, flipped: 0 }
     }
 }
 
 impl AntFidelity {
+    /// The `q` quantile of the per-step overshoot, degrees.
+    fn percentile_deg(&self, q: f64) -> f32 {
+        let mut v = self.per_step.clone();
+        v.sort_by(f32::total_cmp);
+        quantile(&v, q).to_degrees()
+    }
     fn observe(&mut self, o: &[f32]) {
-        for k in 0..8 {
-            let r = sim_workers::ant::hinge_range(k);
-            self.overshoot = self.overshoot.max(r[0] - o[7 + k]).max(o[7 + k] - r[1]);
-        }
+        let worst = sim_workers::ant::limit_overshoot(o);
+        self.overshoot = self.overshoot.max(worst);
+        self.per_step.push(worst);
         self.z_min = self.z_min.min(o[2]);
         self.z_max = self.z_max.max(o[2]);
-        // z of the torso's up axis: 1 - 2 (qx^2 + qy^2).
-        if 1.0 - 2.0 * (o[4] * o[4] + o[5] * o[5]) < 0.0 {
+        if sim_workers::ant::is_flipped(o) {
             self.flipped += 1;
         }
     }
@@ -131,6 +157,8 @@ impl AntFidelity {
 /// of `../shared/peers/torch_nn.py` (one thread, median over repetitions).
 /// `qphil bench ipc`: learner <-> worker round trips.
 pub mod ipc;
+/// `qphil bench stability`: the ant's stability sweep.
+pub mod stability;
 
 pub mod nn {
     use learner::nn::activation::Activation;

@@ -11,6 +11,15 @@ fn d4rl() -> AntConfig {
     AntConfig::new(Physics::D4rl)
 }
 
+/// Joint-limit overshoot bound under random actions, degrees: MuJoCo's own worst overshoot on
+/// the same protocol plus a 1-degree margin. `benches/mujoco_limit_overshoot.py large 16 2500
+/// SEED` (OGBench's D4RL ant, its soft limits: solref 0.02 at a 0.02 s timestep) measured
+/// 7.11 and 7.74 degrees for seeds 1 and 2, and 7.62 over 500 episodes of 1,000 steps
+/// (BENCHMARKS.md); qphil's rigid limits solved once per physics step land at 7.4-8.2.
+const MAX_OVERSHOOT_DEG: f32 = 7.74 + 1.0;
+/// The same for the 99th percentile of the per-step worst overshoot: MuJoCo 4.94-4.98.
+const P99_OVERSHOOT_DEG: f32 = 4.98 + 0.5;
+
 fn random_action(rng: &mut Rng) -> [f32; 8] {
     std::array::from_fn(|_| rng.uniform(-1.0, 1.0) as f32)
 }
@@ -116,7 +125,11 @@ fn random_actions_keep_limits_never_flip_and_stay_in_height_band() {
             }
         }
         assert!(zmin > 0.25 && zmax < 1.0, "seed {seed}: torso z in [{zmin}, {zmax}]");
-        assert!(overshoot.to_degrees() < 5.0, "seed {seed}: joint limit overshoot {} deg", overshoot.to_degrees());
+        assert!(
+            overshoot.to_degrees() < MAX_OVERSHOOT_DEG,
+            "seed {seed}: joint limit overshoot {} deg",
+            overshoot.to_degrees()
+        );
     }
 }
 
@@ -235,9 +248,11 @@ fn d4rl_reset_noise_keeps_ankles_in_range() {
 
 #[test]
 fn a_physics_blow_up_ends_only_that_episode_and_resets_the_env() {
-    // An absurd torque (1e7 N m) on env 0 only; env 1 gets zero action.
+    // An absurd torque (1e4 N m, 333x the ant's) on env 0 only; env 1 gets zero action. (Far
+    // larger torques, 1e7 N m at one substep or 1e5 at three, leave rapier's multibody frozen
+    // with zero velocities instead of blowing up; the ant's own torques never come near.)
     let mut spec = EnvSpec::parse("antmaze-medium", None, None).unwrap();
-    spec.ant.max_torque = 1e7;
+    spec.ant.max_torque = 1e4;
     let spec = Arc::new(spec);
     let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: 2 }, 3).unwrap();
     let mut batch = EnvBatch::new(spec, 2);
@@ -268,9 +283,11 @@ fn a_physics_blow_up_ends_only_that_episode_and_resets_the_env() {
 }
 
 /// Random actions from random starts all over the maze (near walls too), through the path
-/// `qphil bench sim antmaze-large --envs 16 --steps 2500 --seed 2` runs: never a flip, never
-/// a launch. With 2 solver iterations this very run launched an ant to z 1.08 and flipped it
-/// (1220 flipped steps); 3 iterations, the default, hold.
+/// `qphil bench sim antmaze-large --envs 16 --steps 2500 --seed 2` runs: no flip, no launch,
+/// and joint limits held as MuJoCo holds them on the same protocol. With 2 substeps and one
+/// PGS iteration each this very run launched an ant to z 1.08 and flipped it (1220 flipped
+/// steps); the default holds. (MuJoCo flips too under random actions: 328 steps of seed 2 at
+/// 0.1 m start noise; the long sweep of BENCHMARKS.md compares the rates.)
 #[test]
 fn random_actions_from_random_starts_never_flip_or_launch() {
     let spec = Arc::new(EnvSpec::parse("antmaze-large", None, None).unwrap());
@@ -279,5 +296,72 @@ fn random_actions_from_random_starts_never_flip_or_launch() {
     assert_eq!(r.flipped_steps, Some(0), "{r:?}");
     let [lo, hi] = r.torso_z_band.unwrap();
     assert!(lo > 0.25 && hi < 0.95, "torso z in [{lo}, {hi}]");
-    assert!(r.max_limit_overshoot_deg.unwrap() < 5.0, "{r:?}");
+    assert!(r.max_limit_overshoot_deg.unwrap() < MAX_OVERSHOOT_DEG, "{r:?}");
+    assert!(r.overshoot_p99_deg.unwrap() < P99_OVERSHOOT_DEG, "{r:?}");
+}
+
+#[test]
+fn an_episode_depends_only_on_its_task_not_on_the_slot_history() {
+    // The same task in an env slot after different predecessor episodes (none, one random
+    // episode, one cut short by a NaN action) gives the same bits.
+    let spec = Arc::new(EnvSpec::parse("antmaze-medium", None, None).unwrap());
+    let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: 3 }, 21).unwrap();
+    let actions: Vec<[f32; 8]> = {
+        let mut rng = Rng::new(9);
+        (0..150).map(|_| random_action(&mut rng)).collect()
+    };
+    type History<'a> = &'a dyn Fn(&mut EnvBatch, &mut [f32], &mut [ipc_schemas::EnvStatus]);
+    let run = |history: History| {
+        let mut batch = EnvBatch::new(spec.clone(), 1);
+        let mut obs = vec![0.0f32; OBS_DIM];
+        let mut status = vec![Default::default(); 1];
+        history(&mut batch, &mut obs, &mut status);
+        batch.reset(0, tasks[0], &mut obs).unwrap();
+        let mut trace: Vec<u32> = obs.iter().map(|v| v.to_bits()).collect();
+        for a in &actions {
+            batch.step(a, &mut obs, &mut status).unwrap();
+            trace.extend(obs.iter().map(|v| v.to_bits()));
+        }
+        trace
+    };
+    let fresh = run(&|_, _, _| {});
+    let after_random = run(&|batch, obs, status| {
+        batch.reset(0, tasks[1], obs).unwrap();
+        let mut rng = Rng::new(3);
+        for _ in 0..300 {
+            batch.step(&random_action(&mut rng), obs, status).unwrap();
+        }
+    });
+    let after_nan = run(&|batch, obs, status| {
+        batch.reset(0, tasks[2], obs).unwrap();
+        batch.step(&[0.5; 8], obs, status).unwrap();
+        batch.step(&[f32::NAN; 8], obs, status).unwrap();
+    });
+    assert_eq!(fresh, after_random, "a random predecessor episode changed the task's trajectory");
+    assert_eq!(fresh, after_nan, "an errored predecessor episode changed the task's trajectory");
+}
+
+#[test]
+fn stability_sweep_is_the_same_for_any_thread_count() {
+    use qphil::bench::stability::{stability, Policy};
+    let spec = || EnvSpec::parse("antmaze-umaze", None, None).unwrap();
+    for policy in [Policy::Random, Policy::Expert] {
+        let a = stability(spec(), policy, 5, 3, 1).unwrap();
+        let b = stability(spec(), policy, 5, 3, 2).unwrap();
+        let key = |r: &qphil::bench::stability::Stability| {
+            let mut v = serde_json::to_value(r).unwrap();
+            v.as_object_mut().unwrap().remove("seconds");
+            v
+        };
+        assert_eq!(key(&a), key(&b), "{policy:?}");
+        assert_eq!(a.physics_errors, 0);
+        if policy == Policy::Expert {
+            assert_eq!(a.success_rate, Some(1.0), "{a:?}");
+            assert!(a.env_steps < 5 * 700, "the expert's episodes end on success: {a:?}");
+        } else {
+            assert_eq!(a.env_steps, 5 * 700, "random episodes run to umaze's limit: {a:?}");
+            assert!(a.mean_planar_speed > 0.05, "{a:?}");
+        }
+    }
+    assert!(stability(EnvSpec::parse("pointmaze-umaze", None, None).unwrap(), Policy::Random, 1, 0, 1).is_err());
 }

@@ -140,3 +140,30 @@ fn maze_file_errors_name_the_file() {
     let e = Maze::from_file(std::path::Path::new("/nonexistent/maze.txt")).unwrap_err();
     assert!(e.to_string().contains("/nonexistent/maze.txt"), "{e}");
 }
+
+#[test]
+fn wall_rects_cover_each_wall_cell_exactly_once_in_few_boxes() {
+    for b in BUILTIN_MAZES {
+        let maze = Maze::named(b.name).unwrap();
+        let mut count = vec![0u32; maze.rows() * maze.cols()];
+        let rects = maze.wall_rects();
+        for &(i0, j0, i1, j1) in &rects {
+            assert!(i0 <= i1 && j0 <= j1 && i1 < maze.rows() && j1 < maze.cols(), "{}: {:?}", b.name, (i0, j0, i1, j1));
+            for i in i0..=i1 {
+                for j in j0..=j1 {
+                    count[i * maze.cols() + j] += 1;
+                }
+            }
+        }
+        let mut walls = 0;
+        for i in 0..maze.rows() {
+            for j in 0..maze.cols() {
+                let want = u32::from(maze.is_wall((i, j)));
+                walls += want;
+                assert_eq!(count[i * maze.cols() + j], want, "{}: cell ({i}, {j})", b.name);
+            }
+        }
+        // The outer walls alone are 4 rectangles: the merge must do better than one box per cell.
+        assert!(rects.len() * 2 < walls as usize, "{}: {} rectangles for {walls} wall cells", b.name, rects.len());
+    }
+}

@@ -71,16 +71,28 @@ pub struct AntConfig {
     pub frame_skip: u32,
     /// Torque at action 1, N m.
     pub max_torque: f32,
-    /// rapier solver iterations (substeps) per physics step. Chosen by measurement, see
-    /// BENCHMARKS.md: 3 is the fewest that keeps every fidelity test green (2 let the ant
-    /// launch and flip once in 40,000 random-action steps from random starts).
+    /// rapier solver iterations (substeps) per physics step. rapier rebuilds the multibody
+    /// mass matrix at every substep (MuJoCo once per physics step), so this sets the cost.
+    /// Chosen by measurement, see BENCHMARKS.md ("Substeps"): 1 (with 2 stabilization
+    /// iterations) is 1.9x as fast as 3 and holds joint limits as MuJoCo's soft limits do on
+    /// the same random actions, with no launch or flip and the expert's success unchanged.
     pub solver_iterations: usize,
-    /// Merge horizontal runs of wall cells into one box each (fewer colliders).
+    /// rapier's internal PGS iterations per substep (`num_internal_pgs_iterations`).
+    pub pgs_iterations: usize,
+    /// rapier's stabilization iterations per substep (`num_internal_stabilization_iterations`):
+    /// the position-correction passes. 2 (rapier's default is 1) took random-action flips at
+    /// one substep from 41 of 2,000 episodes to none, for about 2% of the step's time.
+    pub stabilization_iterations: usize,
+    /// Merge wall cells into rectangles, one box each (fewer colliders; [`Maze::wall_rects`]).
     pub merge_walls: bool,
 }
 
 /// Default solver iterations (see [`AntConfig::solver_iterations`]).
-pub const DEFAULT_SOLVER_ITERATIONS: usize = 3;
+pub const DEFAULT_SOLVER_ITERATIONS: usize = 1;
+/// Default internal PGS iterations per substep (see [`AntConfig::pgs_iterations`]).
+pub const DEFAULT_PGS_ITERATIONS: usize = 1;
+/// Default stabilization iterations per substep (see [`AntConfig::stabilization_iterations`]).
+pub const DEFAULT_STABILIZATION_ITERATIONS: usize = 2;
 
 impl AntConfig {
     pub fn new(physics: Physics) -> AntConfig {
@@ -94,6 +106,8 @@ impl AntConfig {
             frame_skip,
             max_torque,
             solver_iterations: DEFAULT_SOLVER_ITERATIONS,
+            pgs_iterations: DEFAULT_PGS_ITERATIONS,
+            stabilization_iterations: DEFAULT_STABILIZATION_ITERATIONS,
             merge_walls: true,
         }
     }
@@ -235,6 +249,12 @@ impl Ant {
         world.gravity = Vector::new(0.0, 0.0, -9.81);
         world.integration_parameters.dt = cfg.timestep;
         world.integration_parameters.num_solver_iterations = cfg.solver_iterations.max(1);
+        world.integration_parameters.num_internal_pgs_iterations = cfg.pgs_iterations.max(1);
+        world.integration_parameters.num_internal_stabilization_iterations = cfg.stabilization_iterations;
+        // No continuous collision detection (MuJoCo has none either): the ant never moves fast
+        // enough to tunnel through a 4 m wall in one 0.02 s step, and rapier's CCD pass cost
+        // 3-5% of the step (BENCHMARKS.md).
+        world.integration_parameters.max_ccd_substeps = 0;
         add_maze(&mut world, maze, cfg.merge_walls);
 
         let q = &state.qpos;
@@ -330,7 +350,7 @@ impl Ant {
             dofs[k] = mb.link(link_ids[k]).expect("link").assembly_id();
         }
         // Generalized coordinates start at zero for the hinges: displace to the target angles.
-        let mut disp = vec![0.0; n];
+        let mut disp = [0.0; 14];
         for k in 0..8 {
             disp[dofs[k]] = q[7 + k] - mb.link(link_ids[k]).unwrap().joint().coords()[3];
         }
@@ -482,46 +502,64 @@ impl Ant {
     }
 }
 
-/// Floor and wall boxes for `maze`.
+/// The floor and the wall boxes of `maze`.
 fn add_maze(world: &mut PhysicsWorld, maze: &Maze, merge: bool) {
-    let ([x0, y0], [x1, y1]) = maze.world_bounds();
-    let (cx, cy) = (((x0 + x1) / 2.0) as f32, ((y0 + y1) / 2.0) as f32);
-    let (hx, hy) = (((x1 - x0) / 2.0) as f32 + 10.0, ((y1 - y0) / 2.0) as f32 + 10.0);
+    // The floor is a half-space through z = 0, as MuJoCo's plane geom: capsule-plane contacts
+    // cost less than capsule-box ones (about 10-15% of the env step, BENCHMARKS.md).
     world.insert_collider(
-        ColliderBuilder::cuboid(hx, hy, 0.5)
-            .translation(Vector::new(cx, cy, -0.5))
+        ColliderBuilder::halfspace(rapier3d::na::Unit::new_unchecked(Vector::Z))
             .friction(FRICTION)
             .collision_groups(world_groups()),
         None,
     );
     let h = (CELL_SIZE / 2.0) as f32;
+    // (centre x, centre y, half x, half y) of each wall box.
     let mut boxes = Vec::new();
     if merge {
-        for (i, j0, j1) in maze.wall_runs() {
-            let a = Maze::cell_center((i, j0));
-            let b = Maze::cell_center((i, j1));
-            let half_x = ((b[0] - a[0]) / 2.0) as f32 + h;
-            boxes.push(([((a[0] + b[0]) / 2.0) as f32, a[1] as f32], half_x));
+        for (i0, j0, i1, j1) in maze.wall_rects() {
+            let a = Maze::cell_center((i0, j0));
+            let b = Maze::cell_center((i1, j1));
+            let half = |d: f64| (d.abs() / 2.0) as f32 + h;
+            boxes.push((
+                ((a[0] + b[0]) / 2.0) as f32,
+                ((a[1] + b[1]) / 2.0) as f32,
+                half(b[0] - a[0]),
+                half(b[1] - a[1]),
+            ));
         }
     } else {
         for i in 0..maze.rows() {
             for j in 0..maze.cols() {
                 if maze.is_wall((i, j)) {
                     let c = Maze::cell_center((i, j));
-                    boxes.push(([c[0] as f32, c[1] as f32], h));
+                    boxes.push((c[0] as f32, c[1] as f32, h, h));
                 }
             }
         }
     }
-    for ([x, y], half_x) in boxes {
+    for (x, y, half_x, half_y) in boxes {
         world.insert_collider(
-            ColliderBuilder::cuboid(half_x, h, WALL_HEIGHT / 2.0)
+            ColliderBuilder::cuboid(half_x, half_y, WALL_HEIGHT / 2.0)
                 .translation(Vector::new(x, y, WALL_HEIGHT / 2.0))
                 .friction(FRICTION)
                 .collision_groups(world_groups()),
             None,
         );
     }
+}
+
+/// The worst hinge's excursion past its range in a 29-d observation, radians (0 within limits).
+pub fn limit_overshoot(obs: &[f32]) -> f32 {
+    (0..8).fold(0.0f32, |worst, k| {
+        let r = hinge_range(k);
+        worst.max(r[0] - obs[7 + k]).max(obs[7 + k] - r[1])
+    })
+}
+
+/// Whether the torso of a 29-d observation is upside down: its up axis, whose z is
+/// 1 - 2 (qx^2 + qy^2), below the horizon.
+pub fn is_flipped(obs: &[f32]) -> bool {
+    1.0 - 2.0 * (obs[4] * obs[4] + obs[5] * obs[5]) < 0.0
 }
 
 /// Checks that a 29-d ant observation is finite and plausible (speeds, torso height).

@@ -25,8 +25,9 @@ use crate::task::{noisy_position, TaskSpec};
 use qphil_data::dataset::Dataset;
 use qphil_data::rng::{derive_seed, Rng};
 
-/// Written into every dataset's metadata.
-pub const GENERATOR_VERSION: &str = "qphil-collect/1";
+/// Written into every dataset's metadata. 2: the ant's physics of 2026-12-16 (one solver
+/// substep with two stabilization passes, a half-space floor, no CCD); 1 was three substeps.
+pub const GENERATOR_VERSION: &str = "qphil-collect/2";
 /// Retries of an episode whose physics blew up, before giving up.
 const MAX_RETRIES: u64 = 10;
 /// BFS distance of stitch goals, in cells.
@@ -252,6 +253,8 @@ pub fn collect(
         "timestep": spec.timestep(),
         "frame_skip": spec.frame_skip(),
         "solver_iterations": (spec.embodiment == Embodiment::Ant).then_some(spec.ant.solver_iterations),
+        "pgs_iterations": (spec.embodiment == Embodiment::Ant).then_some(spec.ant.pgs_iterations),
+        "stabilization_iterations": (spec.embodiment == Embodiment::Ant).then_some(spec.ant.stabilization_iterations),
         "style": cfg.style.name(),
         "episodes": cfg.episodes,
         "steps_per_episode": cfg.steps,

@@ -139,24 +139,18 @@ enum Body {
 /// One env. Holds its physics world; `reset` starts a task, `step` advances it.
 pub struct Env {
     spec: Arc<EnvSpec>,
-    body: Body,
+    /// The body, built by the first `reset` (each reset builds a fresh one at the task's start).
+    body: Option<Body>,
     task: Option<TaskSpec>,
     rng: Rng,
     status: EnvStatus,
 }
 
 impl Env {
-    /// An idle env with its body at rest in the maze's first free cell.
+    /// An idle env with no body yet: the first `reset` builds it (an env never reset observes
+    /// zeros and does not move).
     pub fn new(spec: Arc<EnvSpec>) -> Env {
-        let cell = spec.maze.start_cell().unwrap_or(spec.maze.free_cells()[0]);
-        let [x, y] = Maze::cell_center(cell);
-        let body = match spec.embodiment {
-            Embodiment::Ant => {
-                Body::Ant(Box::new(Ant::new(&spec.maze, &spec.ant, &AntState::rest(x as f32, y as f32))))
-            }
-            Embodiment::Point => Body::Point(PointMass::at(x, y)),
-        };
-        Env { spec, body, task: None, rng: Rng::new(0), status: EnvStatus::default() }
+        Env { spec, body: None, task: None, rng: Rng::new(0), status: EnvStatus::default() }
     }
 
     pub fn spec(&self) -> &EnvSpec {
@@ -172,19 +166,20 @@ impl Env {
     /// The ant, for tests and tools that need its full state.
     pub fn ant(&self) -> Option<&Ant> {
         match &self.body {
-            Body::Ant(a) => Some(a),
-            Body::Point(_) => None,
+            Some(Body::Ant(a)) => Some(a),
+            _ => None,
         }
     }
 
     /// The agent's planar position.
     pub fn xy(&self) -> [f64; 2] {
         match &self.body {
-            Body::Ant(a) => {
+            Some(Body::Ant(a)) => {
                 let p = a.torso_position();
                 [p[0] as f64, p[1] as f64]
             }
-            Body::Point(p) => p.position(),
+            Some(Body::Point(p)) => p.position(),
+            None => [0.0, 0.0],
         }
     }
 
@@ -200,14 +195,14 @@ impl Env {
 
     fn rebuild_body(&mut self) {
         let [x, y] = self.task.as_ref().map(|t| t.start).unwrap_or([0.0, 0.0]);
-        self.body = match self.spec.embodiment {
+        self.body = Some(match self.spec.embodiment {
             Embodiment::Ant => Body::Ant(Box::new(Ant::new(
                 &self.spec.maze,
                 &self.spec.ant,
                 &AntState::d4rl_reset(x as f32, y as f32, &mut self.rng),
             ))),
             Embodiment::Point => Body::Point(PointMass::reset(&self.spec.maze, x, y, &mut self.rng)),
-        };
+        });
     }
 
     /// Starts `task`: the body is rebuilt at its start with D4RL-style reset noise drawn from
@@ -237,8 +232,9 @@ impl Env {
     /// Writes the current observation into `obs` (`obs_dim` values).
     pub fn observe(&self, obs: &mut [f32]) {
         match &self.body {
-            Body::Ant(a) => a.observe(obs),
-            Body::Point(p) => p.observe(obs),
+            Some(Body::Ant(a)) => a.observe(obs),
+            Some(Body::Point(p)) => p.observe(obs),
+            None => obs.fill(0.0),
         }
     }
 
@@ -261,7 +257,8 @@ impl Env {
             *c = a.clamp(-1.0, 1.0);
         }
         // The new observation goes straight into `obs`; the ant's health is read from it.
-        let healthy = match &mut self.body {
+        let body = self.body.as_mut().expect("an active env has a body (reset builds it)");
+        let healthy = match body {
             Body::Ant(a) => {
                 a.step(clipped);
                 a.observe(obs);

@@ -464,24 +464,35 @@ impl Maze {
         s
     }
 
-    /// Runs of horizontally adjacent wall cells as (row, first column, last column): the
-    /// boxes that the physics builds (fewer, longer boxes than one per cell).
-    pub fn wall_runs(&self) -> Vec<(usize, usize, usize)> {
-        let mut runs = Vec::new();
+    /// The wall cells as disjoint rectangles `(first row, first column, last row, last
+    /// column)`, the boxes the physics builds: greedy in row-major order, each rectangle the
+    /// longest horizontal run from its first cell, grown down while the rows below repeat it.
+    pub fn wall_rects(&self) -> Vec<(usize, usize, usize, usize)> {
+        let mut covered = vec![false; self.rows * self.cols];
+        let free = |c: &Vec<bool>, i: usize, j: usize| self.is_wall((i, j)) && !c[i * self.cols + j];
+        let mut rects = Vec::new();
         for i in 0..self.rows {
-            let mut j = 0;
-            while j < self.cols {
-                if self.is_wall((i, j)) {
-                    let first = j;
-                    while j + 1 < self.cols && self.is_wall((i, j + 1)) {
-                        j += 1;
-                    }
-                    runs.push((i, first, j));
+            for j in 0..self.cols {
+                if !free(&covered, i, j) {
+                    continue;
                 }
-                j += 1;
+                let mut j1 = j;
+                while j1 + 1 < self.cols && free(&covered, i, j1 + 1) {
+                    j1 += 1;
+                }
+                let mut i1 = i;
+                while i1 + 1 < self.rows && (j..=j1).all(|jj| free(&covered, i1 + 1, jj)) {
+                    i1 += 1;
+                }
+                for ii in i..=i1 {
+                    for jj in j..=j1 {
+                        covered[ii * self.cols + jj] = true;
+                    }
+                }
+                rects.push((i, j, i1, j1));
             }
         }
-        runs
+        rects
     }
 }
 

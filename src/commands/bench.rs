@@ -91,18 +91,72 @@ pub enum BenchCommand {
         /// Batch steps.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
-        /// rapier solver iterations of the ant (default: the ant's default).
-        #[arg(long)]
-        solver_iterations: Option<usize>,
-        /// One wall box per wall cell instead of one per horizontal run.
-        #[arg(long)]
-        no_merge_walls: bool,
+        #[command(flatten)]
+        physics: AntPhysicsArgs,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Print JSON.
         #[arg(long)]
         json: bool,
     },
+    /// The ant's stability sweep: episodes from random pairs under random or expert actions,
+    /// counting blow-ups, launches and flips, with joint-limit, gait and expert figures.
+    Stability {
+        #[command(flatten)]
+        env: EnvArgs,
+        /// random (every episode runs to the maze's limit) or expert (ends on success).
+        #[arg(long, default_value = "random")]
+        policy: String,
+        /// Episodes (one random start/goal pair each).
+        #[arg(long, default_value_t = 2000)]
+        episodes: usize,
+        /// Threads the episodes are split over (the report does not depend on it).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[command(flatten)]
+        physics: AntPhysicsArgs,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+/// The ant's integration settings, for the simulator benchmarks.
+#[derive(clap::Args)]
+pub struct AntPhysicsArgs {
+    /// rapier solver iterations (substeps) per physics step of the ant (default: the ant's).
+    #[arg(long)]
+    solver_iterations: Option<usize>,
+    /// rapier internal PGS iterations per substep (default: the ant's).
+    #[arg(long)]
+    pgs_iterations: Option<usize>,
+    /// rapier stabilization iterations per substep (default: the ant's).
+    #[arg(long)]
+    stabilization_iterations: Option<usize>,
+    /// One wall box per wall cell instead of one per horizontal run.
+    #[arg(long)]
+    no_merge_walls: bool,
+}
+
+impl AntPhysicsArgs {
+    fn apply(&self, spec: &mut sim_workers::EnvSpec) -> Result<()> {
+        if let Some(n) = self.solver_iterations {
+            if n == 0 {
+                bail!("--solver-iterations must be at least 1");
+            }
+            spec.ant.solver_iterations = n;
+        }
+        if let Some(n) = self.pgs_iterations {
+            if n == 0 {
+                bail!("--pgs-iterations must be at least 1");
+            }
+            spec.ant.pgs_iterations = n;
+        }
+        if let Some(n) = self.stabilization_iterations {
+            spec.ant.stabilization_iterations = n;
+        }
+        spec.ant.merge_walls = !self.no_merge_walls;
+        Ok(())
+    }
 }
 
 pub fn run(command: BenchCommand) -> Result<()> {
@@ -134,15 +188,9 @@ pub fn run(command: BenchCommand) -> Result<()> {
             }
             Ok(())
         }
-        BenchCommand::Sim { env, envs, steps, solver_iterations, no_merge_walls, seed, json } => {
+        BenchCommand::Sim { env, envs, steps, physics, seed, json } => {
             let mut spec = env.spec()?;
-            if let Some(n) = solver_iterations {
-                if n == 0 {
-                    bail!("--solver-iterations must be at least 1");
-                }
-                spec.ant.solver_iterations = n;
-            }
-            spec.ant.merge_walls = !no_merge_walls;
+            physics.apply(&mut spec)?;
             if envs == 0 || steps == 0 {
                 bail!("--envs and --steps must be at least 1");
             }
@@ -155,6 +203,19 @@ pub fn run(command: BenchCommand) -> Result<()> {
                 r.env, r.physics, r.envs, r.steps_per_env, r.env_steps_per_s, r.us_per_env_step, r.physics_steps_per_s, r.episodes_reset, r.physics_errors
             );
             }
+            Ok(())
+        }
+        BenchCommand::Stability { env, policy, episodes, threads, physics, seed } => {
+            let mut spec = env.spec()?;
+            physics.apply(&mut spec)?;
+            let policy = qphil::bench::stability::Policy::parse(&policy)
+                .ok_or_else(|| anyhow::anyhow!("--policy must be random or expert, not `{policy}`"))?;
+            if episodes == 0 {
+                bail!("--episodes must be at least 1");
+            }
+            let r = qphil::bench::stability::stability(spec, policy, episodes, seed, threads)
+                .map_err(anyhow::Error::msg)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
             Ok(())
         }
         BenchCommand::Agents { agents, small, reps, steps, json: as_json } => {

@@ -196,6 +196,8 @@ fn env_info(spec: &EnvSpec, as_json: bool) -> Result<()> {
         "episode_limit": spec.episode_limit,
         "success_radius": spec.success_radius,
         "solver_iterations": (spec.embodiment == sim_workers::Embodiment::Ant).then_some(spec.ant.solver_iterations),
+        "pgs_iterations": (spec.embodiment == sim_workers::Embodiment::Ant).then_some(spec.ant.pgs_iterations),
+        "stabilization_iterations": (spec.embodiment == sim_workers::Embodiment::Ant).then_some(spec.ant.stabilization_iterations),
         "max_torque": (spec.embodiment == sim_workers::Embodiment::Ant).then_some(spec.ant.max_torque),
         "grid": m.to_text(),
     });
@@ -225,6 +227,8 @@ fn env_info(spec: &EnvSpec, as_json: bool) -> Result<()> {
         "control_dt",
         "max_torque",
         "solver_iterations",
+        "pgs_iterations",
+        "stabilization_iterations",
         "origin",
     ];
     for k in keys {
