@@ -272,11 +272,21 @@ impl Inbox {
                 std::hint::spin_loop();
             }
         }
-        match self.listener.timed_wait(|_| {}, timeout) {
-            // A signal woke the wait: the caller checks its termination flag.
-            Ok(_) | Err(ListenerWaitError::InterruptSignal) => self.receive(),
-            Err(e) => Err(RuntimeError::transport("wait", e)),
+        // Block on the listener's descriptor, then drain it without blocking. iceoryx2's own
+        // `timed_wait` switches the listener's socket between blocking and non-blocking modes
+        // and sets its timeout on every call (4 `fcntl` and a `setsockopt` beside the
+        // `recvfrom`s); draining with `try_wait` only leaves the socket non-blocking for good,
+        // so a wait costs a `ppoll` and the `recvfrom`s (BENCHMARKS.md, the runtime's
+        // blocking path). An interrupting signal returns early: the caller checks its flag.
+        let mut fds = [crate::process::watch(self.fd())];
+        crate::process::poll_readable(&mut fds, timeout)?;
+        if fds[0].revents != 0 {
+            match self.listener.try_wait(|_| {}) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(RuntimeError::transport("wait", e)),
+            }
         }
+        self.receive()
     }
     fn drain_wakeups(&self) -> Result<(), RuntimeError> {
         self.listener.try_wait(|_| {}).map_err(|e| RuntimeError::transport("wait", e))?;
