@@ -165,7 +165,10 @@ fn services(
     };
     let event = |what: &str| -> Result<_, RuntimeError> {
         let name = run.service(worker, generation, what)?;
-        let builder = || node.service_builder(&name).event().max_notifiers(1).max_listeners(1);
+        // One notifier, one listener, one event id (the default, 0). The id range sets the
+        // size of the counting bit set every `try_wait` scans in shared memory: iceoryx2's
+        // default of 255 made that scan most of a blocking round trip (BENCHMARKS.md).
+        let builder = || node.service_builder(&name).event().max_notifiers(1).max_listeners(1).event_id_max_value(1);
         retry(what, || {
             if create {
                 builder().create().map_err(|e| format!("{e:?}"))
