@@ -389,5 +389,14 @@ fn bench_ipc_runs_both_transports_and_checks_the_echo() {
         assert!(p50 > 0.0 && p99 >= p50, "{row}: p50 {p50}, p99 {p99}");
     }
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
+    // Pinned: both ends on CPU 0; the report says so. A one-CPU --pin is refused.
+    let out =
+        qphil(&d, &["bench", "ipc", "--envs", "1", "--round-trips", "20", "--pin", "0,0", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v[0]["pinned"], serde_json::json!([0, 0]));
+    let out = qphil(&d, &["bench", "ipc", "--envs", "1", "--pin", "0"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--pin takes two CPUs"));
     forget_domain(&d);
 }

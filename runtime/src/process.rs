@@ -103,6 +103,24 @@ impl Drop for WorkerProcess {
     }
 }
 
+/// Pins the calling thread (the process's main thread, for a single-threaded worker) to
+/// logical CPU `cpu`, for latency measurements on fixed cores.
+pub fn pin_to_cpu(cpu: usize) -> Result<(), RuntimeError> {
+    if cpu >= libc::CPU_SETSIZE as usize {
+        return Err(RuntimeError::Transport(format!("cpu {cpu} is past CPU_SETSIZE")));
+    }
+    // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET writes within it (cpu checked).
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if rc != 0 {
+        return Err(RuntimeError::Transport(format!("pinning to cpu {cpu}: {}", std::io::Error::last_os_error())));
+    }
+    Ok(())
+}
+
 /// A `ppoll` entry that watches `fd` for readability.
 pub fn watch(fd: i32) -> libc::pollfd {
     libc::pollfd { fd, events: libc::POLLIN, revents: 0 }

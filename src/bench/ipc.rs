@@ -43,6 +43,8 @@ pub struct IpcBench {
     pub observation_bytes: usize,
     /// The poll-before-block time of `iceoryx2_spin`, microseconds.
     pub spin_us: u64,
+    /// The logical CPUs the learner and the echo worker were pinned to, if any.
+    pub pinned: Option<[usize; 2]>,
     pub iceoryx2_blocking: RoundTrips,
     pub iceoryx2_spin: RoundTrips,
     pub unix_socket: RoundTrips,
@@ -92,15 +94,24 @@ fn read_observations(view: &Observations, k: usize, shape: Shape) -> Result<(), 
     Ok(())
 }
 
-fn echo_command(transport: &str, extra: &[&str]) -> Result<WorkerCommand, String> {
+fn echo_command(transport: &str, extra: &[&str], worker_cpu: Option<usize>) -> Result<WorkerCommand, String> {
     let program = std::env::current_exe().map_err(|e| e.to_string())?;
     let mut args = vec!["ipc-echo-worker".to_string(), "--transport".into(), transport.into()];
     args.extend(extra.iter().map(|s| s.to_string()));
+    if let Some(cpu) = worker_cpu {
+        args.extend(["--cpu".to_string(), cpu.to_string()]);
+    }
     Ok(WorkerCommand { program, args })
 }
 
 /// Round trips through iceoryx2 with one echo worker process of `envs` envs.
-pub fn iceoryx2_round_trips(envs: usize, warmup: usize, n: usize, spin: Duration) -> Result<RoundTrips, String> {
+pub fn iceoryx2_round_trips(
+    envs: usize,
+    warmup: usize,
+    n: usize,
+    spin: Duration,
+    worker_cpu: Option<usize>,
+) -> Result<RoundTrips, String> {
     let shape = Shape { envs, obs_dim: OBS_DIM, act_dim: ACT_DIM };
     let run = RunId::new();
     let node = node(&run, "bench").map_err(|e| e.to_string())?;
@@ -113,8 +124,8 @@ pub fn iceoryx2_round_trips(envs: usize, warmup: usize, n: usize, spin: Duration
         learner_pid: std::process::id(),
         spin_us: spin.as_micros() as u64,
     };
-    let mut worker =
-        WorkerProcess::spawn(&echo_command("iceoryx2", &[])?, &args.to_args()).map_err(|e| e.to_string())?;
+    let mut worker = WorkerProcess::spawn(&echo_command("iceoryx2", &[], worker_cpu)?, &args.to_args())
+        .map_err(|e| e.to_string())?;
     let timeout = Duration::from_secs(10);
     let hello = port.wait(timeout).map_err(|e| e.to_string())?.ok_or("the echo worker did not say hello")?;
     hello.header().check(&shape.header(message::HELLO, 0, 1, 0)).map_err(|e| e.to_string())?;
@@ -178,7 +189,7 @@ fn as_bytes_mut(words: &mut [u64]) -> &mut [u8] {
 }
 
 /// The same round trips through a Unix stream socket.
-pub fn unix_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTrips, String> {
+pub fn unix_round_trips(envs: usize, warmup: usize, n: usize, worker_cpu: Option<usize>) -> Result<RoundTrips, String> {
     let shape = Shape { envs, obs_dim: OBS_DIM, act_dim: ACT_DIM };
     let path = std::env::temp_dir().join(format!("qphil-bench-ipc-{}-{envs}.sock", std::process::id()));
     let _ = std::fs::remove_file(&path);
@@ -186,7 +197,7 @@ pub fn unix_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTri
     let args =
         WorkerArgs { run: RunId::new(), worker: 0, generation: 1, envs, learner_pid: std::process::id(), spin_us: 0 };
     let socket = path.display().to_string();
-    let mut worker = WorkerProcess::spawn(&echo_command("unix", &["--socket", &socket])?, &args.to_args())
+    let mut worker = WorkerProcess::spawn(&echo_command("unix", &["--socket", &socket], worker_cpu)?, &args.to_args())
         .map_err(|e| e.to_string())?;
     let (mut stream, _) = listener.accept().map_err(|e| e.to_string())?;
     let _ = std::fs::remove_file(&path);
@@ -218,16 +229,23 @@ pub fn unix_round_trips(envs: usize, warmup: usize, n: usize) -> Result<RoundTri
 }
 
 /// The three rows at `envs` envs, one after the other.
-pub fn ipc(envs: usize, round_trips: usize, spin: Duration) -> Result<IpcBench, String> {
+/// All three rows for `envs` envs. With `pin = [learner, worker]` the learner's thread and the
+/// echo worker are pinned to those logical CPUs (the same one or two apart).
+pub fn ipc(envs: usize, round_trips: usize, spin: Duration, pin: Option<[usize; 2]>) -> Result<IpcBench, String> {
     let warmup = (round_trips / 10).max(50);
+    if let Some([learner, _]) = pin {
+        runtime::process::pin_to_cpu(learner).map_err(|e| e.to_string())?;
+    }
+    let worker_cpu = pin.map(|[_, w]| w);
     Ok(IpcBench {
         envs,
         action_bytes: action_words(envs, ACT_DIM) * 8,
         observation_bytes: observation_words(envs, OBS_DIM) * 8,
         spin_us: spin.as_micros() as u64,
-        iceoryx2_blocking: iceoryx2_round_trips(envs, warmup, round_trips, Duration::ZERO)?,
-        iceoryx2_spin: iceoryx2_round_trips(envs, warmup, round_trips, spin)?,
-        unix_socket: unix_round_trips(envs, warmup, round_trips)?,
+        pinned: pin,
+        iceoryx2_blocking: iceoryx2_round_trips(envs, warmup, round_trips, Duration::ZERO, worker_cpu)?,
+        iceoryx2_spin: iceoryx2_round_trips(envs, warmup, round_trips, spin, worker_cpu)?,
+        unix_socket: unix_round_trips(envs, warmup, round_trips, worker_cpu)?,
     })
 }
 
@@ -238,6 +256,10 @@ pub fn echo_worker(args: &[String]) -> i32 {
         let (wargs, rest) = WorkerArgs::take(args).map_err(|e| e.to_string())?;
         let shape = Shape { envs: wargs.envs, obs_dim: OBS_DIM, act_dim: ACT_DIM };
         let flag = |name: &str| rest.iter().position(|a| a == name).and_then(|i| rest.get(i + 1)).cloned();
+        if let Some(cpu) = flag("--cpu") {
+            let cpu: usize = cpu.parse().map_err(|_| format!("--cpu must be a CPU number, got `{cpu}`"))?;
+            runtime::process::pin_to_cpu(cpu).map_err(|e| e.to_string())?;
+        }
         match flag("--transport").as_deref() {
             Some("iceoryx2") => runtime::serve(&wargs, shape, |msg, out| echo_step(msg, out, shape))
                 .map(|_| ())

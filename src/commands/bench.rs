@@ -39,6 +39,10 @@ pub enum BenchCommand {
         /// The poll-before-block time of the spinning iceoryx2 row, microseconds.
         #[arg(long, default_value_t = runtime::rollout::DEFAULT_SPIN.as_micros() as u64)]
         spin_us: u64,
+        /// Pin the learner and the echo worker to these logical CPUs: `LEARNER,WORKER`
+        /// (the same CPU, or two).
+        #[arg(long, value_delimiter = ',')]
+        pin: Option<Vec<usize>>,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -250,13 +254,18 @@ pub fn run(command: BenchCommand) -> Result<()> {
             println!("{kind}: {updates} updates traced into {}", out.display());
             Ok(())
         }
-        BenchCommand::Ipc { envs, round_trips, spin_us, json: as_json } => {
+        BenchCommand::Ipc { envs, round_trips, spin_us, pin, json: as_json } => {
             if envs.contains(&0) || round_trips == 0 {
                 bail!("--envs and --round-trips must be at least 1");
             }
+            let pin = match pin.as_deref() {
+                None => None,
+                Some(&[learner, worker]) => Some([learner, worker]),
+                Some(other) => bail!("--pin takes two CPUs, LEARNER,WORKER, got {other:?}"),
+            };
             let mut all = Vec::new();
             for m in envs {
-                let r = qphil::bench::ipc::ipc(m, round_trips, Duration::from_micros(spin_us))
+                let r = qphil::bench::ipc::ipc(m, round_trips, Duration::from_micros(spin_us), pin)
                     .map_err(anyhow::Error::msg)?;
                 if !as_json {
                     let spin_name = format!("iceoryx2, poll {spin_us} us then block");
