@@ -85,6 +85,8 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
     }
     let seconds = t0.elapsed().as_secs_f64();
     let n = (envs * steps) as f64;
+    let mut sorted_overshoot = fidelity.per_step.clone();
+    sorted_overshoot.sort_by(f32::total_cmp);
     Ok(SimBench {
         env: spec.name.clone(),
         physics: spec.physics_name().to_string(),
@@ -102,8 +104,8 @@ pub fn sim(spec: Arc<EnvSpec>, envs: usize, steps: usize, seed: u64) -> Result<S
         episodes_reset: resets,
         physics_errors: errors,
         max_limit_overshoot_deg: is_ant.then_some(fidelity.overshoot.to_degrees()),
-        overshoot_p99_deg: is_ant.then(|| fidelity.percentile_deg(0.99)),
-        overshoot_p999_deg: is_ant.then(|| fidelity.percentile_deg(0.999)),
+        overshoot_p99_deg: is_ant.then(|| quantile(&sorted_overshoot, 0.99).to_degrees()),
+        overshoot_p999_deg: is_ant.then(|| quantile(&sorted_overshoot, 0.999).to_degrees()),
         steps_over_5_deg: is_ant.then(|| fidelity.per_step.iter().filter(|o| o.to_degrees() > 5.0).count()),
         torso_z_band: is_ant.then_some([fidelity.z_min, fidelity.z_max]),
         flipped_steps: is_ant.then_some(fidelity.flipped),
@@ -118,7 +120,8 @@ pub(crate) fn quantile(sorted: &[f32], q: f64) -> f32 {
     sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
 }
 
-/// Running fidelity figures of ant observations.
+/// Running fidelity figures of ant observations (`bench sim` over a run, `bench stability`
+/// per episode).
 struct AntFidelity {
     overshoot: f32,
     /// Worst overshoot of each observed step (rad, 0 within limits).
@@ -135,12 +138,6 @@ impl Default for AntFidelity {
 }
 
 impl AntFidelity {
-    /// The `q` quantile of the per-step overshoot, degrees.
-    fn percentile_deg(&self, q: f64) -> f32 {
-        let mut v = self.per_step.clone();
-        v.sort_by(f32::total_cmp);
-        quantile(&v, q).to_degrees()
-    }
     fn observe(&mut self, o: &[f32]) {
         let worst = sim_workers::ant::limit_overshoot(o);
         self.overshoot = self.overshoot.max(worst);

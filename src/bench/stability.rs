@@ -12,6 +12,8 @@ use serde::Serialize;
 use sim_workers::expert::Expert;
 use sim_workers::{ant, sample_tasks, Embodiment, Env, EnvSpec, TaskSet};
 
+use super::AntFidelity;
+
 /// Torso height above which an episode counts as launched, m. The ant stands at 0.75; random
 /// actions lift it to 0.79-0.98 (qphil, 3 and 4 substeps) and 0.83 (MuJoCo) without a launch;
 /// the launch BENCHMARKS.md records at 2 substeps reached 1.08 and flipped the ant.
@@ -80,28 +82,29 @@ struct EpisodeFigures {
     steps: u64,
     physics_error: bool,
     launched: bool,
-    flipped_steps: u64,
-    z_min: f32,
-    z_max: f32,
-    overshoot: Vec<f32>,
+    /// Joint limits, torso height band and flipped steps of the measured steps.
+    fidelity: AntFidelity,
     speed_sum: f64,
     z_sum: f64,
     measured: u64,
     success: bool,
 }
 
-fn run_episode(spec: &Arc<EnvSpec>, env: &mut Env, task: sim_workers::TaskSpec, policy: Policy) -> EpisodeFigures {
+/// One episode of `task` in `env`: the expert's actions when there is one (reset here), else
+/// uniformly random ones drawn from the task's seed.
+fn run_episode(env: &mut Env, task: sim_workers::TaskSpec, mut expert: Option<&mut Expert>) -> EpisodeFigures {
     let mut obs = [0.0f32; ant::OBS_DIM];
     let mut action = [0.0f32; ant::ACT_DIM];
-    let mut expert = Expert::new(spec);
     let mut rng = Rng::new(task.seed ^ 0x5EED_AC71_0000_0000);
     env.reset(task, &mut obs);
-    expert.reset(task.goal);
-    let mut f = EpisodeFigures { z_min: f32::INFINITY, z_max: f32::NEG_INFINITY, ..Default::default() };
+    if let Some(e) = expert.as_deref_mut() {
+        e.reset(task.goal);
+    }
+    let mut f = EpisodeFigures::default();
     loop {
-        match policy {
-            Policy::Random => action.iter_mut().for_each(|a| *a = rng.uniform(-1.0, 1.0) as f32),
-            Policy::Expert => expert.act(&obs, &mut action),
+        match expert.as_deref_mut() {
+            Some(e) => e.act(&obs, &mut action),
+            None => action.iter_mut().for_each(|a| *a = rng.uniform(-1.0, 1.0) as f32),
         }
         let st = env.step(&action, &mut obs);
         f.steps += 1;
@@ -110,13 +113,8 @@ fn run_episode(spec: &Arc<EnvSpec>, env: &mut Env, task: sim_workers::TaskSpec, 
             break;
         }
         if st.steps > SETTLE_STEPS {
-            f.overshoot.push(ant::limit_overshoot(&obs));
-            f.z_min = f.z_min.min(obs[2]);
-            f.z_max = f.z_max.max(obs[2]);
+            f.fidelity.observe(&obs);
             f.launched |= obs[2] > LAUNCH_Z;
-            if ant::is_flipped(&obs) {
-                f.flipped_steps += 1;
-            }
             f.speed_sum += (obs[15] as f64).hypot(obs[16] as f64);
             f.z_sum += obs[2] as f64;
             f.measured += 1;
@@ -155,14 +153,15 @@ pub fn stability(
                 let spec = spec.clone();
                 s.spawn(move || {
                     let mut env = Env::new(spec.clone());
-                    part.iter().map(|&t| run_episode(&spec, &mut env, t, policy)).collect::<Vec<_>>()
+                    let mut expert = (policy == Policy::Expert).then(|| Expert::new(&spec));
+                    part.iter().map(|&t| run_episode(&mut env, t, expert.as_mut())).collect::<Vec<_>>()
                 })
             })
             .collect();
         handles.into_iter().flat_map(|h| h.join().expect("stability thread")).collect()
     });
     let seconds = t0.elapsed().as_secs_f64();
-    let mut overshoot: Vec<f32> = figures.iter().flat_map(|f| f.overshoot.iter().copied()).collect();
+    let mut overshoot: Vec<f32> = figures.iter().flat_map(|f| f.fidelity.per_step.iter().copied()).collect();
     overshoot.sort_by(f32::total_cmp);
     let quantile = |q: f64| super::quantile(&overshoot, q).to_degrees();
     let measured: u64 = figures.iter().map(|f| f.measured).sum::<u64>().max(1);
@@ -182,11 +181,11 @@ pub fn stability(
         seconds,
         physics_errors: figures.iter().filter(|f| f.physics_error).count(),
         launched_episodes: figures.iter().filter(|f| f.launched).count(),
-        flipped_episodes: figures.iter().filter(|f| f.flipped_steps > 0).count(),
-        flipped_steps: figures.iter().map(|f| f.flipped_steps).sum(),
+        flipped_episodes: figures.iter().filter(|f| f.fidelity.flipped > 0).count(),
+        flipped_steps: figures.iter().map(|f| f.fidelity.flipped as u64).sum(),
         torso_z_band: [
-            figures.iter().map(|f| f.z_min).fold(f32::INFINITY, f32::min),
-            figures.iter().map(|f| f.z_max).fold(f32::NEG_INFINITY, f32::max),
+            figures.iter().map(|f| f.fidelity.z_min).fold(f32::INFINITY, f32::min),
+            figures.iter().map(|f| f.fidelity.z_max).fold(f32::NEG_INFINITY, f32::max),
         ],
         max_limit_overshoot_deg: overshoot.last().map_or(0.0, |o| o.to_degrees()),
         overshoot_p99_deg: quantile(0.99),
