@@ -512,32 +512,23 @@ fn add_maze(world: &mut PhysicsWorld, maze: &Maze, merge: bool) {
             .collision_groups(world_groups()),
         None,
     );
-    let h = (CELL_SIZE / 2.0) as f32;
-    // (centre x, centre y, half x, half y) of each wall box.
-    let mut boxes = Vec::new();
-    if merge {
-        for (i0, j0, i1, j1) in maze.wall_rects() {
-            let a = Maze::cell_center((i0, j0));
-            let b = Maze::cell_center((i1, j1));
-            let half = |d: f64| (d.abs() / 2.0) as f32 + h;
-            boxes.push((
-                ((a[0] + b[0]) / 2.0) as f32,
-                ((a[1] + b[1]) / 2.0) as f32,
-                half(b[0] - a[0]),
-                half(b[1] - a[1]),
-            ));
-        }
+    // Each wall box covers a rectangle of cells, (first row, first column, last row, last
+    // column): merged rectangles, or one cell each.
+    let rects = if merge {
+        maze.wall_rects()
     } else {
-        for i in 0..maze.rows() {
-            for j in 0..maze.cols() {
-                if maze.is_wall((i, j)) {
-                    let c = Maze::cell_center((i, j));
-                    boxes.push((c[0] as f32, c[1] as f32, h, h));
-                }
-            }
-        }
-    }
-    for (x, y, half_x, half_y) in boxes {
+        (0..maze.rows())
+            .flat_map(|i| (0..maze.cols()).map(move |j| (i, j)))
+            .filter(|&c| maze.is_wall(c))
+            .map(|(i, j)| (i, j, i, j))
+            .collect()
+    };
+    let h = (CELL_SIZE / 2.0) as f32;
+    for (i0, j0, i1, j1) in rects {
+        let a = Maze::cell_center((i0, j0));
+        let b = Maze::cell_center((i1, j1));
+        let (x, y) = (((a[0] + b[0]) / 2.0) as f32, ((a[1] + b[1]) / 2.0) as f32);
+        let (half_x, half_y) = (((b[0] - a[0]) / 2.0) as f32 + h, ((b[1] - a[1]) / 2.0) as f32 + h);
         world.insert_collider(
             ColliderBuilder::cuboid(half_x, half_y, WALL_HEIGHT / 2.0)
                 .translation(Vector::new(x, y, WALL_HEIGHT / 2.0))
