@@ -284,16 +284,17 @@ impl Inbox {
         let mut fds = [crate::process::watch(self.fd())];
         crate::process::poll_readable(&mut fds, timeout)?;
         if fds[0].revents != 0 {
-            match self.listener.try_wait(|_| {}) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                Err(e) => return Err(RuntimeError::transport("wait", e)),
-            }
+            self.drain_wakeups()?;
         }
         self.receive()
     }
+    /// Clears the listener's pending wake-ups without blocking. A signal that interrupts it
+    /// leaves some pending, which only makes the next wait return at once: not an error.
     fn drain_wakeups(&self) -> Result<(), RuntimeError> {
-        self.listener.try_wait(|_| {}).map_err(|e| RuntimeError::transport("wait", e))?;
-        Ok(())
+        match self.listener.try_wait(|_| {}) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(RuntimeError::transport("wait", e)),
+        }
     }
     fn fd(&self) -> i32 {
         // SAFETY: the descriptor stays owned by the listener; it is only polled.
