@@ -73,9 +73,10 @@ pub struct AntConfig {
     pub max_torque: f32,
     /// rapier solver iterations (substeps) per physics step. rapier rebuilds the multibody
     /// mass matrix at every substep (MuJoCo once per physics step), so this sets the cost.
-    /// Chosen by measurement, see BENCHMARKS.md ("Substeps"): 1 (with 2 stabilization
-    /// iterations) is 1.9x as fast as 3 and holds joint limits as MuJoCo's soft limits do on
-    /// the same random actions, with no launch or flip and the expert's success unchanged.
+    /// Chosen by measurement, see BENCHMARKS.md ("Choosing the substeps"): 1 (with 2
+    /// stabilization iterations) is about 2.2x as fast as 3 and holds joint limits as MuJoCo's
+    /// soft limits do on the same random actions, with no launch or flip and the expert's
+    /// success unchanged.
     pub solver_iterations: usize,
     /// rapier's internal PGS iterations per substep (`num_internal_pgs_iterations`).
     pub pgs_iterations: usize,
