@@ -405,6 +405,7 @@ impl Session {
             text.push_str(&format!("finetune,{step},{name},{v}\n"));
         }
         crate::write_atomically(&self.out.join("metrics.csv"), |w| Ok(std::io::Write::write_all(w, text.as_bytes())?))?;
+        qphil_data::tensorboard::write_run_events(&self.out).map_err(anyhow::Error::msg)?;
         let points: Vec<(f64, f64)> = counters.evals.iter().map(|e| (e.env_steps as f64, e.success)).collect();
         let x_max = (self.config.online_steps as f64).max(points.last().map_or(1.0, |p| p.0));
         crate::render::Picture::curve(&points, x_max).save(&self.out.join("curve.png"))

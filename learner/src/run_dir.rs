@@ -6,7 +6,8 @@
 //! - per stage, `STAGE.safetensors` and its stamp `STAGE.settings.json`: what the checkpoint
 //!   was trained from (a fingerprint of the dataset's contents, the seed, the stage's
 //!   settings), so `--resume` keeps exactly the stages that would be trained again the same;
-//! - `metrics.csv`: `stage,step,metric,value`, appended per stage;
+//! - `metrics.csv`: `stage,step,metric,value`, appended per stage, and its TensorBoard copy
+//!   `events.out.tfevents.qphil` (tags `STAGE/METRIC`), rewritten with it;
 //! - with `--save-every N`, `steps-N/`, `steps-2N/`, ...: run folders of the checkpoints at
 //!   those steps (a stage saves its own; the stages without one there, such as QPHIL's
 //!   tokenizer and planner, are copied in when training ends), for learning curves.
@@ -302,6 +303,7 @@ pub fn metric(metrics: &[(&'static str, f64)], name: &str) -> f64 {
 /// `metrics.csv` of a run folder.
 pub struct MetricsFile {
     file: std::fs::File,
+    dir: PathBuf,
 }
 
 impl MetricsFile {
@@ -316,14 +318,16 @@ impl MetricsFile {
         if fresh {
             writeln!(file, "stage,step,metric,value").map_err(|e| e.to_string())?;
         }
-        Ok(MetricsFile { file })
+        Ok(MetricsFile { file, dir: dir.to_path_buf() })
     }
 
     pub fn write(&mut self, stage: &str, rows: &Rows) -> Result<(), String> {
         for (step, metric, value) in &rows.0 {
             writeln!(self.file, "{stage},{step},{metric},{value}").map_err(|e| format!("metrics.csv: {e}"))?;
         }
-        self.file.flush().map_err(|e| format!("metrics.csv: {e}"))
+        self.file.flush().map_err(|e| format!("metrics.csv: {e}"))?;
+        // The TensorBoard copy follows the whole CSV (stages rerun or resumed included).
+        qphil_data::tensorboard::write_run_events(&self.dir)
     }
 }
 

@@ -6,6 +6,7 @@
 //! - [`dataset`]: the OGBench-style dataset schema and its validation on load.
 //! - [`episodes`]: a dataset's rows grouped by episode.
 //! - [`files`]: writing a file whole (temporary name, flush, rename).
+//! - [`tensorboard`]: TensorBoard event files of a run's `metrics.csv`.
 //! - [`relabel`]: goal relabelling as OGBench's `GCDataset` / `HGCDataset` sample it (value
 //!   goals from the state itself, its trajectory or anywhere; actor goals; subgoals).
 
@@ -15,6 +16,7 @@ pub mod files;
 pub mod npz;
 pub mod relabel;
 pub mod rng;
+pub mod tensorboard;
 
 pub use dataset::Dataset;
 pub use episodes::Episodes;

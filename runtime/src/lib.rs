@@ -8,6 +8,8 @@
 //! - [`schedule`]: the task queue and the exactly-once record of results.
 //! - [`rollout`]: the learner's loop over W workers.
 //! - [`local`]: the same over T threads in this process (no workers, no shared memory).
+//! - [`lockstep`]: W workers stepped as one batch by a caller that owns the episodes (the
+//!   Python package's vector env).
 //! - `slots`: one batch's env slots, shared by both paths: record what ended, write the
 //!   next commands.
 //!
@@ -15,6 +17,7 @@
 //! simulator or on the learner's networks.
 
 pub mod local;
+pub mod lockstep;
 pub mod process;
 pub mod rollout;
 pub mod schedule;
@@ -23,6 +26,7 @@ mod slots;
 pub mod transport;
 
 pub use local::{run_in_process, LocalConfig};
+pub use lockstep::{Lockstep, LockstepConfig};
 pub use process::WorkerCommand;
 pub use rollout::{run_episodes, Controller, Outcome, RolloutConfig, RunProgress, RunSummary};
 pub use serve::{serve, ServeEnd, WorkerArgs};

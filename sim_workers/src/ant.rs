@@ -175,16 +175,24 @@ impl AntState {
         AntState { qpos, qvel: [0.0; 14] }
     }
 
-    /// The D4RL / OGBench reset at (x, y): qpos0 + U(-0.1, 0.1) on every qpos entry (the
-    /// quaternion renormalised) and 0.1 N(0, 1) on every qvel entry. Deviation from MuJoCo:
-    /// each ankle starts 0.1 rad inside its limit nearest to zero, plus the same U(-0.1, 0.1)
-    /// noise, so it is always within range (MuJoCo starts it at 0, outside [30, 70] deg).
-    pub fn d4rl_reset(x: f32, y: f32, rng: &mut Rng) -> AntState {
+    /// The noise-free centre of [`AntState::d4rl_reset`]: at rest, each ankle 0.1 rad inside
+    /// its limit nearest to zero. The pose a goal observation shows (OGBench places the ant
+    /// at the goal in its initial pose).
+    pub fn reset_pose(x: f32, y: f32) -> AntState {
         let mut s = AntState::rest(x, y);
         for k in (1..8).step_by(2) {
             let r = hinge_range(k);
             s.qpos[7 + k] = if r[0] > 0.0 { r[0] + 0.1 } else { r[1] - 0.1 };
         }
+        s
+    }
+
+    /// The D4RL / OGBench reset at (x, y): qpos0 + U(-0.1, 0.1) on every qpos entry (the
+    /// quaternion renormalised) and 0.1 N(0, 1) on every qvel entry. Deviation from MuJoCo:
+    /// each ankle starts 0.1 rad inside its limit nearest to zero, plus the same U(-0.1, 0.1)
+    /// noise, so it is always within range (MuJoCo starts it at 0, outside [30, 70] deg).
+    pub fn d4rl_reset(x: f32, y: f32, rng: &mut Rng) -> AntState {
+        let mut s = AntState::reset_pose(x, y);
         for v in s.qpos.iter_mut() {
             *v += rng.uniform(-0.1, 0.1) as f32;
         }

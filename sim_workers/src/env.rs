@@ -221,6 +221,20 @@ impl Env {
         self.observe(obs);
     }
 
+    /// The observation of the agent standing still at `goal`: the ant in its noise-free reset
+    /// pose ([`AntState::reset_pose`]), the point mass at rest. What the Python package's
+    /// `info["goal"]` holds (OGBench's goal observation, without its few random steps).
+    pub fn goal_observation(spec: &EnvSpec, goal: [f64; 2]) -> Vec<f32> {
+        let mut obs = vec![0.0; spec.obs_dim()];
+        match spec.embodiment {
+            Embodiment::Ant => {
+                Ant::new(&spec.maze, &spec.ant, &AntState::reset_pose(goal[0] as f32, goal[1] as f32)).observe(&mut obs)
+            }
+            Embodiment::Point => PointMass::at(goal[0], goal[1]).observe(&mut obs),
+        }
+        obs
+    }
+
     /// Moves the running episode's goal (navigate-style collection: a new goal on arrival).
     pub fn set_goal(&mut self, goal: [f64; 2]) {
         if let Some(t) = &mut self.task {
