@@ -1,9 +1,10 @@
-//! The `qphil` command-line program's pieces: rendering, benchmarks and file helpers.
+//! The `qphil` command-line program's pieces: rendering, figures, benchmarks and file helpers.
 
 pub mod agents;
 pub mod bench;
 pub mod eval;
 pub mod finetune;
+pub mod plot;
 pub mod progress;
 pub mod render;
 pub mod sim_worker;

@@ -6,7 +6,7 @@ mod commands;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
-use commands::{bench, collect, demo, eval, finetune, info, render, train};
+use commands::{bench, collect, demo, eval, finetune, info, plot, render, train};
 
 #[derive(Parser)]
 #[command(
@@ -62,6 +62,11 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// Figures as PNG: training curves (metrics.csv) and success rates (results.json).
+    Plot {
+        #[command(subcommand)]
+        command: plot::PlotCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -87,6 +92,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Finetune(a) => finetune::run(a),
+        Command::Plot { command } => plot::run(command),
         Command::Bench { command } => bench::run(command),
         Command::IpcEchoWorker { args } => std::process::exit(qphil::bench::ipc::echo_worker(&args)),
         Command::SimWorker { args } => std::process::exit(qphil::sim_worker::main_with_args(&args)),

@@ -255,16 +255,22 @@ impl Picture {
 
     /// Writes the picture as PNG through a temporary file renamed into place.
     pub fn save(&self, path: &Path) -> Result<()> {
-        crate::write_atomically(path, |w| {
-            let mut enc = png::Encoder::new(w, self.width as u32, self.height as u32);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            let mut writer = enc.write_header()?;
-            writer.write_image_data(&self.rgb)?;
-            writer.finish()?;
-            Ok(())
-        })
+        save_png(path, self.width, self.height, &self.rgb)
     }
+}
+
+/// Writes 8-bit RGB pixels (`width x height`, row-major from the top) as PNG through a
+/// temporary file renamed into place.
+pub fn save_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
+    crate::write_atomically(path, |w| {
+        let mut enc = png::Encoder::new(w, width as u32, height as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header()?;
+        writer.write_image_data(rgb)?;
+        writer.finish()?;
+        Ok(())
+    })
 }
 
 /// A distinct, light colour per token (golden-ratio hues).

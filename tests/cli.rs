@@ -137,3 +137,77 @@ fn bench_sim_reports_a_rate() {
     let (ok, _, err) = qphil(&["bench", "sim", "pointmaze-umaze", "--envs", "0"]);
     assert!(!ok && err.contains("at least 1"), "{err}");
 }
+
+fn png_pixels(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
+}
+
+/// Pixels of exactly colour `c`.
+fn count_colour(rgb: &[u8], c: [u8; 3]) -> usize {
+    rgb.chunks_exact(3).filter(|p| *p == c).count()
+}
+
+#[test]
+fn plot_metrics_draws_one_panel_per_curve() {
+    let dir = temp_dir("plot-metrics");
+    let csv = dir.join("metrics.csv");
+    let mut text = String::from("stage,step,metric,value\n");
+    for step in 1..=20 {
+        text.push_str(&format!("actor,{step},actor/loss,{}\n", 1.0 / step as f64));
+        text.push_str(&format!("value,{step},value/loss,{}\n", (step as f64).sqrt()));
+    }
+    std::fs::write(&csv, text).unwrap();
+    let out = dir.join("curves.png");
+    let (ok, stdout, err) = qphil(&["plot", "metrics", dir.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("2 curves"), "{stdout}");
+    let (w, h, rgb) = png_pixels(&out);
+    assert_eq!((w, h), (840, 280));
+    // Each stage's curve and title in its own colour (tab10 blue, then orange), and text ink.
+    assert!(count_colour(&rgb, [31, 119, 180]) > 200);
+    assert!(count_colour(&rgb, [255, 127, 14]) > 200);
+    assert!(count_colour(&rgb, [30, 30, 36]) > 500);
+
+    let (ok, _, err) = qphil(&["plot", "metrics", csv.to_str().unwrap(), "--only", "nothing", "--out", "/dev/null"]);
+    assert!(!ok && err.contains("no metric") && err.contains("nothing"), "{err}");
+    std::fs::write(&csv, "stage,step,metric,value\nactor,x,actor/loss,1\n").unwrap();
+    let (ok, _, err) = qphil(&["plot", "metrics", csv.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!ok && err.contains("line 2"), "{err}");
+}
+
+#[test]
+fn plot_results_draws_a_row_per_run() {
+    let dir = temp_dir("plot-results");
+    let results = dir.join("expert.json");
+    let (ok, _, err) = qphil(&[
+        "eval",
+        "--policy",
+        "expert",
+        "--env",
+        "pointmaze-umaze",
+        "--pairs",
+        "20",
+        "--out",
+        results.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let r = results.to_str().unwrap();
+    let out = dir.join("success.png");
+    let (ok, stdout, err) = qphil(&["plot", "results", r, r, r, "--labels", "a,b,c", "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("3 runs"), "{stdout}");
+    let (_, h, rgb) = png_pixels(&out);
+    assert_eq!(h, 70 + 3 * 34 + 50);
+    for c in [[31, 119, 180], [255, 127, 14], [44, 160, 44]] {
+        assert!(count_colour(&rgb, c) > 50, "{c:?}");
+    }
+    let (ok, _, err) = qphil(&["plot", "results", r, "--labels", "a,b", "--out", out.to_str().unwrap()]);
+    assert!(!ok && err.contains("2 labels for 1 results"), "{err}");
+    let (ok, _, err) = qphil(&["plot", "results", dir.join("none.json").to_str().unwrap(), "--out", "/dev/null"]);
+    assert!(!ok && err.contains("none.json"), "{err}");
+}

@@ -7,6 +7,7 @@ pub mod demo;
 pub mod eval;
 pub mod finetune;
 pub mod info;
+pub mod plot;
 pub mod render;
 pub mod train;
 

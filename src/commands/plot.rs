@@ -1,0 +1,71 @@
+//! `qphil plot`: training curves from `metrics.csv`, success rates from `results.json` files.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Subcommand;
+use qphil::plot::{metrics_figure, read_metrics, success_figure, SuccessRow};
+
+#[derive(Subcommand)]
+pub enum PlotCommand {
+    /// Training curves of a run: one panel per stage and metric (x: the step).
+    Metrics {
+        /// A run folder's metrics.csv (or the folder).
+        csv: PathBuf,
+        /// Only the metrics whose `stage/metric` name contains one of these (comma-separated).
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+        /// Output PNG file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Success rates with their 95% intervals, one row per results.json.
+    Results {
+        /// `qphil eval` results files.
+        #[arg(required = true)]
+        results: Vec<PathBuf>,
+        /// A label per file (comma-separated; default: the file names).
+        #[arg(long, value_delimiter = ',')]
+        labels: Vec<String>,
+        /// The figure's title.
+        #[arg(long, default_value = "success rate")]
+        title: String,
+        /// Output PNG file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+pub fn run(command: PlotCommand) -> Result<()> {
+    match command {
+        PlotCommand::Metrics { csv, only, out } => {
+            let csv = if csv.is_dir() { csv.join("metrics.csv") } else { csv };
+            let text = std::fs::read_to_string(&csv).with_context(|| format!("cannot read {}", csv.display()))?;
+            let mut series = read_metrics(&text, &csv.display().to_string())?;
+            if !only.is_empty() {
+                series.retain(|s| only.iter().any(|o| format!("{}/{}", s.stage, s.metric).contains(o.as_str())));
+                if series.is_empty() {
+                    bail!("no metric of {} matches --only {}", csv.display(), only.join(","));
+                }
+            }
+            let title = csv.parent().map_or_else(String::new, |p| p.display().to_string());
+            let figure = metrics_figure(&series, &title)?;
+            figure.save(&out)?;
+            println!("{} curves, {}x{} px; wrote {}", series.len(), figure.width, figure.height, out.display());
+        }
+        PlotCommand::Results { results, labels, title, out } => {
+            if !labels.is_empty() && labels.len() != results.len() {
+                bail!("--labels gives {} labels for {} results files", labels.len(), results.len());
+            }
+            let rows = results
+                .iter()
+                .enumerate()
+                .map(|(k, p)| SuccessRow::of_results(p, labels.get(k).map(String::as_str)))
+                .collect::<Result<Vec<_>>>()?;
+            let figure = success_figure(&rows, &title)?;
+            figure.save(&out)?;
+            println!("{} runs, {}x{} px; wrote {}", rows.len(), figure.width, figure.height, out.display());
+        }
+    }
+    Ok(())
+}
