@@ -17,6 +17,15 @@ fn temp_dir(name: &str) -> std::path::PathBuf {
     d
 }
 
+/// `dir/results.json` of the expert over 20 random pairs of pointmaze-umaze.
+fn expert_results(dir: &std::path::Path) -> std::path::PathBuf {
+    let results = dir.join("results.json");
+    let args = ["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--pairs", "20", "--out"];
+    let (ok, _, err) = qphil(&[&args[..], &[results.to_str().unwrap()]].concat());
+    assert!(ok, "{err}");
+    results
+}
+
 #[test]
 fn mazes_and_env_info() {
     let (ok, out, _) = qphil(&["mazes", "--json"]);
@@ -95,19 +104,7 @@ fn render_writes_a_png_with_trajectories() {
 #[test]
 fn render_draws_a_results_file_and_refuses_another_maze() {
     let d = temp_dir("render-results");
-    let results = d.join("results.json");
-    let (ok, _, err) = qphil(&[
-        "eval",
-        "--policy",
-        "expert",
-        "--env",
-        "pointmaze-umaze",
-        "--pairs",
-        "20",
-        "--out",
-        results.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    let results = expert_results(&d);
     let png = d.join("results.png");
     let (ok, out, err) =
         qphil(&["render", "pointmaze-umaze", "--results", results.to_str().unwrap(), "--out", png.to_str().unwrap()]);
@@ -183,19 +180,7 @@ fn plot_metrics_draws_one_panel_per_curve() {
 #[test]
 fn plot_results_draws_a_row_per_run() {
     let dir = temp_dir("plot-results");
-    let results = dir.join("expert.json");
-    let (ok, _, err) = qphil(&[
-        "eval",
-        "--policy",
-        "expert",
-        "--env",
-        "pointmaze-umaze",
-        "--pairs",
-        "20",
-        "--out",
-        results.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    let results = expert_results(&dir);
     let r = results.to_str().unwrap();
     let out = dir.join("success.png");
     let (ok, stdout, err) = qphil(&["plot", "results", r, r, r, "--labels", "a,b,c", "--out", out.to_str().unwrap()]);

@@ -142,6 +142,12 @@ fn sync_finetuning_keeps_its_score_and_resumes_bit_for_bit() {
     assert!(last.1 >= first.1 - 0.05, "fine-tuning lost more than 5 points: {success:?}");
     assert!(curve(&whole).iter().any(|r| r.1 == "goal/value/loss" && r.2.is_finite()));
     assert!(std::fs::read(whole.join("curve.png")).unwrap().starts_with(b"\x89PNG"));
+    // The TensorBoard copy of metrics.csv carries the curve's tag (python/tests reads such
+    // files back with TensorBoard itself).
+    let events = std::fs::read(whole.join(qphil_data::tensorboard::EVENTS_FILE)).unwrap();
+    // The tag, then the simple_value field's key (field 2, fixed 32 bits).
+    let needle = b"finetune/eval/success\x15";
+    assert!(events.windows(needle.len()).any(|w| w == needle), "no eval/success scalar in the event file");
     // The folder is a QPHIL run folder: `qphil eval` with the seed the last evaluation
     // records runs the same 200 episodes.
     let read = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };

@@ -400,3 +400,64 @@ fn bench_ipc_runs_both_transports_and_checks_the_echo() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--pin takes two CPUs"));
     forget_domain(&d);
 }
+
+#[test]
+fn lockstep_workers_step_like_a_batch_in_process_and_name_a_dead_one() {
+    use ipc_schemas::{command, EnvCommand, EnvStatus};
+    use runtime::{Lockstep, LockstepConfig, WorkerCommand};
+    use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
+    use std::sync::Arc;
+
+    let d = domain("lockstep");
+    // The only test of this binary that makes iceoryx2 nodes in its own process.
+    std::env::set_var("QPHIL_IPC_DOMAIN", &d);
+    let spec = Arc::new(EnvSpec::parse("antmaze-umaze", None, None).unwrap());
+    let (w, m, od, ad) = (2, 3, spec.obs_dim(), spec.act_dim());
+    let n = w * m;
+    let config = LockstepConfig {
+        workers: w,
+        envs_per_worker: m,
+        obs_dim: od,
+        act_dim: ad,
+        reply_timeout: Duration::from_secs(10),
+        spin: Duration::ZERO,
+    };
+    let args = ["sim-worker", "--env", "antmaze-umaze"].map(String::from).to_vec();
+    let worker = WorkerCommand { program: PathBuf::from(env!("CARGO_BIN_EXE_qphil")), args };
+    let mut remote = Lockstep::start(&config, &worker).unwrap();
+    let mut local = EnvBatch::new(spec.clone(), n);
+    let tasks = sample_tasks(&spec.maze, TaskSet::Random { count: n }, 1).unwrap();
+    let mut commands: Vec<EnvCommand> =
+        tasks.iter().map(|&task| EnvCommand { kind: command::START, task, ..Default::default() }).collect();
+    let (mut obs_l, mut obs_r) = (vec![0.0f32; n * od], vec![1.0f32; n * od]);
+    let (mut st_l, mut st_r) = (vec![EnvStatus::default(); n], vec![EnvStatus::default(); n]);
+    for step in 0..60 {
+        let actions: Vec<f32> = (0..n * ad).map(|k| ((step * 31 + k) as f32 * 0.37).sin()).collect();
+        local.apply(&commands, &actions, &mut obs_l, &mut st_l).unwrap();
+        remote.step(&commands, &actions, &mut st_r, &mut obs_r).unwrap();
+        assert_eq!(st_l, st_r, "step {step}");
+        assert_eq!(
+            obs_l.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            obs_r.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        commands.iter_mut().for_each(|c| c.kind = command::STEP);
+    }
+    assert!(st_r.iter().all(|s| s.steps == 59 && s.is_active()), "{st_r:?}");
+    // Bad buffers are refused before anything is sent.
+    let err = remote.step(&commands[..1], &[], &mut st_r, &mut obs_r).unwrap_err().to_string();
+    assert!(err.contains("takes 6 commands"), "{err}");
+    // A dead worker is named.
+    let pids = remote.pids();
+    assert!(Command::new("kill").args(["-9", &pids[1].to_string()]).status().unwrap().success());
+    let actions = vec![0.0f32; n * ad];
+    let err = remote.step(&commands, &actions, &mut st_r, &mut obs_r).unwrap_err().to_string();
+    assert!(err.contains("worker 1") && err.contains("died"), "{err}");
+    drop(remote);
+    let t0 = Instant::now();
+    while !domain_files(&d).is_empty() && t0.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(!alive(pids[0]), "worker 0 outlived its batch");
+    assert_eq!(domain_files(&d), Vec::<PathBuf>::new());
+    forget_domain(&d);
+}

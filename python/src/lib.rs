@@ -132,6 +132,8 @@ fn serve_worker(py: Python<'_>, args: Vec<String>) -> i32 {
 enum Backend {
     Local(EnvBatch),
     Workers(runtime::Lockstep),
+    /// After `close` (the worker processes stopped).
+    Closed,
 }
 
 /// A batch of envs of one env id, in this process or in worker processes; each call to
@@ -208,8 +210,8 @@ impl Sim {
     /// The worker processes' ids (empty in process).
     fn worker_pids(&self) -> Vec<u32> {
         match &self.backend.lock().unwrap().0 {
-            Backend::Local(_) => Vec::new(),
             Backend::Workers(w) => w.pids(),
+            _ => Vec::new(),
         }
     }
 
@@ -283,6 +285,7 @@ impl Sim {
                     batch.apply(&commands, &actions, &mut obs, &mut statuses).map_err(|e| e.to_string())
                 }
                 Backend::Workers(w) => w.step(&commands, &actions, &mut statuses, &mut obs).map_err(|e| e.to_string()),
+                Backend::Closed => Err("the env is closed".to_string()),
             }
         });
         result.map_err(PyRuntimeError::new_err)?;
@@ -298,12 +301,10 @@ impl Sim {
         Env::goal_observation(&self.spec, goal).into_pyarray(py)
     }
 
-    /// Stops the worker processes now (they also stop when the Sim is collected).
+    /// Stops the worker processes now (they also stop when the Sim is collected); a closed
+    /// Sim refuses to step.
     fn close(&self) {
-        let mut guard = self.backend.lock().unwrap();
-        if let Backend::Workers(_) = guard.0 {
-            guard.0 = Backend::Local(EnvBatch::new(self.spec.clone(), 0));
-        }
+        self.backend.lock().unwrap().0 = Backend::Closed;
     }
 }
 

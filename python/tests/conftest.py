@@ -57,7 +57,10 @@ def ant_dataset(run, workdir):
 
 
 def train(run, workdir, kind, dataset, config):
+    """`qphil train KIND` with `config` into `workdir/KIND-run` (once per session)."""
     out = workdir / f"{kind}-run"
+    if (out / "agent.json").exists():
+        return out
     cfg = workdir / f"{kind}.toml"
     cfg.write_text(config)
     run("train", kind, "--dataset", dataset, "--out", out, "--config", cfg, "--seed", "0")
@@ -70,9 +73,18 @@ def qphil_run(run, workdir, umaze_dataset):
     return train(run, workdir, "qphil", umaze_dataset, config)
 
 
+# Tiny settings per baseline kind (position goals, small nets, a few hundred updates).
+BASELINE_CONFIGS = {
+    "gcbc": "steps = 300\nhidden = [32, 32]\n",
+    "gcivl": "[iql]\nsteps = 200\nhidden = [32, 32]\n",
+    "gciql": "steps = 200\nhidden = [32, 32]\n",
+    "hiql": "steps = 200\nvalue_hidden = [32]\nactor_hidden = [32]\n",
+}
+
+
 @pytest.fixture(scope="session")
 def gcbc_run(run, workdir, umaze_dataset):
-    return train(run, workdir, "gcbc", umaze_dataset, "steps = 300\nhidden = [32, 32]\n")
+    return train(run, workdir, "gcbc", umaze_dataset, BASELINE_CONFIGS["gcbc"])
 
 
 def eval_results(run, workdir, name, *args):

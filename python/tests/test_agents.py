@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import qphil
-from conftest import eval_results
+from conftest import BASELINE_CONFIGS, eval_results, train
 
 
 def _episodes(env_id, policy, tasks, plans=False):
@@ -52,10 +52,14 @@ def test_qphil_agent_from_python_equals_qphil_eval(run, workdir, qphil_run):
     _compare(_episodes("pointmaze-umaze", agent, tasks, plans=True), results, plans=True)
 
 
-def test_baseline_agent_from_python_equals_qphil_eval(run, workdir, gcbc_run):
+@pytest.mark.parametrize("kind", sorted(BASELINE_CONFIGS))
+def test_baseline_agents_from_python_equal_qphil_eval(run, workdir, umaze_dataset, kind):
+    ckpt = train(run, workdir, kind, umaze_dataset, BASELINE_CONFIGS[kind])
     tasks = qphil.sample_tasks("pointmaze-umaze", "random", 20, seed=4)
-    results = eval_results(run, workdir, "gcbc-eval", "--checkpoint", gcbc_run, "--env", "pointmaze-umaze", "--pairs", 20, "--seed", 4)
-    _compare(_episodes("pointmaze-umaze", qphil.Agent.load(gcbc_run, num_envs=1), tasks), results)
+    results = eval_results(run, workdir, f"{kind}-eval", "--checkpoint", ckpt, "--env", "pointmaze-umaze", "--pairs", 20, "--seed", 4)
+    agent = qphil.Agent.load(ckpt, num_envs=1)
+    assert agent.describe() == results["policy"] and kind in agent.describe()
+    _compare(_episodes("pointmaze-umaze", agent, tasks), results)
 
 
 def test_agents_act_on_batches(gcbc_run):

@@ -156,3 +156,11 @@ def test_runtime_backed_vector_env_names_a_dead_worker():
         for _ in range(50):
             envs.step(np.zeros((2, 2), np.float32))
     envs.close()
+
+
+def test_a_closed_env_refuses_to_step():
+    env = gymnasium.make("qphil/pointmaze-umaze-v0").unwrapped
+    env.reset(seed=0)
+    env.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        env.step(np.zeros(2, np.float32))

@@ -70,9 +70,14 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     pic.tokens(&point.maze, &landmarks);
     let token_png = out.join("pointmaze-medium-tokens.png");
     pic.save(&token_png)?;
+    let csv = agent_dir.join("metrics.csv");
+    let text = std::fs::read_to_string(&csv).with_context(|| format!("cannot read {}", csv.display()))?;
+    let curves_png = out.join("pointmaze-medium-curves.png");
+    let series = qphil::plot::read_metrics(&text, &csv.display().to_string())?;
+    qphil::plot::metrics_figure(&series, "QPHIL on pointmaze-medium: training curves")?.save(&curves_png)?;
 
     let mut summary = vec![
-        json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string(), "tokens": token_png.display().to_string(), "train_seconds": train_s}),
+        json!({"dataset": npz.display().to_string(), "transitions": data.len(), "coverage": coverage.display().to_string(), "tokens": token_png.display().to_string(), "curves": curves_png.display().to_string(), "train_seconds": train_s}),
     ];
     let spec = Arc::new(point.clone());
     let set = TaskSet::Random { count: 1000 };
