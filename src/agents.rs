@@ -59,9 +59,9 @@ pub fn evaluate_checkpoint(request: EvalRequest, dir: &Path, overrides: AgentOve
     let make =
         |_: &EnvSpec, slots: usize| AgentController { policy: agent.clone().policy(slots, seed), plans: plans.clone() };
     let finish = |results: &mut [EpisodeResult]| {
-        let mut plans = plans.lock().unwrap();
+        let plans = plans.lock().unwrap();
         for r in results.iter_mut() {
-            r.plan = plans.remove(&r.task_id);
+            r.plan = plans.get(&r.task_id).cloned();
         }
     };
     crate::eval::evaluate_tasks(request, &agent.describe(), make, finish)

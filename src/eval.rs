@@ -6,7 +6,7 @@
 //! depend on `--jobs`, `--workers` or the batch size.
 
 use std::collections::HashSet;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use ipc_schemas::{EnvCommand, EnvStatus, TaskSpec};
@@ -124,15 +124,18 @@ pub struct EvalRun {
 /// schedule and the simulator's one stepping path ([`EnvBatch::apply`]), so they differ only
 /// in where the envs live. `make_policy(spec, slots)` builds a controller of `slots` env
 /// slots (one per thread in process, one for all workers).
+/// `on_tick` is called with every progress report (about every 100 ms, and at the end).
 pub fn evaluate<P: Controller>(
     spec: Arc<EnvSpec>,
     tasks: &[TaskSpec],
     execution: &Execution,
     make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
     show_progress: bool,
+    on_tick: &(dyn Fn() + Sync),
 ) -> anyhow::Result<EvalRun> {
     let line = ProgressLine::new();
     let report = |p: &runtime::RunProgress| {
+        on_tick();
         if show_progress {
             let pct = if p.done > 0 { 100.0 * p.successes as f64 / p.done as f64 } else { 0.0 };
             let restarts = if p.restarts > 0 { format!("  {} worker restarts", p.restarts) } else { String::new() };
@@ -184,13 +187,20 @@ pub struct EvalRequest {
     pub execution: Execution,
     pub resume: Option<Report>,
     pub show_progress: bool,
+    /// Where to write the report of the episodes finished so far (`"complete": false`)
+    /// while the run goes on: every [`PARTIAL_EVERY`] or every 1% of the tasks, whichever
+    /// comes first, so a killed run loses at most that much (`--resume` finishes it).
+    pub partial: Option<std::path::PathBuf>,
 }
+
+/// The longest time between two writes of a run's partial report.
+pub const PARTIAL_EVERY: Duration = Duration::from_secs(30);
 
 impl EvalRequest {
     /// A request over `set` with `seed`, in `execution`, with no earlier report and no
     /// progress line.
     pub fn new(spec: Arc<EnvSpec>, set: TaskSet, seed: u64, execution: Execution) -> EvalRequest {
-        EvalRequest { spec, set, seed, execution, resume: None, show_progress: false }
+        EvalRequest { spec, set, seed, execution, resume: None, show_progress: false, partial: None }
     }
 
     /// The task set as `results.json` names it.
@@ -215,17 +225,19 @@ pub fn evaluate_expert(request: EvalRequest) -> anyhow::Result<Report> {
 }
 
 /// Draws the request's tasks and runs `make_policy`'s policy over them into a report under
-/// the name `policy`; `finish` may add to each new episode's result (a plan) before the
-/// report is made. With `resume`, the tasks the earlier report holds are kept.
+/// the name `policy`; `finish` adds to the new episodes' results (a plan) before a report
+/// is made of them (the final one, and each partial one). With `resume`, the tasks the
+/// earlier report holds are kept.
 pub fn evaluate_tasks<P: Controller>(
     request: EvalRequest,
     policy: &str,
     make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
-    finish: impl FnOnce(&mut [EpisodeResult]),
+    finish: impl Fn(&mut [EpisodeResult]) + Sync,
 ) -> anyhow::Result<Report> {
     let tasks_name = request.tasks_name();
-    let EvalRequest { spec, set, seed, execution, resume, show_progress } = request;
+    let EvalRequest { spec, set, seed, execution, resume, show_progress, partial } = request;
     let mut tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
+    let total = tasks.len();
     let mut earlier = Vec::new();
     let mut wall = 0.0;
     if let Some(prev) = resume {
@@ -236,16 +248,67 @@ pub fn evaluate_tasks<P: Controller>(
         wall = prev.wall_seconds;
     }
     let t0 = std::time::Instant::now();
-    let mut run = evaluate(spec.clone(), &tasks, &execution, make_policy, show_progress)?;
-    finish(&mut run.results);
-    let mut episodes = earlier;
-    episodes.extend(run.results);
-    episodes.sort_by_key(|e| e.task_id);
-    let mut report = Report::new(&spec, policy, &tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
-    report.complete = run.complete;
-    report.execution = execution.describe();
+    let report_of = |new: Vec<EpisodeResult>, complete: bool| {
+        let mut episodes = earlier.clone();
+        episodes.extend(new);
+        episodes.sort_by_key(|e| e.task_id);
+        let mut report = Report::new(&spec, policy, &tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
+        report.complete = complete;
+        report.execution = execution.describe();
+        report
+    };
+    // Every finished episode's result, as the controllers are told of it, for the partial
+    // reports.
+    let finished: Arc<Mutex<Vec<EpisodeResult>>> = Arc::default();
+    let written = Mutex::new((std::time::Instant::now(), 0usize, None::<String>));
+    let every_tasks = total.div_ceil(100).max(1);
+    let tick = || {
+        let Some(path) = &partial else { return };
+        let mut w = written.lock().unwrap();
+        let new = finished.lock().unwrap().clone();
+        if new.len() == w.1 || (new.len() < w.1 + every_tasks && w.0.elapsed() < PARTIAL_EVERY) {
+            return;
+        }
+        *w = (std::time::Instant::now(), new.len(), w.2.take());
+        let mut new = new;
+        finish(&mut new);
+        // A failed write is reported once; the run goes on (its final write will say more).
+        if let Err(e) = report_of(new, false).save(path) {
+            if w.2.is_none() {
+                eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
+            }
+            w.2 = Some(e.to_string());
+        }
+    };
+    let make = |spec: &EnvSpec, slots: usize| Recorded { inner: make_policy(spec, slots), finished: finished.clone() };
+    let run = evaluate(spec.clone(), &tasks, &execution, make, show_progress, &tick)?;
+    let mut results = run.results;
+    finish(&mut results);
+    let mut report = report_of(results, run.complete);
     report.worker_restarts = run.worker_restarts;
     Ok(report)
+}
+
+/// A controller that also keeps the result of each episode it is told has finished.
+struct Recorded<P> {
+    inner: P,
+    finished: Arc<Mutex<Vec<EpisodeResult>>>,
+}
+
+impl<P: Controller> Controller for Recorded<P> {
+    fn start(&mut self, slot: usize, task: &TaskSpec) {
+        self.inner.start(slot, task)
+    }
+    fn finish(&mut self, slot: usize, task: &TaskSpec, status: &EnvStatus, final_obs: &[f32]) {
+        self.inner.finish(slot, task, status, final_obs);
+        self.finished.lock().unwrap().push(EpisodeResult::new(task, status, final_obs));
+    }
+    fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
+        self.inner.act(slot, obs, action)
+    }
+    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
+        self.inner.act_batch(first, running, obs, actions)
+    }
 }
 
 /// Wilson 95% interval of a success rate.

@@ -201,9 +201,10 @@ fn the_expert_reaches_the_goal_on_a_fixed_medium_task() {
             .filter(|t| t.group == 1)
             .collect();
         let execution = qphil::eval::Execution::InProcess { jobs: 1, envs: 3 };
-        let results = qphil::eval::evaluate(spec.clone(), &tasks, &execution, qphil::eval::ExpertPolicy::new, false)
-            .unwrap()
-            .results;
+        let results =
+            qphil::eval::evaluate(spec.clone(), &tasks, &execution, qphil::eval::ExpertPolicy::new, false, &|| {})
+                .unwrap()
+                .results;
         assert_eq!(results.len(), 3);
         for r in &results {
             assert!(r.success && r.final_distance <= 0.5 && r.steps < 1000, "{env}: {r:?}");

@@ -267,7 +267,12 @@ fn a_killed_learner_takes_its_workers_down_and_leaves_no_files() {
         std::thread::sleep(Duration::from_millis(20));
     }
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
-    assert!(!out.exists());
+    // What a killed run leaves is its last partial report, whole (`--resume` finishes it).
+    if out.exists() {
+        let partial = report(&out);
+        assert_eq!(partial["complete"], false);
+        assert!(episodes(&partial).len() < 64);
+    }
     forget_domain(&d);
 }
 
@@ -459,5 +464,56 @@ fn lockstep_workers_step_like_a_batch_in_process_and_name_a_dead_one() {
     }
     assert!(!alive(pids[0]), "worker 0 outlived its batch");
     assert_eq!(domain_files(&d), Vec::<PathBuf>::new());
+    forget_domain(&d);
+}
+
+#[test]
+fn sigkill_loses_at_most_the_last_percent_and_resume_finishes() {
+    let d = domain("sigkill");
+    let dir = temp_dir("sigkill");
+    let out = dir.join("killed.json");
+    // The ant, so that episodes are in flight whenever the kill lands.
+    let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "120", "--envs-per-worker", "4"];
+    let mut child = qphil(&d, &args)
+        .args(["--workers", "2", "--out", out.to_str().unwrap()])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The partial report appears after the first 1% (2 tasks); kill once it holds a few.
+    let t0 = Instant::now();
+    let before = loop {
+        if let Ok(text) = std::fs::read_to_string(&out) {
+            let v: serde_json::Value = serde_json::from_str(&text).expect("the partial file is whole JSON");
+            if episodes(&v).len() >= 6 {
+                break v;
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no partial results written");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    common::signal(child.id(), 9);
+    child.wait().unwrap();
+    assert_eq!(before["complete"], false);
+    let partial = report(&out);
+    assert_eq!(partial["complete"], false);
+    let n = episodes(&partial).len();
+    assert!((6..120).contains(&n), "{n} episodes in the partial file");
+    // No temporary file is left under another name in the folder but the results file.
+    let names: Vec<String> =
+        std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    assert!(names.iter().all(|n| n == "killed.json" || n.starts_with('.')), "{names:?}");
+
+    run_ok(&d, &[&args[..], &["--workers", "2", "--resume", "--out", out.to_str().unwrap()]].concat());
+    let resumed = report(&out);
+    assert_eq!(resumed["complete"], true);
+    let whole = dir.join("whole.json");
+    run_ok(&d, &[&args[..], &["--out", whole.to_str().unwrap()]].concat());
+    assert_eq!(episodes(&resumed), episodes(&report(&whole)), "resumed = uninterrupted, task for task");
+    // The killed learner's workers follow it; the shared memory goes with them.
+    let t0 = Instant::now();
+    while !domain_files(&d).is_empty() && t0.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
     forget_domain(&d);
 }

@@ -154,7 +154,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
     // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
     runtime::process::install_termination_handler();
     let what = format!("{}: {}, {}", spec.name, set_name(set), execution.describe());
-    let request = EvalRequest { spec, set, seed, execution, resume: previous, show_progress: true };
+    let request =
+        EvalRequest { spec, set, seed, execution, resume: previous, show_progress: true, partial: Some(out.clone()) };
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
             eprintln!("{what}, agent of {}", dir.display());
