@@ -196,3 +196,153 @@ fn plot_results_draws_a_row_per_run() {
     let (ok, _, err) = qphil(&["plot", "results", dir.join("none.json").to_str().unwrap(), "--out", "/dev/null"]);
     assert!(!ok && err.contains("none.json"), "{err}");
 }
+
+/// Starts `qphil args`, waits until `midway()` holds (at most 60 s), checks it is still
+/// running and SIGKILLs it.
+fn kill_midway(args: &[&str], midway: impl Fn() -> bool) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_qphil"))
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !midway() && t0.elapsed() < std::time::Duration::from_secs(60) {
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    assert!(child.try_wait().unwrap().is_none(), "qphil {args:?} ended before the kill: make it longer");
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+/// Every file of a folder (not its temporary names): name -> bytes.
+fn folder_files(dir: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().is_file() && !e.file_name().to_string_lossy().starts_with('.'))
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect()
+}
+
+#[test]
+fn a_killed_collect_leaves_no_file_and_a_rerun_equals_an_uninterrupted_one() {
+    let dir = temp_dir("kill-collect");
+    let (killed, whole) = (dir.join("killed.npz"), dir.join("whole.npz"));
+    let args = |out: &std::path::Path| {
+        ["collect", "antmaze-umaze", "--style", "diverse", "--episodes", "40", "--seed", "2", "--out"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain([out.to_str().unwrap().to_string()])
+            .collect::<Vec<_>>()
+    };
+    let a = args(&killed);
+    // Midway: the collection has run for a while (it writes nothing before its end).
+    let t0 = std::time::Instant::now();
+    kill_midway(&a.iter().map(String::as_str).collect::<Vec<_>>(), || t0.elapsed().as_millis() > 500);
+    assert!(!killed.exists(), "a killed collection left a file under its final name");
+    let (ok, _, err) = qphil(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "{err}");
+    let (ok, _, err) = qphil(&args(&whole).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "{err}");
+    assert!(std::fs::read(&killed).unwrap() == std::fs::read(&whole).unwrap(), "rerun != uninterrupted");
+}
+
+#[test]
+fn a_killed_training_resumes_to_the_files_of_an_uninterrupted_one() {
+    let dir = temp_dir("kill-train");
+    let data = dir.join("pm.npz");
+    let (ok, _, err) = qphil(&[
+        "collect",
+        "pointmaze-medium",
+        "--style",
+        "diverse",
+        "--episodes",
+        "60",
+        "--seed",
+        "0",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let cfg = dir.join("gcbc.toml");
+    std::fs::write(&cfg, "steps = 20000\nhidden = [64, 64]\n").unwrap();
+    // `--save-every` snapshots show how far the stage got: the kill lands after the first.
+    let train = |out: &std::path::Path, extra: &[&str]| {
+        let base = [
+            "train",
+            "gcbc",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--save-every",
+            "500",
+        ];
+        [&base[..], &["--out", out.to_str().unwrap()], extra].concat().iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    let (killed, whole) = (dir.join("killed"), dir.join("whole"));
+    let a = train(&killed, &[]);
+    kill_midway(&a.iter().map(String::as_str).collect::<Vec<_>>(), || {
+        killed.join("steps-500/actor.safetensors").exists()
+    });
+    assert!(!killed.join("actor.safetensors").exists(), "a killed stage left a checkpoint");
+    let (ok, out, err) = qphil(&train(&killed, &["--resume"]).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "{out}{err}");
+    let (ok, out, err) = qphil(&train(&whole, &[]).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "{out}{err}");
+    let (k, w) = (folder_files(&killed), folder_files(&whole));
+    assert_eq!(k.keys().collect::<Vec<_>>(), w.keys().collect::<Vec<_>>());
+    for (name, bytes) in &w {
+        // The event file stamps its write time; its scalars are metrics.csv's.
+        if !name.contains("tfevents") {
+            assert!(&k[name] == bytes, "{name} differs after the resume");
+        }
+    }
+}
+
+/// A 256 KiB tmpfs mounted at `dir` (the tests run as root); None, said on stderr, where
+/// this machine refuses the mount.
+fn small_tmpfs(dir: &std::path::Path) -> Option<()> {
+    std::fs::create_dir_all(dir).unwrap();
+    let out = Command::new("mount").args(["-t", "tmpfs", "-o", "size=256k", "tmpfs", dir.to_str().unwrap()]).output();
+    match out {
+        Ok(o) if o.status.success() => Some(()),
+        other => {
+            eprintln!("SKIPPED: cannot mount a tmpfs here ({other:?})");
+            None
+        }
+    }
+}
+
+#[test]
+fn a_full_or_read_only_disk_is_named_and_the_previous_files_stay_whole() {
+    let dir = temp_dir("full-disk").join("mnt");
+    if small_tmpfs(&dir).is_none() {
+        return;
+    }
+    let umount = || Command::new("umount").arg(&dir).status();
+    let results = expert_results(&dir);
+    let before = std::fs::read(&results).unwrap();
+    let out = results.to_str().unwrap();
+    // Fill the disk, then ask for a file far larger than what is left.
+    let filler = vec![7u8; 4096];
+    let mut f = std::fs::File::create(dir.join("filler")).unwrap();
+    while std::io::Write::write_all(&mut f, &filler).is_ok() {}
+    drop(f);
+    let args = ["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--pairs", "2000", "--out", out];
+    let (ok, _, err) = qphil(&args);
+    assert!(!ok && err.contains("No space left on device") && err.contains("results.json"), "{err}");
+    assert!(std::fs::read(&results).unwrap() == before, "the earlier results.json changed");
+    let names: Vec<String> =
+        std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    assert_eq!(names.len(), 2, "a temporary file was left: {names:?}");
+    // Read-only: the same.
+    std::fs::remove_file(dir.join("filler")).unwrap();
+    let ro = Command::new("mount").args(["-o", "remount,ro", dir.to_str().unwrap()]).status().unwrap();
+    assert!(ro.success());
+    let (ok, _, err) = qphil(&args);
+    assert!(!ok && err.contains("Read-only file system"), "{err}");
+    assert!(std::fs::read(&results).unwrap() == before);
+    assert!(umount().unwrap().success());
+}

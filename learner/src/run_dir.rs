@@ -6,8 +6,9 @@
 //! - per stage, `STAGE.safetensors` and its stamp `STAGE.settings.json`: what the checkpoint
 //!   was trained from (a fingerprint of the dataset's contents, the seed, the stage's
 //!   settings), so `--resume` keeps exactly the stages that would be trained again the same;
-//! - `metrics.csv`: `stage,step,metric,value`, appended per stage, and its TensorBoard copy
-//!   `events.out.tfevents.qphil` (tags `STAGE/METRIC`), rewritten with it;
+//! - `metrics.csv`: `stage,step,metric,value`, the stages' rows in stage order, rebuilt whole
+//!   from each stage's `STAGE.metrics.csv` (saved with its checkpoint) whenever a stage is
+//!   saved, and its TensorBoard copy `events.out.tfevents.qphil` (tags `STAGE/METRIC`);
 //! - with `--save-every N`, `steps-N/`, `steps-2N/`, ...: run folders of the checkpoints at
 //!   those steps (a stage saves its own; the stages without one there, such as QPHIL's
 //!   tokenizer and planner, are copied in when training ends), for learning curves.
@@ -16,7 +17,6 @@
 //! names its stages in order; `--stage NAME` reruns one (the stages before it must be in the
 //! folder), `--resume` keeps what matches.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use qphil_data::dataset::Dataset;
@@ -86,6 +86,8 @@ pub struct RunDir {
     resume: bool,
     only: Option<usize>,
     save_every: Option<usize>,
+    /// Serialises the rebuilds of `metrics.csv` (stages save from their own threads).
+    metrics_lock: std::sync::Mutex<()>,
 }
 
 impl RunDir {
@@ -137,6 +139,7 @@ impl RunDir {
             resume: opts.resume,
             only,
             save_every: opts.save_every.filter(|&n| n > 0),
+            metrics_lock: std::sync::Mutex::new(()),
         })
     }
 
@@ -189,11 +192,39 @@ impl RunDir {
         Ok(found)
     }
 
-    /// Saves a stage's checkpoint, then its stamp.
-    pub fn save(&self, stage: &str, settings: &serde_json::Value, bytes: &[u8]) -> Result<(), String> {
+    fn stage_metrics_file(&self, stage: &str) -> PathBuf {
+        self.dir.join(format!("{stage}.metrics.csv"))
+    }
+
+    /// Saves a stage: its metric rows (`STAGE.metrics.csv`), its checkpoint, then its stamp,
+    /// each whole, so a stage whose stamp exists has all three (a run killed at any moment
+    /// keeps only whole stages); then rebuilds `metrics.csv`.
+    pub fn save(&self, stage: &str, settings: &serde_json::Value, bytes: &[u8], rows: &Rows) -> Result<(), String> {
         self.index(stage);
+        save_atomically(&self.stage_metrics_file(stage), rows.to_csv(stage).as_bytes())?;
         save_atomically(&self.checkpoint(stage), bytes)?;
-        save_atomically(&self.stamp_file(stage), self.stamp(settings).to_string().as_bytes())
+        save_atomically(&self.stamp_file(stage), self.stamp(settings).to_string().as_bytes())?;
+        self.write_metrics()
+    }
+
+    /// Rebuilds `metrics.csv` whole from the stages' own files, in stage order (a stage
+    /// saved before those files existed keeps its rows of the old `metrics.csv`), and its
+    /// TensorBoard copy.
+    pub fn write_metrics(&self) -> Result<(), String> {
+        let _one_at_a_time = self.metrics_lock.lock().unwrap_or_else(|e| e.into_inner());
+        let path = self.dir.join("metrics.csv");
+        let old = std::fs::read_to_string(&path).unwrap_or_default();
+        let mut text = String::from(METRICS_HEADER);
+        for stage in &self.stages {
+            match std::fs::read_to_string(self.stage_metrics_file(stage)) {
+                Ok(own) => text.extend(own.lines().skip(1).map(|l| format!("{l}\n"))),
+                Err(_) => text.extend(
+                    old.lines().skip(1).filter(|l| l.split(',').next() == Some(stage)).map(|l| format!("{l}\n")),
+                ),
+            }
+        }
+        save_atomically(&path, text.as_bytes())?;
+        qphil_data::tensorboard::write_run_events(&self.dir)
     }
 
     /// The training of a one-stage kind after its setup: `steps` calls of `update` on
@@ -222,8 +253,7 @@ impl RunDir {
             }
             self.snapshot(stage, step, steps, || to_bytes(agent))?;
         }
-        self.save(stage, settings, &to_bytes(agent))?;
-        self.metrics()?.write(stage, &rows)?;
+        self.save(stage, settings, &to_bytes(agent), &rows)?;
         self.finish_snapshots()
     }
 
@@ -270,18 +300,25 @@ impl RunDir {
         }
         Ok(())
     }
-
-    /// `metrics.csv`, opened for appending (its header written when new).
-    pub fn metrics(&self) -> Result<MetricsFile, String> {
-        MetricsFile::open(&self.dir)
-    }
 }
 
-/// One stage's metric rows, written to `metrics.csv` in stage order once the stages are done.
+/// The header of `metrics.csv` and of each stage's `STAGE.metrics.csv`.
+pub const METRICS_HEADER: &str = "stage,step,metric,value\n";
+
+/// One stage's metric rows, saved with its checkpoint ([`RunDir::save`]).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Rows(pub Vec<(usize, &'static str, f64)>);
 
 impl Rows {
+    /// The rows as `metrics.csv` lines of `stage`, under the header.
+    pub fn to_csv(&self, stage: &str) -> String {
+        let mut text = String::from(METRICS_HEADER);
+        for (step, metric, value) in &self.0 {
+            text.push_str(&format!("{stage},{step},{metric},{value}\n"));
+        }
+        text
+    }
+
     pub fn add(&mut self, step: usize, name: &'static str, value: f64) {
         self.0.push((step, name, value));
     }
@@ -298,37 +335,6 @@ pub type Metrics = Vec<(&'static str, f64)>;
 /// The value of metric `name` in `metrics` (NaN when it is not there), for progress lines.
 pub fn metric(metrics: &[(&'static str, f64)], name: &str) -> f64 {
     metrics.iter().find(|(n, _)| *n == name).map_or(f64::NAN, |m| m.1)
-}
-
-/// `metrics.csv` of a run folder.
-pub struct MetricsFile {
-    file: std::fs::File,
-    dir: PathBuf,
-}
-
-impl MetricsFile {
-    fn open(dir: &Path) -> Result<MetricsFile, String> {
-        let path = dir.join("metrics.csv");
-        let fresh = !path.exists();
-        let mut file = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
-        if fresh {
-            writeln!(file, "stage,step,metric,value").map_err(|e| e.to_string())?;
-        }
-        Ok(MetricsFile { file, dir: dir.to_path_buf() })
-    }
-
-    pub fn write(&mut self, stage: &str, rows: &Rows) -> Result<(), String> {
-        for (step, metric, value) in &rows.0 {
-            writeln!(self.file, "{stage},{step},{metric},{value}").map_err(|e| format!("metrics.csv: {e}"))?;
-        }
-        self.file.flush().map_err(|e| format!("metrics.csv: {e}"))?;
-        // The TensorBoard copy follows the whole CSV (stages rerun or resumed included).
-        qphil_data::tensorboard::write_run_events(&self.dir)
-    }
 }
 
 #[cfg(test)]
@@ -361,7 +367,7 @@ mod tests {
         let s1 = serde_json::json!({"steps": 1});
         let run = RunDir::open(&opts(&dir, false, None), "gcbc", &stages, &d, "x = 1\n").unwrap();
         assert_eq!(run.reuse("first", &s1, |_| panic!("a fresh run keeps nothing")).unwrap(), None);
-        run.save("first", &s1, b"weights").unwrap();
+        run.save("first", &s1, b"weights", &Rows::default()).unwrap();
         assert_eq!(kind_of(&dir).unwrap(), "gcbc");
         // A fresh run into a folder with checkpoints is refused; so is another kind.
         assert!(RunDir::open(&opts(&dir, false, None), "gcbc", &stages, &d, "").unwrap_err().contains("--resume"));
@@ -384,6 +390,45 @@ mod tests {
         other.actions[0] = -1.0;
         let run = RunDir::open(&opts(&dir, true, None), "gcbc", &stages, &other, "").unwrap();
         assert_eq!(run.reuse("first", &s1, |_| ()).unwrap(), None);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn metrics_csv_holds_the_saved_stages_in_stage_order_whatever_was_interrupted() {
+        let dir = std::env::temp_dir().join(format!("qphil-run-metrics-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (d, stages, s1) = (tiny(), ["first", "second", "third"], serde_json::json!({}));
+        let rows = |v: f64| Rows(vec![(1, "loss", v), (2, "loss", v / 2.0)]);
+        let metrics = || std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        // Uninterrupted: the three stages, saved out of order (side by side, as QPHIL's).
+        let run = RunDir::open(&opts(&dir, false, None), "qphil", &stages, &d, "").unwrap();
+        for (stage, v) in [("third", 3.0), ("first", 1.0), ("second", 2.0)] {
+            run.save(stage, &s1, b"w", &rows(v)).unwrap();
+        }
+        let whole = metrics();
+        assert_eq!(whole.lines().next(), Some("stage,step,metric,value"));
+        let order: Vec<&str> = whole.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+        assert_eq!(order, ["first", "first", "second", "second", "third", "third"]);
+        // Killed after `third` was saved and before the others: the resumed run keeps `third`
+        // and its rows, trains the others, and ends with the same metrics.csv.
+        std::fs::remove_dir_all(&dir).unwrap();
+        let run = RunDir::open(&opts(&dir, false, None), "qphil", &stages, &d, "").unwrap();
+        run.save("third", &s1, b"w", &rows(3.0)).unwrap();
+        let run = RunDir::open(&opts(&dir, true, None), "qphil", &stages, &d, "").unwrap();
+        assert!(run.reuse("third", &s1, |_| ()).unwrap().is_some());
+        for (stage, v) in [("first", 1.0), ("second", 2.0)] {
+            assert!(run.reuse(stage, &s1, |_| ()).unwrap().is_none());
+            run.save(stage, &s1, b"w", &rows(v)).unwrap();
+        }
+        assert_eq!(metrics(), whole);
+        // Rerunning a stage replaces its rows; a folder from before the per-stage files
+        // keeps the rows its metrics.csv has for the stages it does not retrain.
+        let run = RunDir::open(&opts(&dir, false, Some("second")), "qphil", &stages, &d, "").unwrap();
+        run.save("second", &s1, b"w", &rows(2.0)).unwrap();
+        assert_eq!(metrics(), whole);
+        std::fs::remove_file(dir.join("first.metrics.csv")).unwrap();
+        run.save("second", &s1, b"w", &rows(2.0)).unwrap();
+        assert_eq!(metrics(), whole);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -331,8 +331,8 @@ impl Run<'_> {
         self.dir.reuse(stage.name(), &stage.settings(self.config), |line| self.note(stage, line))
     }
 
-    fn save(&self, stage: Stage, bytes: &[u8]) -> Result<(), String> {
-        self.dir.save(stage.name(), &stage.settings(self.config), bytes)
+    fn save(&self, stage: Stage, bytes: &[u8], rows: &Rows) -> Result<(), String> {
+        self.dir.save(stage.name(), &stage.settings(self.config), bytes, rows)
     }
 }
 
@@ -350,11 +350,9 @@ pub fn train(
     }
     let names = Stage::ALL.map(Stage::name);
     let dir = RunDir::open(opts, KIND_NAME, &names, dataset, &config.to_toml())?;
-    let mut metrics = dir.metrics()?;
     let run = Run { dataset, config, seed: opts.seed, dir: &dir, observer: std::sync::Mutex::new(observer) };
     let mut rows = Rows::default();
     let landmarks = tokenizer_stage(&run, &mut rows)?;
-    metrics.write(Stage::Tokenizer.name(), &rows)?;
     let tokens = dataset_tokens(dataset, &landmarks.tokenizer);
     let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
     let mut r = [Rows::default(), Rows::default(), Rows::default()];
@@ -365,9 +363,6 @@ pub fn train(
         let g = goal_stage(&run, &norm, r3);
         (p.join().expect("planner thread"), l.join().expect("landmark policy thread"), g)
     });
-    for (stage, rows) in [Stage::Planner, Stage::LandmarkPolicy, Stage::GoalPolicy].into_iter().zip(&r) {
-        metrics.write(stage.name(), rows)?;
-    }
     let (planner, landmark_policy, goal_policy) = (planner?, landmark_policy?, goal_policy?);
     dir.finish_snapshots()?;
     Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config: config.agent.clone() })
@@ -407,7 +402,7 @@ fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<Landmarks, String> {
     rows.add(tc.vq.steps, "landmarks_used", map.used() as f64);
     run.note(stage, &format!("{} of {k} tokens used by the dataset, {} landmark edges", map.used(), map.edges.len()));
     let l = Landmarks { tokenizer, map };
-    run.save(stage, &l.to_bytes())?;
+    run.save(stage, &l.to_bytes(), rows)?;
     Ok(l)
 }
 
@@ -447,7 +442,7 @@ fn planner_stage(run: &Run, tokens: &[u32], landmarks: &Landmarks, rows: &mut Ro
         rows.add(r.step, "loss", r.loss);
         rows.add(r.step, "next_token_accuracy", r.accuracy);
     })?;
-    run.save(stage, &p.to_bytes())?;
+    run.save(stage, &p.to_bytes(), rows)?;
     Ok(p)
 }
 
@@ -483,7 +478,7 @@ fn landmark_stage(
         }
         run.dir.snapshot(stage.name(), step + 1, c.steps, || p.to_bytes(stage.name()))?;
     }
-    run.save(stage, &p.to_bytes(stage.name()))?;
+    run.save(stage, &p.to_bytes(stage.name()), rows)?;
     Ok(p)
 }
 
@@ -513,7 +508,7 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
         }
         run.dir.snapshot(stage.name(), step + 1, c.steps, || p.to_bytes(stage.name()))?;
     }
-    run.save(stage, &p.to_bytes(stage.name()))?;
+    run.save(stage, &p.to_bytes(stage.name()), rows)?;
     Ok(p)
 }
 
