@@ -189,12 +189,18 @@ pub struct EvalRequest {
     pub show_progress: bool,
     /// Where to write the report of the episodes finished so far (`"complete": false`)
     /// while the run goes on: every [`PARTIAL_EVERY`] or every 1% of the tasks, whichever
-    /// comes first, so a killed run loses at most that much (`--resume` finishes it).
+    /// comes first (but not more often than every [`PARTIAL_MIN_GAP`]), so a killed run
+    /// loses at most that much (`--resume` finishes it).
     pub partial: Option<std::path::PathBuf>,
 }
 
 /// The longest time between two writes of a run's partial report.
 pub const PARTIAL_EVERY: Duration = Duration::from_secs(30);
+
+/// The shortest: a run that finishes 1% of its tasks faster than this (100,000 point-mass
+/// pairs do, every 50 ms) writes once per gap instead, so its partial writes cost little
+/// (measured: every 1% made such a run 1.55x slower) and a kill loses at most this long.
+pub const PARTIAL_MIN_GAP: Duration = Duration::from_secs(1);
 
 impl EvalRequest {
     /// A request over `set` with `seed`, in `execution`, with no earlier report and no
@@ -260,33 +266,58 @@ pub fn evaluate_tasks<P: Controller>(
     // Every finished episode's result, as the controllers are told of it, for the partial
     // reports.
     let finished: Arc<Mutex<Vec<EpisodeResult>>> = Arc::default();
-    let written = Mutex::new((std::time::Instant::now(), 0usize, None::<String>));
+    let written = Mutex::new((std::time::Instant::now(), 0usize));
     let every_tasks = total.div_ceil(100).max(1);
-    let tick = || {
-        let Some(path) = &partial else { return };
-        let mut w = written.lock().unwrap();
-        let new = finished.lock().unwrap().clone();
-        if new.len() == w.1 || (new.len() < w.1 + every_tasks && w.0.elapsed() < PARTIAL_EVERY) {
-            return;
-        }
-        *w = (std::time::Instant::now(), new.len(), w.2.take());
-        let mut new = new;
-        finish(&mut new);
-        // A failed write is reported once; the run goes on (its final write will say more).
-        if let Err(e) = report_of(new, false).save(path) {
-            if w.2.is_none() {
-                eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
+    // Partial reports are serialised and written on their own thread, off the rollouts'
+    // path; one waits at most, a newer one replaces any that could not be queued.
+    let (queue, queued) = std::sync::mpsc::sync_channel::<Report>(1);
+    std::thread::scope(|scope| {
+        let writer = partial.as_ref().map(|path| {
+            scope.spawn(move || {
+                let mut warned = false;
+                for report in queued {
+                    // A failed write is reported once; the run goes on (its final write
+                    // says more).
+                    if let Err(e) = report.save_compact(path) {
+                        if !warned {
+                            eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
+                        }
+                        warned = true;
+                    }
+                }
+            })
+        });
+        let tick = || {
+            if writer.is_none() {
+                return;
             }
-            w.2 = Some(e.to_string());
+            let mut w = written.lock().unwrap();
+            let n = finished.lock().unwrap().len();
+            let since = w.0.elapsed();
+            let due = n > w.1 && (since >= PARTIAL_EVERY || (n >= w.1 + every_tasks && since >= PARTIAL_MIN_GAP));
+            if !due {
+                return;
+            }
+            *w = (std::time::Instant::now(), n);
+            let mut new = finished.lock().unwrap().clone();
+            finish(&mut new);
+            let _ = queue.try_send(report_of(new, false));
+        };
+        let make =
+            |spec: &EnvSpec, slots: usize| Recorded { inner: make_policy(spec, slots), finished: finished.clone() };
+        let run = evaluate(spec.clone(), &tasks, &execution, make, show_progress, &tick);
+        drop(queue);
+        // The last partial write ends before the final report exists.
+        if let Some(w) = writer {
+            w.join().expect("the partial results writer");
         }
-    };
-    let make = |spec: &EnvSpec, slots: usize| Recorded { inner: make_policy(spec, slots), finished: finished.clone() };
-    let run = evaluate(spec.clone(), &tasks, &execution, make, show_progress, &tick)?;
-    let mut results = run.results;
-    finish(&mut results);
-    let mut report = report_of(results, run.complete);
-    report.worker_restarts = run.worker_restarts;
-    Ok(report)
+        let run = run?;
+        let mut results = run.results;
+        finish(&mut results);
+        let mut report = report_of(results, run.complete);
+        report.worker_restarts = run.worker_restarts;
+        Ok(report)
+    })
 }
 
 /// A controller that also keeps the result of each episode it is told has finished.
@@ -477,5 +508,11 @@ impl Report {
     /// Writes the report as JSON through a temporary file.
     pub fn save(&self, path: &std::path::Path) -> anyhow::Result<()> {
         crate::write_atomically(path, |w| Ok(serde_json::to_writer_pretty(w, self)?))
+    }
+
+    /// [`Report::save`] without the indentation: the partial reports of a running
+    /// evaluation, rewritten every 1% of its tasks, at about half the bytes.
+    pub fn save_compact(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        crate::write_atomically(path, |w| Ok(serde_json::to_writer(w, self)?))
     }
 }
