@@ -387,7 +387,7 @@ impl Session {
     fn write_curve(&self, counters: &Counters) -> Result<()> {
         let mut text = std::fs::read_to_string(self.out.join(OFFLINE_METRICS)).unwrap_or_default();
         if text.is_empty() {
-            text.push_str("stage,step,metric,value\n");
+            text.push_str(qphil_data::metrics::HEADER);
         }
         for (k, e) in counters.evals.iter().enumerate() {
             let wall = counters.log.eval_wall_s.get(k).copied().unwrap_or(f64::NAN);
@@ -398,14 +398,14 @@ impl Session {
                 ("eval/updates", e.updates as f64),
                 ("eval/wall_s", wall),
             ] {
-                text.push_str(&format!("finetune,{},{name},{v}\n", e.env_steps));
+                text.push_str(&qphil_data::metrics::line("finetune", e.env_steps, name, v));
             }
         }
         for (step, name, v) in &counters.train_metrics {
-            text.push_str(&format!("finetune,{step},{name},{v}\n"));
+            text.push_str(&qphil_data::metrics::line("finetune", step, name, *v));
         }
         crate::write_atomically(&self.out.join("metrics.csv"), |w| Ok(std::io::Write::write_all(w, text.as_bytes())?))?;
-        qphil_data::tensorboard::write_run_events(&self.out).map_err(anyhow::Error::msg)?;
+        qphil_data::tensorboard::write_run_events(&self.out, &text).map_err(anyhow::Error::msg)?;
         let points: Vec<(f64, f64)> = counters.evals.iter().map(|e| (e.env_steps as f64, e.success)).collect();
         let x_max = (self.config.online_steps as f64).max(points.last().map_or(1.0, |p| p.0));
         crate::render::Picture::curve(&points, x_max).save(&self.out.join("curve.png"))

@@ -215,33 +215,27 @@ pub struct Series {
 /// steps starting over, as after `--stage`) keeps only its last run. A row that does not
 /// parse is an error naming its line.
 pub fn read_metrics(text: &str, path: &str) -> Result<Vec<Series>> {
-    let mut lines = text.lines().enumerate();
-    match lines.next() {
-        Some((_, h)) if h.trim() == "stage,step,metric,value" => {}
-        _ => bail!("{path}: not a qphil metrics.csv (expected the header `stage,step,metric,value`)"),
+    if !qphil_data::metrics::has_header(text) {
+        bail!("{path}: not a qphil metrics.csv (expected the header `stage,step,metric,value`)");
     }
     let mut series: Vec<Series> = Vec::new();
-    for (n, line) in lines {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let f: Vec<&str> = line.splitn(4, ',').collect();
-        let parsed = (f.len() == 4).then(|| (f[1].parse::<f64>(), f[3].parse::<f64>()));
-        let (step, value) = match parsed {
-            Some((Ok(s), Ok(v))) => (s, v),
-            _ => bail!("{path}: line {}: expected `stage,step,metric,value`, found `{line}`", n + 1),
+    for row in qphil_data::metrics::rows(text) {
+        let r = match row {
+            Ok(r) => r,
+            Err((n, line)) => bail!("{path}: line {n}: expected `stage,step,metric,value`, found `{line}`"),
         };
-        let s = match series.iter_mut().position(|s| s.stage == f[0] && s.metric == f[2]) {
+        let s = match series.iter_mut().position(|s| s.stage == r.stage && s.metric == r.metric) {
             Some(k) => &mut series[k],
             None => {
-                series.push(Series { stage: f[0].into(), metric: f[2].into(), points: Vec::new() });
+                series.push(Series { stage: r.stage.into(), metric: r.metric.into(), points: Vec::new() });
                 series.last_mut().unwrap()
             }
         };
+        let step = r.step as f64;
         if s.points.last().is_some_and(|p| step <= p.0) {
             s.points.clear();
         }
-        s.points.push((step, value));
+        s.points.push((step, r.value));
     }
     Ok(series)
 }

@@ -57,6 +57,14 @@ fn wait_for_children(child: &Child, n: usize) -> Vec<u32> {
     }
 }
 
+/// Polls `done` every 20 ms until it holds or `timeout` passes (the caller asserts after).
+fn wait_until(timeout: Duration, done: impl Fn() -> bool) {
+    let t0 = Instant::now();
+    while !done() && t0.elapsed() < timeout {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// The files of `domain` in /dev/shm and iceoryx2's folder, except the domain's persistent
 /// node counter (`.global_mgmt`, which iceoryx2 keeps per domain by design).
 fn domain_files(domain: &str) -> Vec<PathBuf> {
@@ -262,10 +270,7 @@ fn a_killed_learner_takes_its_workers_down_and_leaves_no_files() {
         std::thread::sleep(Duration::from_millis(5));
     }
     // The workers ran iceoryx2's dead-node cleanup on their way out.
-    let t1 = Instant::now();
-    while !domain_files(&d).is_empty() && t1.elapsed() < Duration::from_secs(2) {
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_until(Duration::from_secs(2), || domain_files(&d).is_empty());
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
     // What a killed run leaves is its last partial report, whole (`--resume` finishes it).
     if out.exists() {
@@ -458,10 +463,7 @@ fn lockstep_workers_step_like_a_batch_in_process_and_name_a_dead_one() {
     let err = remote.step(&commands, &actions, &mut st_r, &mut obs_r).unwrap_err().to_string();
     assert!(err.contains("worker 1") && err.contains("died"), "{err}");
     drop(remote);
-    let t0 = Instant::now();
-    while !domain_files(&d).is_empty() && t0.elapsed() < Duration::from_secs(5) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until(Duration::from_secs(5), || domain_files(&d).is_empty());
     assert!(!alive(pids[0]), "worker 0 outlived its batch");
     assert_eq!(domain_files(&d), Vec::<PathBuf>::new());
     forget_domain(&d);
@@ -510,10 +512,7 @@ fn sigkill_loses_at_most_the_last_percent_and_resume_finishes() {
     run_ok(&d, &[&args[..], &["--out", whole.to_str().unwrap()]].concat());
     assert_eq!(episodes(&resumed), episodes(&report(&whole)), "resumed = uninterrupted, task for task");
     // The killed learner's workers follow it; the shared memory goes with them.
-    let t0 = Instant::now();
-    while !domain_files(&d).is_empty() && t0.elapsed() < Duration::from_secs(10) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until(Duration::from_secs(10), || domain_files(&d).is_empty());
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
     forget_domain(&d);
 }
@@ -567,10 +566,7 @@ fn chaos_random_worker_kills_and_stops_change_no_result() {
     assert_eq!(eps, episodes(&report(&calm)), "faults changed a result");
     // No orphan: every process signalled is gone; no shared memory of the run is left.
     let shm = || domain_files(&d).into_iter().filter(|p| p.starts_with("/dev/shm")).collect::<Vec<_>>();
-    let t0 = Instant::now();
-    while (hit.iter().any(|&p| alive(p)) || !shm().is_empty()) && t0.elapsed() < Duration::from_secs(5) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until(Duration::from_secs(5), || !hit.iter().any(|&p| alive(p)) && shm().is_empty());
     assert!(!hit.iter().any(|&p| alive(p)), "a signalled worker outlived the run");
     assert!(shm().is_empty(), "shared memory left behind: {:?}", shm());
     // Known, not yet fixed: over hundreds of faults iceoryx2's bookkeeping of a dead worker's

@@ -21,6 +21,7 @@ use std::path::{Path, PathBuf};
 
 use qphil_data::dataset::Dataset;
 use qphil_data::files::save_atomically;
+use qphil_data::metrics;
 
 /// The file naming a folder's agent kind.
 pub const KIND_FILE: &str = "agent.json";
@@ -214,7 +215,7 @@ impl RunDir {
         let _one_at_a_time = self.metrics_lock.lock().unwrap_or_else(|e| e.into_inner());
         let path = self.dir.join("metrics.csv");
         let old = std::fs::read_to_string(&path).unwrap_or_default();
-        let mut text = String::from(METRICS_HEADER);
+        let mut text = String::from(metrics::HEADER);
         for stage in &self.stages {
             match std::fs::read_to_string(self.stage_metrics_file(stage)) {
                 Ok(own) => text.extend(own.lines().skip(1).map(|l| format!("{l}\n"))),
@@ -224,7 +225,7 @@ impl RunDir {
             }
         }
         save_atomically(&path, text.as_bytes())?;
-        qphil_data::tensorboard::write_run_events(&self.dir)
+        qphil_data::tensorboard::write_run_events(&self.dir, &text)
     }
 
     /// The training of a one-stage kind after its setup: `steps` calls of `update` on
@@ -302,9 +303,6 @@ impl RunDir {
     }
 }
 
-/// The header of `metrics.csv` and of each stage's `STAGE.metrics.csv`.
-pub const METRICS_HEADER: &str = "stage,step,metric,value\n";
-
 /// One stage's metric rows, saved with its checkpoint ([`RunDir::save`]).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Rows(pub Vec<(usize, &'static str, f64)>);
@@ -312,9 +310,9 @@ pub struct Rows(pub Vec<(usize, &'static str, f64)>);
 impl Rows {
     /// The rows as `metrics.csv` lines of `stage`, under the header.
     pub fn to_csv(&self, stage: &str) -> String {
-        let mut text = String::from(METRICS_HEADER);
+        let mut text = String::from(metrics::HEADER);
         for (step, metric, value) in &self.0 {
-            text.push_str(&format!("{stage},{step},{metric},{value}\n"));
+            text.push_str(&metrics::line(stage, step, metric, *value));
         }
         text
     }

@@ -26,6 +26,25 @@ fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
 
+/// Fails unless `got` is `want`, naming the argument.
+fn check_shape(name: &str, got: &[usize], want: &[usize]) -> PyResult<()> {
+    if got != want {
+        return Err(value_error(format!("{name}: shape {got:?}, expected {want:?}")));
+    }
+    Ok(())
+}
+
+/// The rows of a `[n, d]` f32 array, copied out in row-major order (its shape checked).
+fn rows_of(name: &str, a: &PyReadonlyArray2<'_, f32>, n: usize, d: usize) -> PyResult<Vec<f32>> {
+    check_shape(name, a.shape(), &[n, d])?;
+    Ok(a.as_array().iter().copied().collect())
+}
+
+/// `v` as a fresh `[n, d]` NumPy array.
+fn array2(py: Python<'_>, n: usize, d: usize, v: Vec<f32>) -> Bound<'_, PyArray2<f32>> {
+    Array2::from_shape_vec((n, d), v).expect("n x d values").into_pyarray(py)
+}
+
 fn spec_of(env: &str, maze_file: Option<PathBuf>, physics: Option<&str>) -> PyResult<EnvSpec> {
     let physics = physics
         .map(|p| {
@@ -237,19 +256,13 @@ impl Sim {
         Bound<'py, PyArray1<f32>>,
     )> {
         let (n, od, ad) = (self.n, self.spec.obs_dim(), self.spec.act_dim());
-        let shape_of = |name: &str, got: &[usize], want: &[usize]| -> PyResult<()> {
-            if got != want {
-                return Err(value_error(format!("{name}: shape {got:?}, expected {want:?}")));
-            }
-            Ok(())
-        };
-        shape_of("kinds", kinds.shape(), &[n])?;
-        shape_of("task_ids", task_ids.shape(), &[n])?;
-        shape_of("seeds", seeds.shape(), &[n])?;
-        shape_of("starts", starts.shape(), &[n, 2])?;
-        shape_of("goals", goals.shape(), &[n, 2])?;
-        shape_of("groups", groups.shape(), &[n])?;
-        shape_of("actions", actions.shape(), &[n, ad])?;
+        check_shape("kinds", kinds.shape(), &[n])?;
+        check_shape("task_ids", task_ids.shape(), &[n])?;
+        check_shape("seeds", seeds.shape(), &[n])?;
+        check_shape("starts", starts.shape(), &[n, 2])?;
+        check_shape("goals", goals.shape(), &[n, 2])?;
+        check_shape("groups", groups.shape(), &[n])?;
+        let actions = rows_of("actions", &actions, n, ad)?;
         let (kinds, ids, seeds, groups) = (kinds.as_array(), task_ids.as_array(), seeds.as_array(), groups.as_array());
         let (starts, goals) = (starts.as_array(), goals.as_array());
         let mut commands = Vec::with_capacity(n);
@@ -274,7 +287,6 @@ impl Sim {
             }
             commands.push(EnvCommand { kind, task, ..Default::default() });
         }
-        let actions: Vec<f32> = actions.as_array().iter().copied().collect();
         let mut obs = vec![0.0f32; n * od];
         let mut statuses = vec![EnvStatus::default(); n];
         let backend = &self.backend;
@@ -289,7 +301,7 @@ impl Sim {
             }
         });
         result.map_err(PyRuntimeError::new_err)?;
-        let obs = Array2::from_shape_vec((n, od), obs).expect("sized above").into_pyarray(py);
+        let obs = array2(py, n, od, obs);
         let flags = statuses.iter().map(|s| s.flags).collect::<Vec<_>>().into_pyarray(py);
         let steps = statuses.iter().map(|s| s.steps).collect::<Vec<_>>().into_pyarray(py);
         let dist = statuses.iter().map(|s| s.goal_distance).collect::<Vec<_>>().into_pyarray(py);
@@ -340,11 +352,8 @@ impl Expert {
     /// Actions `[N, act_dim]` for observations `[N, obs_dim]`.
     fn act<'py>(&self, py: Python<'py>, obs: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let n = self.experts.lock().unwrap().len();
-        if obs.shape() != [n, self.obs_dim] {
-            return Err(value_error(format!("obs: shape {:?}, expected {:?}", obs.shape(), [n, self.obs_dim])));
-        }
-        let obs: Vec<f32> = obs.as_array().iter().copied().collect();
         let (od, ad) = (self.obs_dim, self.act_dim);
+        let obs = rows_of("obs", &obs, n, od)?;
         let mut actions = vec![0.0f32; n * ad];
         let experts = &self.experts;
         py.detach(|| {
@@ -352,7 +361,7 @@ impl Expert {
                 e.act(&obs[i * od..(i + 1) * od], &mut actions[i * ad..(i + 1) * ad]);
             }
         });
-        Ok(Array2::from_shape_vec((n, ad), actions).expect("sized above").into_pyarray(py))
+        Ok(array2(py, n, ad, actions))
     }
 }
 
@@ -402,15 +411,12 @@ impl Agent {
     /// Actions `[N, act_dim]` for observations `[N, obs_dim]` (every row running).
     fn act<'py>(&self, py: Python<'py>, obs: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let (n, od, ad) = (self.n, self.agent.obs_dim(), self.agent.act_dim());
-        if obs.shape() != [n, od] {
-            return Err(value_error(format!("obs: shape {:?}, expected {:?}", obs.shape(), [n, od])));
-        }
-        let obs: Vec<f32> = obs.as_array().iter().copied().collect();
+        let obs = rows_of("obs", &obs, n, od)?;
         let mut actions = vec![0.0f32; n * ad];
         let running = vec![true; n];
         let policy = &self.policy;
         py.detach(|| policy.lock().unwrap().act_batch(0, &running, &obs, &mut actions));
-        Ok(Array2::from_shape_vec((n, ad), actions).expect("sized above").into_pyarray(py))
+        Ok(array2(py, n, ad, actions))
     }
 
     /// Row `index`'s episode ended at `final_xy`: its plan as JSON (QPHIL), or None.

@@ -6,6 +6,7 @@
 //! - [`dataset`]: the OGBench-style dataset schema and its validation on load.
 //! - [`episodes`]: a dataset's rows grouped by episode.
 //! - [`files`]: writing a file whole (temporary name, flush, rename).
+//! - [`metrics`]: the `metrics.csv` format, written and read.
 //! - [`tensorboard`]: TensorBoard event files of a run's `metrics.csv`.
 //! - [`relabel`]: goal relabelling as OGBench's `GCDataset` / `HGCDataset` sample it (value
 //!   goals from the state itself, its trajectory or anywhere; actor goals; subgoals).
@@ -13,6 +14,7 @@
 pub mod dataset;
 pub mod episodes;
 pub mod files;
+pub mod metrics;
 pub mod npz;
 pub mod relabel;
 pub mod rng;

@@ -93,25 +93,20 @@ pub fn event_file(scalars: &[(String, i64, f32)], wall_time: f64) -> Vec<u8> {
     out
 }
 
-/// The scalars of a `metrics.csv` text (`stage,step,metric,value` rows after its header):
-/// tag `STAGE/METRIC`. Rows that do not parse are skipped (the CSV is qphil's own).
+/// The scalars of a `metrics.csv` text (`crate::metrics`): tag `STAGE/METRIC`. Rows that
+/// do not parse are skipped (the CSV is qphil's own).
 pub fn scalars_of_metrics_csv(text: &str) -> Vec<(String, i64, f32)> {
-    text.lines()
-        .skip(1)
-        .filter_map(|line| {
-            let mut f = line.splitn(4, ',');
-            let (stage, step, metric, value) = (f.next()?, f.next()?, f.next()?, f.next()?);
-            Some((format!("{stage}/{metric}"), step.parse().ok()?, value.parse::<f64>().ok()? as f32))
-        })
+    crate::metrics::rows(text)
+        .flatten()
+        .map(|r| (format!("{}/{}", r.stage, r.metric), r.step as i64, r.value as f32))
         .collect()
 }
 
-/// Rewrites `dir/`[`EVENTS_FILE`] from `dir/metrics.csv`, whole (temporary name, rename).
-pub fn write_run_events(dir: &Path) -> Result<(), String> {
-    let csv = dir.join("metrics.csv");
-    let text = std::fs::read_to_string(&csv).map_err(|e| format!("{}: {e}", csv.display()))?;
+/// Writes `dir/`[`EVENTS_FILE`] whole (temporary name, rename) from `csv`, the text of the
+/// run's `metrics.csv` just written.
+pub fn write_run_events(dir: &Path, csv: &str) -> Result<(), String> {
     let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-    crate::files::save_atomically(&dir.join(EVENTS_FILE), &event_file(&scalars_of_metrics_csv(&text), now))
+    crate::files::save_atomically(&dir.join(EVENTS_FILE), &event_file(&scalars_of_metrics_csv(csv), now))
 }
 
 #[cfg(test)]

@@ -14,8 +14,7 @@ use std::time::{Duration, Instant};
 use ipc_schemas::{message, ActionsMut, EnvCommand, EnvStatus, Observations};
 
 use crate::process::{poll_readable, watch, WorkerCommand, WorkerProcess};
-use crate::rollout::STARTUP_TIMEOUT;
-use crate::serve::WorkerArgs;
+use crate::rollout::{spawn_worker, STARTUP_TIMEOUT};
 use crate::transport::{node, Ipc, Port, RunId, Shape};
 use crate::RuntimeError;
 
@@ -61,16 +60,7 @@ impl Lockstep {
         let node = node(&run, "learner")?;
         let mut batch = Lockstep { node, workers: Vec::new(), shape, reply_timeout: config.reply_timeout };
         for w in 0..config.workers as u32 {
-            let port = Port::learner(&batch.node, &run, w, 1, shape, config.spin)?;
-            let args = WorkerArgs {
-                run: run.clone(),
-                worker: w,
-                generation: 1,
-                envs: shape.envs,
-                learner_pid: std::process::id(),
-                spin_us: config.spin.as_micros() as u64,
-            };
-            let process = WorkerProcess::spawn(command, &args.to_args())?;
+            let (port, process) = spawn_worker(&batch.node, &run, command, w, 1, shape, config.spin)?;
             batch.workers.push(Worker { port, process, seq: 0 });
         }
         let timeout = config.reply_timeout.max(STARTUP_TIMEOUT);

@@ -281,17 +281,7 @@ fn start_worker(
     shape: Shape,
     spin: Duration,
 ) -> Result<Worker, RuntimeError> {
-    // The services and the learner's ports exist before the worker does.
-    let port = Port::learner(node, run, index, generation, shape, spin)?;
-    let args = WorkerArgs {
-        run: run.clone(),
-        worker: index,
-        generation,
-        envs: shape.envs,
-        learner_pid: std::process::id(),
-        spin_us: spin.as_micros() as u64,
-    };
-    let process = WorkerProcess::spawn(command, &args.to_args())?;
+    let (port, process) = spawn_worker(node, run, command, index, generation, shape, spin)?;
     Ok(Worker {
         index,
         generation,
@@ -302,6 +292,31 @@ fn start_worker(
         slots: Slots::new(index as usize * shape.envs, shape.envs),
         failures_in_a_row: 0,
     })
+}
+
+/// Creates the services of worker `index`'s `generation` with the learner's port, then
+/// spawns the worker process with the runtime's arguments (the services exist before the
+/// worker does). Both learner loops start their workers through it.
+pub(crate) fn spawn_worker(
+    node: &iceoryx2::prelude::Node<Ipc>,
+    run: &RunId,
+    command: &WorkerCommand,
+    index: u32,
+    generation: u64,
+    shape: Shape,
+    spin: Duration,
+) -> Result<(Port, WorkerProcess), RuntimeError> {
+    let port = Port::learner(node, run, index, generation, shape, spin)?;
+    let args = WorkerArgs {
+        run: run.clone(),
+        worker: index,
+        generation,
+        envs: shape.envs,
+        learner_pid: std::process::id(),
+        spin_us: spin.as_micros() as u64,
+    };
+    let process = WorkerProcess::spawn(command, &args.to_args())?;
+    Ok((port, process))
 }
 
 /// Serves every worker's messages that have arrived; records a worker's error in `failed`.
