@@ -6,104 +6,10 @@
 //! never meet and each can count its own files.
 
 mod common;
-use common::children;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use common::run::*;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn domain(name: &str) -> String {
-    format!("t{}{name}", std::process::id())
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("qphil-runtime-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn qphil(domain: &str, args: &[&str]) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_qphil"));
-    c.args(args).env("QPHIL_IPC_DOMAIN", domain);
-    c
-}
-
-fn run_ok(domain: &str, args: &[&str]) -> String {
-    let out = qphil(domain, args).output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "qphil {args:?} failed: {err}");
-    err
-}
-
-fn report(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-/// Alive and not a zombie (an orphan's zombie waits for init to reap it).
-fn alive(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|s| !s[s.rfind(')').unwrap() + 2..].starts_with('Z'))
-        .unwrap_or(false)
-}
-
-fn wait_for_children(child: &Child, n: usize) -> Vec<u32> {
-    let t0 = Instant::now();
-    loop {
-        let c = children(child.id());
-        if c.len() >= n {
-            return c;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(20), "workers did not start");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-/// Polls `done` every 20 ms until it holds or `timeout` passes (the caller asserts after).
-fn wait_until(timeout: Duration, done: impl Fn() -> bool) {
-    let t0 = Instant::now();
-    while !done() && t0.elapsed() < timeout {
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-/// The files of `domain` in /dev/shm and iceoryx2's folder, except the domain's persistent
-/// node counter (`.global_mgmt`, which iceoryx2 keeps per domain by design).
-fn domain_files(domain: &str) -> Vec<PathBuf> {
-    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
-        let Ok(rd) = std::fs::read_dir(dir) else { return };
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(&p, prefix, out);
-            } else {
-                let name = e.file_name().to_string_lossy().into_owned();
-                if name.starts_with(prefix) && !name.ends_with(".global_mgmt") {
-                    out.push(p);
-                }
-            }
-        }
-    }
-    let prefix = format!("iox2_{domain}_");
-    let mut out = Vec::new();
-    walk(Path::new("/dev/shm"), &prefix, &mut out);
-    walk(&std::env::temp_dir().join("iceoryx2"), &prefix, &mut out);
-    out
-}
-
-/// Removes the domain's node counter once its test is over.
-fn forget_domain(domain: &str) {
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if name.starts_with(&format!("iox2_{domain}_")) && name.ends_with(".global_mgmt") {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
-}
-
-fn episodes(v: &serde_json::Value) -> &Vec<serde_json::Value> {
-    v["episodes"].as_array().unwrap()
-}
 
 #[test]
 fn workers_give_the_in_process_results_task_for_task() {
@@ -166,7 +72,8 @@ fn a_killed_worker_is_replaced_and_every_task_runs_once() {
     let d = domain("kill");
     let dir = temp_dir("kill");
     let out = dir.join("killed.json");
-    let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "16", "--envs-per-worker", "4"];
+    // 48 ant tasks on one worker take several seconds, so the kill at 0.7 s lands mid-run.
+    let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "48", "--envs-per-worker", "4"];
     let child = qphil(&d, &args)
         .args(["--workers", "1", "--out", out.to_str().unwrap()])
         .stderr(Stdio::piped())
@@ -182,7 +89,7 @@ fn a_killed_worker_is_replaced_and_every_task_runs_once() {
     let killed = report(&out);
     assert_eq!(killed["worker_restarts"], 1, "the worker was killed mid-run (and the run outlived it)");
     let ids: Vec<u64> = episodes(&killed).iter().map(|e| e["task_id"].as_u64().unwrap()).collect();
-    assert_eq!(ids, (0..16).collect::<Vec<u64>>(), "every task exactly once");
+    assert_eq!(ids, (0..48).collect::<Vec<u64>>(), "every task exactly once");
 
     let local = dir.join("local.json");
     run_ok(&d, &[&args[..], &["--out", local.to_str().unwrap()]].concat());
@@ -514,70 +421,5 @@ fn sigkill_loses_at_most_the_last_percent_and_resume_finishes() {
     // The killed learner's workers follow it; the shared memory goes with them.
     wait_until(Duration::from_secs(10), || domain_files(&d).is_empty());
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
-    forget_domain(&d);
-}
-
-/// Chaos: while an ant evaluation runs through 2 workers with `--worker-timeout 1`, a random
-/// worker gets SIGKILL or SIGSTOP every 0.2-1 s. Every task is recorded exactly once, with
-/// the undisturbed run's result, and nothing is left behind. `QPHIL_CHAOS_FAULTS` sets how
-/// many faults must land (20 by default; the run grows with it).
-#[test]
-fn chaos_random_worker_kills_and_stops_change_no_result() {
-    let wanted: usize = std::env::var("QPHIL_CHAOS_FAULTS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
-    let d = domain("chaos");
-    let dir = temp_dir("chaos");
-    let pairs = (30 * wanted).to_string();
-    let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", &pairs, "--envs-per-worker", "4"];
-    let (out, calm) = (dir.join("chaos.json"), dir.join("calm.json"));
-    let mut child = qphil(&d, &args)
-        .args(["--workers", "2", "--worker-timeout", "1", "--out", out.to_str().unwrap()])
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    wait_for_children(&child, 2);
-    let mut rng = 0x9E37_79B9_7F4A_7C15u64;
-    let mut next = move || {
-        rng ^= rng << 13;
-        rng ^= rng >> 7;
-        rng ^= rng << 17;
-        rng
-    };
-    let (mut faults, mut hit) = (0usize, Vec::new());
-    while child.try_wait().unwrap().is_none() {
-        std::thread::sleep(Duration::from_millis(200 + next() % 800));
-        let workers = children(child.id());
-        if workers.is_empty() {
-            continue;
-        }
-        let w = workers[(next() % workers.len() as u64) as usize];
-        common::signal(w, if next() % 2 == 0 { 9 } else { 19 });
-        hit.push(w);
-        faults += 1;
-    }
-    assert!(child.wait().unwrap().success(), "the evaluation failed under faults");
-    eprintln!("chaos: {faults} faults survived over {pairs} ant tasks");
-    assert!(faults >= wanted, "only {faults} faults landed before the run ended: give it more tasks");
-    let chaotic = report(&out);
-    let eps = episodes(&chaotic);
-    let ids: std::collections::BTreeSet<u64> = eps.iter().map(|e| e["task_id"].as_u64().unwrap()).collect();
-    assert_eq!((eps.len(), ids.len()), (30 * wanted, 30 * wanted), "every task exactly once");
-    assert!(chaotic["worker_restarts"].as_u64().unwrap() > 0);
-    run_ok(&d, &[&args[..], &["--workers", "2", "--out", calm.to_str().unwrap()]].concat());
-    assert_eq!(eps, episodes(&report(&calm)), "faults changed a result");
-    // No orphan: every process signalled is gone; no shared memory of the run is left.
-    let shm = || domain_files(&d).into_iter().filter(|p| p.starts_with("/dev/shm")).collect::<Vec<_>>();
-    wait_until(Duration::from_secs(5), || !hit.iter().any(|&p| alive(p)) && shm().is_empty());
-    assert!(!hit.iter().any(|&p| alive(p)), "a signalled worker outlived the run");
-    assert!(shm().is_empty(), "shared memory left behind: {:?}", shm());
-    // Known, not yet fixed: over hundreds of faults iceoryx2's bookkeeping of a dead worker's
-    // node (its node monitor files and a service tag under /tmp/iceoryx2, no shared memory)
-    // can stay behind (one node in 291 faults). Said here, not failed on.
-    let rest = domain_files(&d);
-    if !rest.is_empty() {
-        eprintln!("chaos: iceoryx2 node files of a dead worker left behind: {rest:?}");
-        for p in rest {
-            let _ = std::fs::remove_file(p);
-        }
-    }
     forget_domain(&d);
 }

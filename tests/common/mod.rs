@@ -1,6 +1,8 @@
 //! Helpers shared by the end-to-end tests that watch and signal processes.
 #![allow(dead_code)]
 
+pub mod run;
+
 /// Pids whose parent is `pid` (from /proc), not counting zombies.
 pub fn children(pid: u32) -> Vec<u32> {
     let mut out = Vec::new();
