@@ -59,6 +59,33 @@ impl EpisodeResult {
 /// starts a task, asked for the actions of a batch of slots.
 pub use runtime::Controller;
 
+/// Splits a run's `tasks` into those still to run and the results of an earlier report of
+/// the same run (`--resume`). Refuses a report whose episodes are not this run's tasks: an
+/// unknown task id, a start or goal other than the task's, or a task recorded twice.
+pub fn resumed(
+    episodes: Vec<EpisodeResult>,
+    tasks: &[TaskSpec],
+) -> anyhow::Result<(Vec<TaskSpec>, Vec<EpisodeResult>)> {
+    let by_id: std::collections::HashMap<u64, &TaskSpec> = tasks.iter().map(|t| (t.task_id, t)).collect();
+    let mut done = HashSet::new();
+    for e in &episodes {
+        let t = by_id.get(&e.task_id).ok_or_else(|| {
+            anyhow::anyhow!("cannot resume: the results file has task {}, which this run does not have", e.task_id)
+        })?;
+        if t.start != e.start || t.goal != e.goal || t.group != e.group {
+            anyhow::bail!(
+                "cannot resume: task {} of the results file goes from {:?} to {:?} (group {}), this run's from {:?} to {:?} (group {})",
+                e.task_id, e.start, e.goal, e.group, t.start, t.goal, t.group
+            );
+        }
+        if !done.insert(e.task_id) {
+            anyhow::bail!("cannot resume: the results file records task {} twice", e.task_id);
+        }
+    }
+    let left = tasks.iter().filter(|t| !done.contains(&t.task_id)).copied().collect();
+    Ok((left, episodes))
+}
+
 /// The scripted expert, one per env slot.
 pub struct ExpertPolicy {
     experts: Vec<Expert>,
@@ -248,9 +275,7 @@ pub fn evaluate_tasks<P: Controller>(
     let mut wall = 0.0;
     if let Some(prev) = resume {
         prev.check_same_run(&spec, policy, &tasks_name, seed)?;
-        let done: HashSet<u64> = prev.episodes.iter().map(|e| e.task_id).collect();
-        tasks.retain(|t| !done.contains(&t.task_id));
-        earlier = prev.episodes;
+        (tasks, earlier) = resumed(prev.episodes, &tasks)?;
         wall = prev.wall_seconds;
     }
     let t0 = std::time::Instant::now();

@@ -4,6 +4,7 @@ pub mod agents;
 pub mod bench;
 pub mod eval;
 pub mod finetune;
+pub mod fuzz;
 pub mod plot;
 pub mod progress;
 pub mod render;

@@ -27,6 +27,13 @@ pub fn env_args(env: &str, maze_file: Option<&Path>, physics: Option<Physics>) -
     a
 }
 
+/// Parses the worker's whole command line (without the program name): the runtime's
+/// arguments and the env's.
+pub fn parse_args(args: &[String]) -> Result<(WorkerArgs, EnvSpec), String> {
+    let (wargs, rest) = WorkerArgs::take(args).map_err(|e| e.to_string())?;
+    Ok((wargs, parse_env(&rest)?))
+}
+
 fn parse_env(rest: &[String]) -> Result<EnvSpec, String> {
     let (mut env, mut maze, mut physics) = (None, None, None);
     let mut it = rest.iter();
@@ -49,8 +56,8 @@ fn parse_env(rest: &[String]) -> Result<EnvSpec, String> {
 /// Returns the process exit code; errors go to stderr.
 pub fn main_with_args(args: &[String]) -> i32 {
     let run = || -> Result<ServeEnd, String> {
-        let (wargs, rest) = WorkerArgs::take(args).map_err(|e| e.to_string())?;
-        let spec = Arc::new(parse_env(&rest)?);
+        let (wargs, spec) = parse_args(args)?;
+        let spec = Arc::new(spec);
         let shape = Shape { envs: wargs.envs, obs_dim: spec.obs_dim(), act_dim: spec.act_dim() };
         let mut batch = EnvBatch::new(spec, wargs.envs);
         // The hello (no message yet) leaves every env idle.

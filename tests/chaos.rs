@@ -1,5 +1,6 @@
-//! Chaos: random SIGKILL / SIGSTOP of simulator workers during an evaluation. Its own test
-//! binary, so its load never overlaps the timing-sensitive tests of `tests/runtime.rs`.
+//! Chaos and load: random SIGKILL / SIGSTOP of simulator workers during an evaluation, and
+//! 100,000 tasks in one run with bounded memory. Their own test binary, so their load never
+//! overlaps the timing-sensitive tests of `tests/runtime.rs`.
 
 mod common;
 use common::children;
@@ -61,13 +62,54 @@ fn chaos_random_worker_kills_and_stops_change_no_result() {
     assert!(shm().is_empty(), "shared memory left behind: {:?}", shm());
     // Known, not yet fixed: over hundreds of faults iceoryx2's bookkeeping of a dead worker's
     // node (its node monitor files and a service tag under /tmp/iceoryx2, no shared memory)
-    // can stay behind (one node in 291 faults). Said here, not failed on.
+    // can stay behind (1 node in 291 faults, 6 in 1,780). Said here, not failed on.
     let rest = domain_files(&d);
     if !rest.is_empty() {
         eprintln!("chaos: iceoryx2 node files of a dead worker left behind: {rest:?}");
         for p in rest {
             let _ = std::fs::remove_file(p);
         }
+    }
+    forget_domain(&d);
+}
+
+/// Runs `qphil eval --policy expert` over `pairs` point-mass pairs; returns its peak RSS in
+/// KiB (the kernel's `ru_maxrss`, through `wait4`) and the report.
+fn peak_rss_of_eval(d: &str, pairs: usize, extra: &[&str]) -> (i64, serde_json::Value) {
+    let out = temp_dir("load").join(format!("{pairs}.json"));
+    let n = pairs.to_string();
+    let args =
+        ["eval", "--policy", "expert", "--env", "pointmaze-medium", "--pairs", &n, "--out", out.to_str().unwrap()];
+    // Reaped by wait4 below, which std's Child cannot do with the usage.
+    #[allow(clippy::zombie_processes)]
+    let child = qphil(d, &args).args(extra).stderr(Stdio::null()).spawn().unwrap();
+    let (mut status, mut usage) = (0i32, unsafe { std::mem::zeroed::<libc::rusage>() });
+    // SAFETY: waits for our own child; status and usage are plain out-parameters.
+    let pid = unsafe { libc::wait4(child.id() as i32, &mut status, 0, &mut usage) };
+    assert_eq!(pid, child.id() as i32);
+    assert!(libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0, "qphil eval failed: {status}");
+    (usage.ru_maxrss, report(&out))
+}
+
+/// Load: 100,000 point-mass pairs in one run, in process and through 2 workers, each task
+/// once; peak memory grows with the tasks' results only (BENCHMARKS.md measures about 940
+/// bytes a task; this allows 2 KiB a task, 20 MiB per 10,000).
+#[test]
+fn a_hundred_thousand_tasks_in_bounded_memory() {
+    let d = domain("load");
+    for extra in [&[][..], &["--workers", "2", "--envs-per-worker", "256"][..]] {
+        let (small, _) = peak_rss_of_eval(&d, 10_000, extra);
+        let (large, r) = peak_rss_of_eval(&d, 100_000, extra);
+        let eps = episodes(&r);
+        let ids: std::collections::BTreeSet<u64> = eps.iter().map(|e| e["task_id"].as_u64().unwrap()).collect();
+        assert_eq!((eps.len(), ids.len(), r["complete"].as_bool()), (100_000, 100_000, Some(true)));
+        let per_10k_mib = (large - small) as f64 / 1024.0 / 9.0;
+        eprintln!(
+            "load {extra:?}: peak RSS {} MiB at 10,000 tasks, {} MiB at 100,000: {per_10k_mib:.1} MiB per 10,000",
+            small / 1024,
+            large / 1024
+        );
+        assert!(per_10k_mib < 20.0, "peak RSS grows {per_10k_mib:.1} MiB per 10,000 tasks");
     }
     forget_domain(&d);
 }

@@ -346,3 +346,80 @@ fn a_full_or_read_only_disk_is_named_and_the_previous_files_stay_whole() {
     assert!(std::fs::read(&results).unwrap() == before);
     assert!(umount().unwrap().success());
 }
+
+/// `qphil train` on a full disk: the error names the file and the disk, and the run folder's
+/// earlier checkpoint, settings and metrics stay byte for byte as they were.
+#[test]
+fn a_full_disk_during_training_keeps_the_previous_checkpoint() {
+    let tmp = temp_dir("full-disk-train");
+    let dir = tmp.join("mnt");
+    if small_tmpfs(&dir).is_none() {
+        return;
+    }
+    let data = tmp.join("d.npz");
+    let config = tmp.join("gcbc.toml");
+    std::fs::write(&config, "hidden = [64, 64]\nbatch = 16\nsteps = 20\n").unwrap();
+    let collect = ["collect", "pointmaze-umaze", "--style", "diverse", "--episodes", "4", "--steps", "50"];
+    let (ok, _, err) = qphil(&[&collect[..], &["--out", data.to_str().unwrap()]].concat());
+    assert!(ok, "{err}");
+    let run = dir.join("run");
+    let train = ["train", "gcbc", "--dataset", data.to_str().unwrap(), "--config", config.to_str().unwrap()];
+    let (ok, _, err) = qphil(&[&train[..], &["--out", run.to_str().unwrap()]].concat());
+    assert!(ok, "{err}");
+    let files = |d: &std::path::Path| -> std::collections::BTreeMap<String, Vec<u8>> {
+        std::fs::read_dir(d)
+            .unwrap()
+            .flatten()
+            .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+            .collect()
+    };
+    let before = files(&run);
+    assert!(before.contains_key("actor.safetensors"), "{:?}", before.keys());
+    let filler = vec![7u8; 4096];
+    let mut f = std::fs::File::create(dir.join("filler")).unwrap();
+    while std::io::Write::write_all(&mut f, &filler).is_ok() {}
+    drop(f);
+    let again = [&train[..], &["--out", run.to_str().unwrap(), "--stage", "actor", "--seed", "1"]].concat();
+    let (ok, _, err) = qphil(&again);
+    assert!(!ok && err.contains("No space left on device"), "{err}");
+    assert!(err.contains(run.to_str().unwrap()), "the error names the file: {err}");
+    let after = files(&run);
+    assert_eq!(after.keys().collect::<Vec<_>>(), before.keys().collect::<Vec<_>>(), "files came or went");
+    for (name, bytes) in &before {
+        assert!(&after[name] == bytes, "{name} changed");
+    }
+    // A read-only folder: the same.
+    std::fs::remove_file(dir.join("filler")).unwrap();
+    assert!(Command::new("mount").args(["-o", "remount,ro", dir.to_str().unwrap()]).status().unwrap().success());
+    let (ok, _, err) = qphil(&again);
+    assert!(!ok && err.contains("Read-only file system") && err.contains(run.to_str().unwrap()), "{err}");
+    assert!(files(&run) == before, "a file changed");
+    assert!(Command::new("umount").arg(&dir).status().unwrap().success());
+}
+
+/// `--resume` refuses a results file whose episodes are not this run's tasks (found while
+/// writing the `results` fuzz target): a task the run does not have, a task recorded twice,
+/// a task with another start. The file itself is left as it was.
+#[test]
+fn resume_refuses_episodes_that_are_not_the_runs_tasks() {
+    let dir = temp_dir("resume-foreign");
+    let results = expert_results(&dir);
+    let good: serde_json::Value = serde_json::from_slice(&std::fs::read(&results).unwrap()).unwrap();
+    type Edit = fn(&mut Vec<serde_json::Value>);
+    let cases: [(&str, Edit); 3] = [
+        ("task 99, which this run does not have", |e| e[0]["task_id"] = 99.into()),
+        ("records task 1 twice", |e| e[0] = e[1].clone()),
+        ("task 2 of the results file goes from", |e| e[2]["start"][0] = 0.5.into()),
+    ];
+    for (wanted, edit) in cases {
+        let mut v = good.clone();
+        v["complete"] = false.into();
+        edit(v["episodes"].as_array_mut().unwrap());
+        let text = serde_json::to_vec(&v).unwrap();
+        std::fs::write(&results, &text).unwrap();
+        let args = ["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--pairs", "20", "--resume", "--out"];
+        let (ok, _, err) = qphil(&[&args[..], &[results.to_str().unwrap()]].concat());
+        assert!(!ok && err.contains(wanted), "wanted `{wanted}`: {err}");
+        assert!(std::fs::read(&results).unwrap() == text, "the refused file changed");
+    }
+}

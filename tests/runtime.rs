@@ -423,3 +423,55 @@ fn sigkill_loses_at_most_the_last_percent_and_resume_finishes() {
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
     forget_domain(&d);
 }
+
+/// The shared memory's threat model (ARCHITECTURE.md): another local user can neither read
+/// nor write a run's shared memory or iceoryx2's files. The tests run as root, so the other
+/// user is `nobody` (uid 65534) through `setpriv`. The one file open to everyone is the
+/// domain's 16-byte node counter, which iceoryx2 creates world-writable on purpose (node ids
+/// of all users' processes come from it); it carries no data of a run.
+#[test]
+fn another_user_cannot_open_a_runs_shared_memory() {
+    let uid = Command::new("id").arg("-u").output().unwrap();
+    if String::from_utf8_lossy(&uid.stdout).trim() != "0" {
+        eprintln!("skipped: acting as another user needs root");
+        return;
+    }
+    let d = domain("perm");
+    let out = temp_dir("perm").join("never.json");
+    let mut child =
+        qphil(&d, &["eval", "--policy", "expert", "--env", "antmaze-medium", "--pairs", "200", "--workers", "2"])
+            .args(["--out", out.to_str().unwrap()])
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+    wait_for_children(&child, 2);
+    std::thread::sleep(Duration::from_millis(800));
+    let files = domain_files(&d);
+    assert!(files.len() >= 10, "the run's files exist while it runs: {files:?}");
+    let as_nobody = |script: &str, path: &std::path::Path| {
+        let o = Command::new("setpriv")
+            .args(["--reuid=65534", "--regid=65534", "--clear-groups", "sh", "-c", script, "sh"])
+            .arg(path)
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&o.stdout).trim().to_string()
+    };
+    let probe = r#"test -r "$1" && echo read; test -w "$1" && echo write; true"#;
+    let mut open: Vec<String> = Vec::new();
+    for f in files.iter().chain(counter_files(&d).iter()) {
+        let got = as_nobody(probe, f);
+        if !got.is_empty() {
+            open.push(format!("{}: {}", f.display(), got.replace('\n', "+")));
+        }
+    }
+    // iceoryx2's folder (node and service records, event sockets) is closed as a whole.
+    let folder = std::env::temp_dir().join("iceoryx2");
+    assert_eq!(as_nobody(r#"ls "$1" >/dev/null 2>&1 && echo listed; true"#, &folder), "");
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let counters = counter_files(&d);
+    assert_eq!(counters.len(), 1, "one node counter: {counters:?}");
+    assert_eq!(open, vec![format!("{}: read+write", counters[0].display())], "files another user can open");
+    wait_until(Duration::from_secs(2), || domain_files(&d).is_empty());
+    forget_domain(&d);
+}

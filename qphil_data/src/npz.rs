@@ -187,15 +187,24 @@ pub fn write_npz(w: &mut impl Write, arrays: &[(&str, &NpyArray)]) -> std::io::R
     w.write_all(&end)
 }
 
+/// `len` bytes at offset `at`, if the file has them (offsets come from the file itself, so
+/// they may be anything).
+fn bytes_at(b: &[u8], at: usize, len: usize) -> Option<&[u8]> {
+    b.get(at..at.checked_add(len)?)
+}
 fn u16_at(b: &[u8], at: usize) -> Option<u16> {
-    b.get(at..at + 2).map(|s| u16::from_le_bytes([s[0], s[1]]))
+    bytes_at(b, at, 2).map(|s| u16::from_le_bytes([s[0], s[1]]))
 }
 fn u32_at(b: &[u8], at: usize) -> Option<u32> {
-    b.get(at..at + 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+    bytes_at(b, at, 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
 }
 fn u64_at(b: &[u8], at: usize) -> Option<u64> {
-    b.get(at..at + 8).map(|s| u64::from_le_bytes(s.try_into().unwrap()))
+    bytes_at(b, at, 8).map(|s| u64::from_le_bytes(s.try_into().unwrap()))
 }
+
+/// Deflate expands at most 1032:1; an entry claiming more is not a real archive (a cap on
+/// what a directory entry may ask us to allocate).
+const MAX_DEFLATE_RATIO: u64 = 1032;
 
 /// Reads every array of a `.npz` archive, in the archive's order, keyed by entry name
 /// without `.npy`.
@@ -239,10 +248,10 @@ pub fn read_npz(bytes: &[u8]) -> Result<Vec<(String, NpyArray)>, NpzError> {
         let extra_len = u16_at(bytes, p + 30).unwrap_or(0) as usize;
         let comment_len = u16_at(bytes, p + 32).unwrap_or(0) as usize;
         let mut local = field(42)? as u64;
-        let name_bytes = bytes.get(p + 46..p + 46 + name_len).ok_or_else(|| corrupt("central directory cut short"))?;
+        let name_bytes = bytes_at(bytes, p + 46, name_len).ok_or_else(|| corrupt("central directory cut short"))?;
         let name = String::from_utf8_lossy(name_bytes).into_owned();
         // zip64 extra field: the values that are 0xFFFFFFFF above, in order.
-        let extra = bytes.get(p + 46 + name_len..p + 46 + name_len + extra_len).unwrap_or(&[]);
+        let extra = bytes_at(bytes, p + 46 + name_len, extra_len).unwrap_or(&[]);
         let mut e = 0;
         while e + 4 <= extra.len() {
             let id = u16::from_le_bytes([extra[e], extra[e + 1]]);
@@ -264,9 +273,10 @@ pub fn read_npz(bytes: &[u8]) -> Result<Vec<(String, NpyArray)>, NpzError> {
         if u32_at(bytes, lh) != Some(0x0403_4b50) {
             return Err(entry_err(&name, "local header missing"));
         }
+        // The signature was read at `lh`, so `lh` is within the file and these sums fit.
         let data_at =
             lh + 30 + u16_at(bytes, lh + 26).unwrap_or(0) as usize + u16_at(bytes, lh + 28).unwrap_or(0) as usize;
-        let raw = bytes.get(data_at..data_at + csize as usize).ok_or_else(|| {
+        let raw = bytes_at(bytes, data_at, usize::try_from(csize).unwrap_or(usize::MAX)).ok_or_else(|| {
             entry_err(
                 &name,
                 format!(
@@ -276,9 +286,22 @@ pub fn read_npz(bytes: &[u8]) -> Result<Vec<(String, NpyArray)>, NpzError> {
             )
         })?;
         let data = match method {
-            0 => raw.to_vec(),
-            8 => miniz_oxide::inflate::decompress_to_vec(raw)
-                .map_err(|e| entry_err(&name, format!("deflate data is corrupt: {e:?}")))?,
+            0 if usize_ == csize => raw.to_vec(),
+            0 => {
+                return Err(entry_err(
+                    &name,
+                    format!("stored (uncompressed) as {csize} bytes, the directory says {usize_}"),
+                ))
+            }
+            8 if usize_ > csize.saturating_mul(MAX_DEFLATE_RATIO).saturating_add(64) => {
+                return Err(entry_err(
+                    &name,
+                    format!("{csize} deflated bytes cannot hold the {usize_} bytes the directory claims"),
+                ))
+            }
+            8 => miniz_oxide::inflate::decompress_to_vec_with_limit(raw, usize_ as usize).map_err(|e| {
+                entry_err(&name, format!("deflate data is corrupt or longer than the directory says: {e:?}"))
+            })?,
             m => return Err(entry_err(&name, format!("unsupported zip compression method {m}"))),
         };
         if data.len() as u64 != usize_ {
@@ -327,14 +350,18 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
         .filter(|s| !s.is_empty())
         .map(|s| s.parse::<usize>().map_err(|_| format!("bad shape entry {s:?}")))
         .collect::<Result<_, _>>()?;
-    let n: usize = shape.iter().product();
+    let n = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or_else(|| format!("shape {} has more elements than memory can hold", shape_text(&shape)))?;
     let body = &b[hstart + hlen..];
     let need = |size: usize| -> Result<&[u8], String> {
-        body.get(..n * size).ok_or(format!(
+        let bytes = n.checked_mul(size);
+        bytes.and_then(|k| body.get(..k)).ok_or(format!(
             "{} bytes of data, shape {} of {descr} needs {}",
             body.len(),
             shape_text(&shape),
-            n * size
+            bytes.map_or("more than memory can hold".to_string(), |k| k.to_string())
         ))
     };
     let data = match descr {
@@ -345,10 +372,12 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
         "|u1" => NpyData::U8(need(1)?.to_vec()),
         "|b1" => NpyData::Bool(need(1)?.iter().map(|&x| x != 0).collect()),
         d if d.starts_with("<U") => {
-            let width: usize = d[2..].parse().map_err(|_| format!("bad string dtype {d}"))?;
-            let raw = need(4 * width)?;
+            // Width 0 holds no characters (and would let a shape ask for any number of
+            // empty strings without a byte of data).
+            let width: usize = d[2..].parse().ok().filter(|&w| w > 0).ok_or_else(|| format!("bad string dtype {d}"))?;
+            let raw = need(width.checked_mul(4).ok_or_else(|| format!("bad string dtype {d}"))?)?;
             let values = raw
-                .chunks_exact(4 * width.max(1))
+                .chunks_exact(4 * width)
                 .map(|s| {
                     s.chunks_exact(4)
                         .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
@@ -362,4 +391,44 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
         d => return Err(format!("unsupported dtype {d} (big-endian or exotic)")),
     };
     Ok(NpyArray { shape, data })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn npy_with_header(header: &str, body: &[u8]) -> Vec<u8> {
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        b.extend_from_slice(header.as_bytes());
+        b.extend_from_slice(body);
+        b
+    }
+
+    // Found by fuzzing (fuzz/regressions/npy): sizes that overflow are refused, not wrapped.
+    #[test]
+    fn sizes_past_memory_are_refused() {
+        let wide = npy_with_header("{'descr': '<U9750213142702223814', 'fortran_order': False, 'shape': (), }", b"x");
+        assert!(parse_npy(&wide).unwrap_err().contains("bad string dtype"));
+        let zero = npy_with_header("{'descr': '<U0', 'fortran_order': False, 'shape': (1000000000000,), }", b"");
+        assert!(parse_npy(&zero).unwrap_err().contains("bad string dtype <U0"));
+        let big =
+            npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967297), }", &[0; 64]);
+        assert!(parse_npy(&big).unwrap_err().contains("more elements than memory can hold"));
+        let just =
+            npy_with_header("{'descr': '<f8', 'fortran_order': False, 'shape': (2305843009213693952,), }", &[0; 64]);
+        assert!(parse_npy(&just).unwrap_err().contains("more than memory can hold"));
+    }
+
+    #[test]
+    fn an_entry_claiming_more_than_deflate_can_hold_is_refused() {
+        let a = NpyArray::f32(vec![4], vec![1.0; 4]);
+        let mut zip = Vec::new();
+        write_npz(&mut zip, &[("a", &a)]).unwrap();
+        // Point the central directory's uncompressed size at 4 GiB - 1 (method stays stored).
+        let cd = (0..zip.len() - 4).rev().find(|&i| zip[i..i + 4] == [0x50, 0x4b, 0x01, 0x02]).unwrap();
+        zip[cd + 24..cd + 28].copy_from_slice(&0xffff_fffeu32.to_le_bytes());
+        let err = read_npz(&zip).unwrap_err().to_string();
+        assert!(err.contains("stored (uncompressed)") && err.contains("4294967294"), "{err}");
+    }
 }

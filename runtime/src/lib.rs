@@ -29,7 +29,7 @@ pub use local::{run_in_process, LocalConfig};
 pub use lockstep::{Lockstep, LockstepConfig};
 pub use process::WorkerCommand;
 pub use rollout::{run_episodes, Controller, Outcome, RolloutConfig, RunProgress, RunSummary};
-pub use serve::{serve, ServeEnd, WorkerArgs};
+pub use serve::{serve, ServeEnd, WorkerArgs, MAX_WORKER_ENVS};
 pub use transport::{RunId, Shape};
 
 /// What can go wrong in the runtime; each message names the worker or field at fault.

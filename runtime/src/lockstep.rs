@@ -50,10 +50,11 @@ impl Lockstep {
     /// Spawns the workers with `command` and waits for each one's hello; every env starts
     /// idle.
     pub fn start(config: &LockstepConfig, command: &WorkerCommand) -> Result<Lockstep, RuntimeError> {
-        if config.workers == 0 || config.envs_per_worker == 0 {
-            return Err(RuntimeError::Arguments(
-                "a lockstep batch needs at least one worker of at least one env".into(),
-            ));
+        if config.workers == 0 || config.envs_per_worker == 0 || config.envs_per_worker > crate::MAX_WORKER_ENVS {
+            return Err(RuntimeError::Arguments(format!(
+                "a lockstep batch needs at least one worker of 1 to {} envs",
+                crate::MAX_WORKER_ENVS
+            )));
         }
         let shape = Shape { envs: config.envs_per_worker, obs_dim: config.obs_dim, act_dim: config.act_dim };
         let run = RunId::new();

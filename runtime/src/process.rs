@@ -26,7 +26,8 @@ pub struct WorkerProcess {
 
 impl WorkerProcess {
     /// Spawns the worker in its own process group (a terminal's Ctrl-C reaches the learner
-    /// only, which then stops the workers itself) with SIGTERM as its parent-death signal.
+    /// only, which then stops the workers itself) with [`LEARNER_DEATH_SIGNAL`] as its
+    /// parent-death signal.
     /// Spawn from a thread that outlives the worker: Linux sends the death signal when the
     /// spawning thread ends.
     pub fn spawn(command: &WorkerCommand, extra: &[String]) -> Result<WorkerProcess, RuntimeError> {
@@ -36,7 +37,7 @@ impl WorkerProcess {
         unsafe {
             cmd.pre_exec(|| {
                 libc::setpgid(0, 0);
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                libc::prctl(libc::PR_SET_PDEATHSIG, LEARNER_DEATH_SIGNAL);
                 Ok(())
             });
         }
@@ -145,14 +146,54 @@ pub fn poll_readable(fds: &mut [libc::pollfd], timeout: Duration) -> Result<(), 
     Ok(())
 }
 
-static TERMINATION: AtomicBool = AtomicBool::new(false);
+/// A worker's parent-death signal. Not SIGTERM, which the learner sends to stop a worker in
+/// order: this one says the learner is dying, so the worker waits for it to be gone before
+/// it removes what it left in shared memory (Linux sends it when the spawning thread ends,
+/// while the learner's other threads may still hold its iceoryx2 node alive).
+pub const LEARNER_DEATH_SIGNAL: libc::c_int = libc::SIGUSR2;
 
-extern "C" fn on_termination(_: libc::c_int) {
+static TERMINATION: AtomicBool = AtomicBool::new(false);
+static LEARNER_DIED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_termination(signal: libc::c_int) {
+    if signal == LEARNER_DEATH_SIGNAL {
+        LEARNER_DIED.store(true, Ordering::SeqCst);
+    }
     TERMINATION.store(true, Ordering::SeqCst);
 }
 
-/// Installs the SIGINT/SIGTERM handler that sets [`termination_requested`] (no SA_RESTART,
-/// so a blocking wait returns early). Safe to call more than once.
+/// True once [`LEARNER_DEATH_SIGNAL`] arrived (after [`install_termination_handler`]).
+pub fn learner_died() -> bool {
+    LEARNER_DIED.load(Ordering::SeqCst)
+}
+
+/// Waits up to `timeout` for process `pid` to have exited whole (every thread; its pidfd
+/// readable). True if it has, or if it is already gone.
+pub fn wait_for_exit(pid: u32, timeout: Duration) -> bool {
+    // SAFETY: plain syscall.
+    let fd = unsafe { libc::syscall(libc::SYS_pidfd_open, pid as libc::pid_t, 0) } as i32;
+    if fd < 0 {
+        return true;
+    }
+    let deadline = std::time::Instant::now() + timeout;
+    let mut fds = [watch(fd)];
+    let exited = loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        if poll_readable(&mut fds, left).is_err() || fds[0].revents != 0 {
+            break fds[0].revents != 0;
+        }
+        if left.is_zero() {
+            break false;
+        }
+    };
+    // SAFETY: our own descriptor.
+    unsafe { libc::close(fd) };
+    exited
+}
+
+/// Installs the SIGINT/SIGTERM (and [`LEARNER_DEATH_SIGNAL`]) handler that sets
+/// [`termination_requested`] (no SA_RESTART, so a blocking wait returns early). Safe to call
+/// more than once.
 pub fn install_termination_handler() {
     // SAFETY: the handler only stores to an atomic.
     unsafe {
@@ -162,6 +203,7 @@ pub fn install_termination_handler() {
         action.sa_flags = 0;
         libc::sigaction(libc::SIGINT, &action, std::ptr::null_mut());
         libc::sigaction(libc::SIGTERM, &action, std::ptr::null_mut());
+        libc::sigaction(LEARNER_DEATH_SIGNAL, &action, std::ptr::null_mut());
     }
 }
 

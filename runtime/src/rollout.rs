@@ -155,8 +155,11 @@ pub fn run_episodes(
     controller: &mut dyn Controller,
     mut on_progress: impl FnMut(&RunProgress),
 ) -> Result<RunSummary, RuntimeError> {
-    if config.workers == 0 || config.envs_per_worker == 0 {
-        return Err(RuntimeError::Arguments("the runtime needs at least one worker of at least one env".into()));
+    if config.workers == 0 || config.envs_per_worker == 0 || config.envs_per_worker > crate::MAX_WORKER_ENVS {
+        return Err(RuntimeError::Arguments(format!(
+            "the runtime needs at least one worker of 1 to {} envs",
+            crate::MAX_WORKER_ENVS
+        )));
     }
     install_termination_handler();
     let shape = Shape { envs: config.envs_per_worker, obs_dim: config.obs_dim, act_dim: config.act_dim };

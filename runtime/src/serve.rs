@@ -3,15 +3,18 @@
 //! the action listener), let the caller step its batch straight into a loaned shared-memory
 //! sample, send, notify; until SIGTERM, or the learner's death.
 //!
-//! A worker exits when its learner dies: the spawn set SIGTERM as its parent-death signal, and
-//! between waits it also checks that its parent is still the learner. On its way out it runs
-//! iceoryx2's dead-node cleanup, which removes what a killed learner left in shared memory.
+//! A worker exits when its learner dies: the spawn set SIGUSR2 as its parent-death signal
+//! ([`crate::process::LEARNER_DEATH_SIGNAL`]), and between waits it also checks that its
+//! parent is still the learner. On its way out it runs iceoryx2's dead-node cleanup, which
+//! removes what a killed learner left in shared memory, once the learner is gone whole.
 
 use std::time::Duration;
 
 use ipc_schemas::{message, Actions, ObservationsMut};
 
-use crate::process::{install_termination_handler, parent_pid, termination_requested};
+use crate::process::{
+    install_termination_handler, learner_died, parent_pid, termination_requested, wait_for_exit, LEARNER_DEATH_SIGNAL,
+};
 use crate::transport::{node, Port, RunId, Shape};
 use crate::RuntimeError;
 
@@ -27,6 +30,9 @@ pub struct WorkerArgs {
     /// Microseconds the worker polls for the next action message before blocking.
     pub spin_us: u64,
 }
+
+/// The most envs one worker process steps (a cap on what its command line may ask for).
+pub const MAX_WORKER_ENVS: usize = 65_536;
 
 impl WorkerArgs {
     pub fn to_args(&self) -> Vec<String> {
@@ -79,8 +85,8 @@ impl WorkerArgs {
             learner_pid: need(learner, "--learner-pid")?,
             spin_us: need(spin, "--spin-us")?,
         };
-        if args.envs == 0 {
-            return Err(RuntimeError::Arguments("--envs must be at least 1".into()));
+        if args.envs == 0 || args.envs > MAX_WORKER_ENVS {
+            return Err(RuntimeError::Arguments(format!("--envs must be 1 to {MAX_WORKER_ENVS}, not {}", args.envs)));
         }
         Ok((args, rest))
     }
@@ -94,6 +100,10 @@ pub enum ServeEnd {
     /// The learner process is gone.
     LearnerGone,
 }
+
+/// How long an exiting worker waits for its dying learner to be gone, and then for another
+/// worker's cleanup of it.
+const LEARNER_EXIT_WAIT: Duration = Duration::from_secs(2);
 
 /// How often a blocked worker looks up from its wait to check for a signal or a dead learner.
 const CHECK_EVERY: Duration = Duration::from_millis(100);
@@ -110,7 +120,7 @@ pub fn serve(
     install_termination_handler();
     if args.learner_pid != 0 {
         // SAFETY: plain syscall; repeats the spawn's setting for a worker started by hand.
-        unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) };
+        unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, LEARNER_DEATH_SIGNAL) };
     }
     let learner_alive = || args.learner_pid == 0 || parent_pid() == args.learner_pid;
     if !learner_alive() {
@@ -145,7 +155,14 @@ pub fn serve(
             seq += 1;
         }
     };
-    // Removes what dead nodes of the run (a killed learner) left behind.
-    node.try_cleanup_dead_nodes();
+    // Removes what dead nodes of the run (a killed learner) left behind. A dying learner is
+    // waited for first: until its last thread is gone its node reads alive and would be
+    // skipped; then the other workers' cleanup of it, if one started first, is waited for.
+    if args.learner_pid != 0 && (learner_died() || end == ServeEnd::LearnerGone) {
+        wait_for_exit(args.learner_pid, LEARNER_EXIT_WAIT);
+        node.blocking_cleanup_dead_nodes(LEARNER_EXIT_WAIT);
+    } else {
+        node.try_cleanup_dead_nodes();
+    }
     Ok(end)
 }

@@ -92,3 +92,39 @@ fn run_ids_differ() {
     assert_ne!(a, RunId::new());
     assert!(RunId::parse("a/b").is_err());
 }
+
+/// A second process of the same run (a stale worker that survived, or a stray one) cannot
+/// attach to a worker's channel: each direction takes one publisher and one subscriber, and
+/// the live learner and worker hold them.
+#[test]
+fn a_second_worker_cannot_join_a_live_channel() {
+    let run = RunId::new();
+    let (node_a, port) = learner(&run);
+    let worker = start_worker(&run);
+    assert_eq!(port.wait(WAIT).unwrap().expect("hello").header().kind, message::HELLO);
+    let intruder = Port::worker(&node_a, &run, 0, 1, SHAPE, Duration::ZERO);
+    let err = intruder.err().expect("a second worker port is refused").to_string();
+    assert!(err.contains("publisher") || err.contains("subscriber") || err.contains("Exceeds"), "{err}");
+    // The live pair still works, and a bad message ends the worker.
+    send(&port, 1, |_, _| {});
+    port.wait(WAIT).unwrap().expect("reply");
+    send(&port, 2, |h, _| h.obs_dim = 29);
+    assert!(worker.join().unwrap().is_err());
+}
+
+/// A worker of an earlier generation reaches nothing of the new one: every generation has
+/// its own services, and the old ones are gone once its learner port is.
+#[test]
+fn a_stale_generation_finds_no_channel() {
+    let run = RunId::new();
+    let node = node(&run, "learner").unwrap();
+    let old = Port::learner(&node, &run, 0, 1, SHAPE, Duration::ZERO).unwrap();
+    drop(old);
+    let _new = Port::learner(&node, &run, 0, 2, SHAPE, Duration::ZERO).unwrap();
+    let t0 = std::time::Instant::now();
+    let err = Port::worker(&node, &run, 0, 1, SHAPE, Duration::ZERO).err().expect("generation 1 is gone").to_string();
+    assert!(err.contains("service"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(10));
+    // The new generation's channel is there.
+    Port::worker(&node, &run, 0, 2, SHAPE, Duration::ZERO).expect("generation 2 opens");
+}

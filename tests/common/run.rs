@@ -18,8 +18,11 @@ pub fn temp_dir(name: &str) -> PathBuf {
     d
 }
 
+/// The `qphil` binary in `domain`: this build's, or `QPHIL_BIN` (a copy, for a long local
+/// run that must not see a rebuild).
 pub fn qphil(domain: &str, args: &[&str]) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_qphil"));
+    let bin = std::env::var_os("QPHIL_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_qphil").into());
+    let mut c = Command::new(bin);
     c.args(args).env("QPHIL_IPC_DOMAIN", domain);
     c
 }
@@ -86,15 +89,22 @@ pub fn domain_files(domain: &str) -> Vec<PathBuf> {
     out
 }
 
+/// The domain's persistent node counter in /dev/shm (`.global_mgmt`).
+pub fn counter_files(domain: &str) -> Vec<PathBuf> {
+    let Ok(rd) = std::fs::read_dir("/dev/shm") else { return Vec::new() };
+    rd.flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy();
+            name.starts_with(&format!("iox2_{domain}_")) && name.ends_with(".global_mgmt")
+        })
+        .collect()
+}
+
 /// Removes the domain's node counter once its test is over.
 pub fn forget_domain(domain: &str) {
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if name.starts_with(&format!("iox2_{domain}_")) && name.ends_with(".global_mgmt") {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
+    for p in counter_files(domain) {
+        let _ = std::fs::remove_file(p);
     }
 }
 

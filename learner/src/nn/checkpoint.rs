@@ -58,10 +58,12 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Vec<Tensor>, Value), CheckpointError>
     if bytes.len() < 8 {
         return Err(corrupt(format!("{} bytes, shorter than the 8-byte header length", bytes.len())));
     }
-    let hlen = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header = bytes
-        .get(8..8 + hlen)
+    let hlen = u64::from_le_bytes(bytes[..8].try_into().unwrap());
+    let header = usize::try_from(hlen)
+        .ok()
+        .and_then(|h| bytes[8..].get(..h))
         .ok_or_else(|| corrupt(format!("the header claims {hlen} bytes, the file has {}", bytes.len())))?;
+    let hlen = header.len();
     let header: Value = serde_json::from_slice(header).map_err(|e| corrupt(format!("header is not JSON: {e}")))?;
     let obj = header.as_object().ok_or_else(|| corrupt("header is not a JSON object".into()))?;
     let data = &bytes[8 + hlen..];
@@ -88,9 +90,10 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Vec<Tensor>, Value), CheckpointError>
             (Some(b), Some(e)) if b <= e => (b as usize, e as usize),
             _ => return Err(terr("bad data_offsets".into())),
         };
-        let n: usize = shape.iter().product();
-        if e - b != 4 * n {
-            return Err(terr(format!("{} bytes for shape {shape:?} of F32 ({} needed)", e - b, 4 * n)));
+        let bytes_needed = shape.iter().try_fold(4usize, |n, &d| n.checked_mul(d));
+        if bytes_needed != Some(e - b) {
+            let needed = bytes_needed.map_or("more than memory can hold".to_string(), |k| k.to_string());
+            return Err(terr(format!("{} bytes for shape {shape:?} of F32 ({needed} needed)", e - b)));
         }
         let raw = data.get(b..e).ok_or_else(|| {
             corrupt(format!("tensor `{name}` runs past the end of the file (bytes {b}..{e} of {})", data.len()))
@@ -125,4 +128,24 @@ pub fn expect_tensors(
         return Err(CheckpointError::Tensor { name: extra.clone(), message: "not a tensor of this model".into() });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // Found by fuzzing (fuzz/regressions/checkpoint): a header length past the file, and a
+    // shape whose size overflows, are refused by name instead of wrapping around.
+    #[test]
+    fn lengths_past_memory_are_refused() {
+        let mut b = u64::MAX.to_le_bytes().to_vec();
+        b.extend_from_slice(b"{}");
+        let e = from_bytes(&b).unwrap_err().to_string();
+        assert!(e.contains("the header claims 18446744073709551615 bytes"), "{e}");
+        let h = r#"{"w":{"dtype":"F32","shape":[4611686018427387904,4],"data_offsets":[0,0]}}"#;
+        let mut b = (h.len() as u64).to_le_bytes().to_vec();
+        b.extend_from_slice(h.as_bytes());
+        let e = from_bytes(&b).unwrap_err().to_string();
+        assert!(e.contains("tensor `w`") && e.contains("more than memory can hold"), "{e}");
+    }
 }
