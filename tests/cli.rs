@@ -315,6 +315,20 @@ fn small_tmpfs(dir: &std::path::Path) -> Option<()> {
     }
 }
 
+/// Fills the tmpfs at `dir` with a file `filler`.
+fn fill(dir: &std::path::Path) {
+    let filler = vec![7u8; 4096];
+    let mut f = std::fs::File::create(dir.join("filler")).unwrap();
+    while std::io::Write::write_all(&mut f, &filler).is_ok() {}
+}
+
+/// Removes [`fill`]'s file and remounts the tmpfs at `dir` read-only.
+fn remount_read_only(dir: &std::path::Path) {
+    std::fs::remove_file(dir.join("filler")).unwrap();
+    let ro = Command::new("mount").args(["-o", "remount,ro", dir.to_str().unwrap()]).status().unwrap();
+    assert!(ro.success());
+}
+
 #[test]
 fn a_full_or_read_only_disk_is_named_and_the_previous_files_stay_whole() {
     let dir = temp_dir("full-disk").join("mnt");
@@ -326,10 +340,7 @@ fn a_full_or_read_only_disk_is_named_and_the_previous_files_stay_whole() {
     let before = std::fs::read(&results).unwrap();
     let out = results.to_str().unwrap();
     // Fill the disk, then ask for a file far larger than what is left.
-    let filler = vec![7u8; 4096];
-    let mut f = std::fs::File::create(dir.join("filler")).unwrap();
-    while std::io::Write::write_all(&mut f, &filler).is_ok() {}
-    drop(f);
+    fill(&dir);
     let args = ["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--pairs", "2000", "--out", out];
     let (ok, _, err) = qphil(&args);
     assert!(!ok && err.contains("No space left on device") && err.contains("results.json"), "{err}");
@@ -338,9 +349,7 @@ fn a_full_or_read_only_disk_is_named_and_the_previous_files_stay_whole() {
         std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
     assert_eq!(names.len(), 2, "a temporary file was left: {names:?}");
     // Read-only: the same.
-    std::fs::remove_file(dir.join("filler")).unwrap();
-    let ro = Command::new("mount").args(["-o", "remount,ro", dir.to_str().unwrap()]).status().unwrap();
-    assert!(ro.success());
+    remount_read_only(&dir);
     let (ok, _, err) = qphil(&args);
     assert!(!ok && err.contains("Read-only file system"), "{err}");
     assert!(std::fs::read(&results).unwrap() == before);
@@ -375,10 +384,7 @@ fn a_full_disk_during_training_keeps_the_previous_checkpoint() {
     };
     let before = files(&run);
     assert!(before.contains_key("actor.safetensors"), "{:?}", before.keys());
-    let filler = vec![7u8; 4096];
-    let mut f = std::fs::File::create(dir.join("filler")).unwrap();
-    while std::io::Write::write_all(&mut f, &filler).is_ok() {}
-    drop(f);
+    fill(&dir);
     let again = [&train[..], &["--out", run.to_str().unwrap(), "--stage", "actor", "--seed", "1"]].concat();
     let (ok, _, err) = qphil(&again);
     assert!(!ok && err.contains("No space left on device"), "{err}");
@@ -389,8 +395,7 @@ fn a_full_disk_during_training_keeps_the_previous_checkpoint() {
         assert!(&after[name] == bytes, "{name} changed");
     }
     // A read-only folder: the same.
-    std::fs::remove_file(dir.join("filler")).unwrap();
-    assert!(Command::new("mount").args(["-o", "remount,ro", dir.to_str().unwrap()]).status().unwrap().success());
+    remount_read_only(&dir);
     let (ok, _, err) = qphil(&again);
     assert!(!ok && err.contains("Read-only file system") && err.contains(run.to_str().unwrap()), "{err}");
     assert!(files(&run) == before, "a file changed");

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use ipc_schemas::{message, ActionsMut, EnvCommand, EnvStatus, Observations};
 
 use crate::process::{poll_readable, watch, WorkerCommand, WorkerProcess};
-use crate::rollout::{spawn_worker, STARTUP_TIMEOUT};
+use crate::rollout::{check_workers, spawn_worker, STARTUP_TIMEOUT};
 use crate::transport::{node, Ipc, Port, RunId, Shape};
 use crate::RuntimeError;
 
@@ -50,12 +50,7 @@ impl Lockstep {
     /// Spawns the workers with `command` and waits for each one's hello; every env starts
     /// idle.
     pub fn start(config: &LockstepConfig, command: &WorkerCommand) -> Result<Lockstep, RuntimeError> {
-        if config.workers == 0 || config.envs_per_worker == 0 || config.envs_per_worker > crate::MAX_WORKER_ENVS {
-            return Err(RuntimeError::Arguments(format!(
-                "a lockstep batch needs at least one worker of 1 to {} envs",
-                crate::MAX_WORKER_ENVS
-            )));
-        }
+        check_workers("a lockstep batch", config.workers, config.envs_per_worker)?;
         let shape = Shape { envs: config.envs_per_worker, obs_dim: config.obs_dim, act_dim: config.act_dim };
         let run = RunId::new();
         let node = node(&run, "learner")?;

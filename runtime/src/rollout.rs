@@ -155,12 +155,7 @@ pub fn run_episodes(
     controller: &mut dyn Controller,
     mut on_progress: impl FnMut(&RunProgress),
 ) -> Result<RunSummary, RuntimeError> {
-    if config.workers == 0 || config.envs_per_worker == 0 || config.envs_per_worker > crate::MAX_WORKER_ENVS {
-        return Err(RuntimeError::Arguments(format!(
-            "the runtime needs at least one worker of 1 to {} envs",
-            crate::MAX_WORKER_ENVS
-        )));
-    }
+    check_workers("the runtime", config.workers, config.envs_per_worker)?;
     install_termination_handler();
     let shape = Shape { envs: config.envs_per_worker, obs_dim: config.obs_dim, act_dim: config.act_dim };
     let run = RunId::new();
@@ -295,6 +290,19 @@ fn start_worker(
         slots: Slots::new(index as usize * shape.envs, shape.envs),
         failures_in_a_row: 0,
     })
+}
+
+/// Refuses a worker set the runtime cannot run: no worker, or a worker of no env or of more
+/// than [`crate::MAX_WORKER_ENVS`] (its command line would be refused). `what` names the
+/// caller in the error. Both learner loops check their settings through it.
+pub(crate) fn check_workers(what: &str, workers: usize, envs_per_worker: usize) -> Result<(), RuntimeError> {
+    if workers == 0 || envs_per_worker == 0 || envs_per_worker > crate::MAX_WORKER_ENVS {
+        return Err(RuntimeError::Arguments(format!(
+            "{what} needs at least one worker of 1 to {} envs",
+            crate::MAX_WORKER_ENVS
+        )));
+    }
+    Ok(())
 }
 
 /// Creates the services of worker `index`'s `generation` with the learner's port, then
