@@ -39,10 +39,14 @@ impl Controller for AgentController {
     }
 }
 
-/// `qphil eval --checkpoint DIR`: the agent trained in `dir` over the request's tasks.
-pub fn evaluate_checkpoint(request: EvalRequest, dir: &Path, overrides: AgentOverrides) -> anyhow::Result<Report> {
-    let agent = learner::agents::load(dir, &overrides).map_err(anyhow::Error::msg)?;
-    let spec = &request.spec;
+/// The agent trained in `dir` with `overrides` applied, checked to fit `spec`'s states and
+/// actions.
+pub fn load_for(
+    dir: &Path,
+    overrides: &AgentOverrides,
+    spec: &EnvSpec,
+) -> anyhow::Result<Arc<dyn learner::agents::TrainedAgent>> {
+    let agent = learner::agents::load(dir, overrides).map_err(anyhow::Error::msg)?;
     if agent.obs_dim() != spec.obs_dim() || agent.act_dim() != spec.act_dim() {
         anyhow::bail!(
             "{} was trained on {}-d states and {}-d actions; {} has {} and {}",
@@ -54,15 +58,40 @@ pub fn evaluate_checkpoint(request: EvalRequest, dir: &Path, overrides: AgentOve
             spec.act_dim()
         );
     }
-    let plans: Plans = Arc::default();
-    let seed = request.seed;
-    let make =
-        |_: &EnvSpec, slots: usize| AgentController { policy: agent.clone().policy(slots, seed), plans: plans.clone() };
-    let finish = |results: &mut [EpisodeResult]| {
-        let plans = plans.lock().unwrap();
+    Ok(agent)
+}
+
+/// One evaluation's use of a trained agent: controllers of any number of slots (all
+/// seeded with the evaluation's seed) and the plans they recorded, added to the results.
+pub struct AgentRun {
+    agent: Arc<dyn learner::agents::TrainedAgent>,
+    seed: u64,
+    plans: Plans,
+}
+
+impl AgentRun {
+    pub fn new(agent: Arc<dyn learner::agents::TrainedAgent>, seed: u64) -> AgentRun {
+        AgentRun { agent, seed, plans: Arc::default() }
+    }
+
+    /// A controller of `slots` env slots.
+    pub fn controller(&self, slots: usize) -> AgentController {
+        AgentController { policy: self.agent.clone().policy(slots, self.seed), plans: self.plans.clone() }
+    }
+
+    /// Adds each finished episode's plan to its result.
+    pub fn finish(&self, results: &mut [EpisodeResult]) {
+        let plans = self.plans.lock().unwrap();
         for r in results.iter_mut() {
             r.plan = plans.get(&r.task_id).cloned();
         }
-    };
-    crate::eval::evaluate_tasks(request, &agent.describe(), make, finish)
+    }
+}
+
+/// `qphil eval --checkpoint DIR`: the agent trained in `dir` over the request's tasks.
+pub fn evaluate_checkpoint(request: EvalRequest, dir: &Path, overrides: AgentOverrides) -> anyhow::Result<Report> {
+    let agent = load_for(dir, &overrides, &request.spec)?;
+    let name = agent.describe();
+    let run = AgentRun::new(agent, request.seed);
+    crate::eval::evaluate_tasks(request, &name, |_: &EnvSpec, slots| run.controller(slots), |r| run.finish(r))
 }

@@ -235,11 +235,6 @@ impl EvalRequest {
     pub fn new(spec: Arc<EnvSpec>, set: TaskSet, seed: u64, execution: Execution) -> EvalRequest {
         EvalRequest { spec, set, seed, execution, resume: None, show_progress: false, partial: None }
     }
-
-    /// The task set as `results.json` names it.
-    pub fn tasks_name(&self) -> String {
-        set_name(self.set)
-    }
 }
 
 /// How `results.json` names a task set.
@@ -257,6 +252,80 @@ pub fn evaluate_expert(request: EvalRequest) -> anyhow::Result<Report> {
     evaluate_tasks(request, "expert", ExpertPolicy::new, |_| {})
 }
 
+/// The bookkeeping of one evaluation whatever runs its episodes: its tasks (drawn from the
+/// set and seed, less those an earlier report of the same run holds) and how a report is
+/// made of the episodes finished so far.
+pub struct RunRecord {
+    spec: Arc<EnvSpec>,
+    policy: String,
+    tasks_name: String,
+    seed: u64,
+    /// Where the episodes ran, as the report says.
+    pub execution: String,
+    /// The earlier report's episodes and wall time (`--resume`).
+    earlier: Vec<EpisodeResult>,
+    earlier_wall: f64,
+    started: std::time::Instant,
+    /// The tasks still to run, in task order.
+    pub tasks: Vec<TaskSpec>,
+    /// Every task of the run, including the earlier report's.
+    pub total: usize,
+}
+
+impl RunRecord {
+    /// Draws the tasks of `set` with `seed`; with `resume`, keeps the earlier report's
+    /// episodes (refused unless it is of the same env, policy, tasks and seed).
+    pub fn start(
+        spec: Arc<EnvSpec>,
+        set: TaskSet,
+        seed: u64,
+        policy: &str,
+        execution: String,
+        resume: Option<Report>,
+    ) -> anyhow::Result<RunRecord> {
+        let tasks_name = set_name(set);
+        let mut tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
+        let total = tasks.len();
+        let (mut earlier, mut earlier_wall) = (Vec::new(), 0.0);
+        if let Some(prev) = resume {
+            prev.check_same_run(&spec, policy, &tasks_name, seed)?;
+            (tasks, earlier) = resumed(prev.episodes, &tasks)?;
+            earlier_wall = prev.wall_seconds;
+        }
+        Ok(RunRecord {
+            spec,
+            policy: policy.into(),
+            tasks_name,
+            seed,
+            execution,
+            earlier,
+            earlier_wall,
+            started: std::time::Instant::now(),
+            tasks,
+            total,
+        })
+    }
+
+    /// The report of the earlier episodes and `new` ones.
+    pub fn report(&self, new: Vec<EpisodeResult>, complete: bool) -> Report {
+        let mut episodes = self.earlier.clone();
+        episodes.extend(new);
+        episodes.sort_by_key(|e| e.task_id);
+        let wall = self.earlier_wall + self.started.elapsed().as_secs_f64();
+        let mut report = Report::new(&self.spec, &self.policy, &self.tasks_name, self.seed, episodes, wall);
+        report.complete = complete;
+        report.execution = self.execution.clone();
+        report
+    }
+}
+
+/// When a running evaluation rewrites its partial report: `done` of `total` tasks finished,
+/// `last` of them in the last write, `since` ago (see [`EvalRequest::partial`]).
+pub fn partial_due(done: usize, last: usize, since: Duration, total: usize) -> bool {
+    let every_tasks = total.div_ceil(100).max(1);
+    done > last && (since >= PARTIAL_EVERY || (done >= last + every_tasks && since >= PARTIAL_MIN_GAP))
+}
+
 /// Draws the request's tasks and runs `make_policy`'s policy over them into a report under
 /// the name `policy`; `finish` adds to the new episodes' results (a plan) before a report
 /// is made of them (the final one, and each partial one). With `resume`, the tasks the
@@ -267,32 +336,13 @@ pub fn evaluate_tasks<P: Controller>(
     make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
     finish: impl Fn(&mut [EpisodeResult]) + Sync,
 ) -> anyhow::Result<Report> {
-    let tasks_name = request.tasks_name();
     let EvalRequest { spec, set, seed, execution, resume, show_progress, partial } = request;
-    let mut tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
-    let total = tasks.len();
-    let mut earlier = Vec::new();
-    let mut wall = 0.0;
-    if let Some(prev) = resume {
-        prev.check_same_run(&spec, policy, &tasks_name, seed)?;
-        (tasks, earlier) = resumed(prev.episodes, &tasks)?;
-        wall = prev.wall_seconds;
-    }
-    let t0 = std::time::Instant::now();
-    let report_of = |new: Vec<EpisodeResult>, complete: bool| {
-        let mut episodes = earlier.clone();
-        episodes.extend(new);
-        episodes.sort_by_key(|e| e.task_id);
-        let mut report = Report::new(&spec, policy, &tasks_name, seed, episodes, wall + t0.elapsed().as_secs_f64());
-        report.complete = complete;
-        report.execution = execution.describe();
-        report
-    };
+    let record = RunRecord::start(spec.clone(), set, seed, policy, execution.describe(), resume)?;
+    let total = record.total;
     // Every finished episode's result, as the controllers are told of it, for the partial
     // reports.
     let finished: Arc<Mutex<Vec<EpisodeResult>>> = Arc::default();
     let written = Mutex::new((std::time::Instant::now(), 0usize));
-    let every_tasks = total.div_ceil(100).max(1);
     // Partial reports are serialised and written on their own thread, off the rollouts'
     // path; one waits at most, a newer one replaces any that could not be queued.
     let (queue, queued) = std::sync::mpsc::sync_channel::<Report>(1);
@@ -318,19 +368,17 @@ pub fn evaluate_tasks<P: Controller>(
             }
             let mut w = written.lock().unwrap();
             let n = finished.lock().unwrap().len();
-            let since = w.0.elapsed();
-            let due = n > w.1 && (since >= PARTIAL_EVERY || (n >= w.1 + every_tasks && since >= PARTIAL_MIN_GAP));
-            if !due {
+            if !partial_due(n, w.1, w.0.elapsed(), total) {
                 return;
             }
             *w = (std::time::Instant::now(), n);
             let mut new = finished.lock().unwrap().clone();
             finish(&mut new);
-            let _ = queue.try_send(report_of(new, false));
+            let _ = queue.try_send(record.report(new, false));
         };
         let make =
             |spec: &EnvSpec, slots: usize| Recorded { inner: make_policy(spec, slots), finished: finished.clone() };
-        let run = evaluate(spec.clone(), &tasks, &execution, make, show_progress, &tick);
+        let run = evaluate(spec.clone(), &record.tasks, &execution, make, show_progress, &tick);
         drop(queue);
         // The last partial write ends before the final report exists.
         if let Some(w) = writer {
@@ -339,7 +387,7 @@ pub fn evaluate_tasks<P: Controller>(
         let run = run?;
         let mut results = run.results;
         finish(&mut results);
-        let mut report = report_of(results, run.complete);
+        let mut report = record.report(results, run.complete);
         report.worker_restarts = run.worker_restarts;
         Ok(report)
     })
@@ -403,10 +451,18 @@ pub struct Report {
     pub execution: String,
     /// Worker processes that died or stopped answering and were replaced.
     pub worker_restarts: usize,
+    /// Hosts of `qphil eval --hosts` that were lost during the run (their unfinished
+    /// chunks ran on the others).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub hosts_lost: usize,
     /// Where a planning agent's episodes succeed and fail (absent for the expert).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub diagnostics: Option<Diagnostics>,
     pub episodes: Vec<EpisodeResult>,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// Plan and landmark diagnostics over the episodes that have a plan.
@@ -493,6 +549,7 @@ impl Report {
             env_steps: episodes.iter().map(|e| e.steps as u64).sum(),
             execution: String::new(),
             worker_restarts: 0,
+            hosts_lost: 0,
             diagnostics: Diagnostics::of(&episodes),
             episodes,
         }

@@ -5,6 +5,8 @@ pub mod bench;
 pub mod eval;
 pub mod finetune;
 pub mod fuzz;
+#[cfg(feature = "hosts")]
+pub mod hosts;
 pub mod plot;
 pub mod progress;
 pub mod render;

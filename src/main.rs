@@ -6,7 +6,7 @@ mod commands;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
-use commands::{bench, collect, demo, eval, finetune, info, plot, render, train};
+use commands::{bench, collect, demo, eval, finetune, host, info, plot, render, train};
 
 #[derive(Parser)]
 #[command(
@@ -47,6 +47,9 @@ enum Command {
     /// Evaluate a policy over tasks and write results.json (success rate with a 95% interval,
     /// one entry per episode).
     Eval(eval::EvalArgs),
+    /// Serve chunks of evaluation tasks to `qphil eval --hosts` over zenoh, running them with
+    /// the local runtime.
+    Host(host::HostArgs),
     /// Fine-tune a trained QPHIL agent online through the simulator workers (replay of
     /// online episodes, mixed offline/online batches, periodic evaluation, checkpoints).
     Finetune(finetune::FinetuneArgs),
@@ -91,6 +94,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Dataset { command } => info::dataset_command(command),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Host(a) => host::run(a),
         Command::Finetune(a) => finetune::run(a),
         Command::Plot { command } => plot::run(command),
         Command::Bench { command } => bench::run(command),

@@ -87,6 +87,22 @@ pub struct EvalArgs {
     /// Finish an interrupted run: keep the episodes already in --out, run the others.
     #[arg(long)]
     resume: bool,
+    /// Run the episodes on these hosts instead: their zenoh endpoints (`tcp/IP:PORT`,
+    /// comma-separated), each served by `qphil host --listen ENDPOINT`. Each host's own
+    /// flags set where its episodes run; the results are those of one host.
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["workers", "jobs"])]
+    hosts: Vec<String>,
+    /// With --hosts: a zenoh config file (JSON5) for the sessions to the hosts (each gets
+    /// its host's endpoint).
+    #[arg(long, requires = "hosts")]
+    zenoh_config: Option<PathBuf>,
+    /// With --hosts: tasks per chunk handed to a host.
+    #[arg(long, default_value_t = 64, requires = "hosts")]
+    chunk: usize,
+    /// With --hosts: seconds a host may take to answer a chunk; a host silent for longer is
+    /// lost and its chunks go to the others.
+    #[arg(long, default_value_t = 600.0, requires = "hosts")]
+    host_timeout: f64,
     /// Output JSON file.
     #[arg(long)]
     out: PathBuf,
@@ -112,6 +128,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
         worker_timeout,
         spin_us,
         resume,
+        hosts,
+        zenoh_config,
+        chunk,
+        host_timeout,
         out,
     } = a;
 
@@ -153,6 +173,16 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
     runtime::process::install_termination_handler();
+    if !hosts.is_empty() {
+        if !(host_timeout > 0.0 && host_timeout.is_finite()) {
+            bail!("--host-timeout must be a positive number of seconds");
+        }
+        let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy };
+        let env = EnvOf { env: &env, maze_file: maze_file.as_deref(), physics: physics.map(physics_of) };
+        let plan = Hosts { endpoints: hosts, zenoh_config, chunk, deadline: Duration::from_secs_f64(host_timeout) };
+        let report = on_hosts(spec, set, seed, env, checkpoint.as_deref(), overrides, plan, previous, &out)?;
+        return finish(report, &out);
+    }
     let what = format!("{}: {}, {}", spec.name, set_name(set), execution.describe());
     let request =
         EvalRequest { spec, set, seed, execution, resume: previous, show_progress: true, partial: Some(out.clone()) };
@@ -168,11 +198,106 @@ pub fn run(a: EvalArgs) -> Result<()> {
         }
         (None, None) => bail!("give --policy expert or --checkpoint DIR"),
     };
-    report.save(&out)?;
+    finish(report, &out)
+}
+
+/// Writes the report; an interrupted run exits with 130.
+fn finish(report: Report, out: &std::path::Path) -> Result<()> {
+    report.save(out)?;
     println!("{}; wrote {}", report.summary(), out.display());
     if !report.complete {
         eprintln!("interrupted: {} episodes written; `--resume` runs the rest", report.episodes.len());
         std::process::exit(130);
     }
     Ok(())
+}
+
+/// The env flags, as `--hosts` sends them.
+struct EnvOf<'a> {
+    env: &'a str,
+    maze_file: Option<&'a std::path::Path>,
+    physics: Option<sim_workers::ant::Physics>,
+}
+
+/// The `--hosts` flags.
+struct Hosts {
+    endpoints: Vec<String>,
+    zenoh_config: Option<PathBuf>,
+    chunk: usize,
+    deadline: Duration,
+}
+
+/// `qphil eval --hosts`: the run spread over hosts (the expert without a checkpoint).
+#[cfg(feature = "hosts")]
+#[allow(clippy::too_many_arguments)]
+fn on_hosts(
+    spec: Arc<sim_workers::EnvSpec>,
+    set: TaskSet,
+    seed: u64,
+    env: EnvOf,
+    checkpoint: Option<&std::path::Path>,
+    overrides: AgentOverrides,
+    plan: Hosts,
+    resume: Option<Report>,
+    out: &std::path::Path,
+) -> Result<Report> {
+    use qphil::hosts::{bundle::Bundle, coordinator, env_fingerprint, EnvWire, Job, PolicyWire};
+    let (policy, policy_wire, bundle) = match checkpoint {
+        Some(dir) => {
+            let agent = qphil::agents::load_for(dir, &overrides, &spec)?;
+            let bundle = Bundle::read(dir)?;
+            let wire = PolicyWire::Checkpoint {
+                hash: bundle.hash(),
+                replan: overrides.replan,
+                constrain_plans: overrides.constrain_plans,
+                keep_goal_policy: overrides.keep_goal_policy,
+            };
+            (agent.describe(), wire, Some(bundle))
+        }
+        None => ("expert".to_string(), PolicyWire::Expert, None),
+    };
+    let job = Job {
+        protocol: qphil::hosts::PROTOCOL,
+        version: qphil::hosts::VERSION.into(),
+        run: coordinator::new_run_id(),
+        env: EnvWire::new(env.env, env.maze_file, env.physics)?,
+        env_fingerprint: env_fingerprint(&spec),
+        policy: policy_wire,
+        seed,
+    };
+    eprintln!("{}: {}, {} hosts, chunks of {}, {policy}", spec.name, set_name(set), plan.endpoints.len(), plan.chunk);
+    coordinator::evaluate(coordinator::HostsRequest {
+        spec,
+        set,
+        seed,
+        policy,
+        job,
+        bundle,
+        plan: coordinator::HostsPlan {
+            endpoints: plan.endpoints,
+            zenoh_file: plan.zenoh_config,
+            chunk: plan.chunk,
+            deadline: plan.deadline,
+        },
+        resume,
+        show_progress: true,
+        partial: Some(out.to_path_buf()),
+    })
+}
+
+#[cfg(not(feature = "hosts"))]
+#[allow(clippy::too_many_arguments)]
+fn on_hosts(
+    _: Arc<sim_workers::EnvSpec>,
+    _: TaskSet,
+    _: u64,
+    env: EnvOf,
+    _: Option<&std::path::Path>,
+    _: AgentOverrides,
+    plan: Hosts,
+    _: Option<Report>,
+    _: &std::path::Path,
+) -> Result<Report> {
+    let _ = (env.env, env.maze_file, env.physics, plan.endpoints, plan.zenoh_config, plan.chunk, plan.deadline);
+    bail!("this qphil was built without the `hosts` feature: rebuild with `--features hosts` for --hosts")
 }

@@ -6,6 +6,7 @@ pub mod collect;
 pub mod demo;
 pub mod eval;
 pub mod finetune;
+pub mod host;
 pub mod info;
 pub mod plot;
 pub mod render;

@@ -69,6 +69,25 @@ pub fn load(dir: &Path, overrides: &AgentOverrides) -> Result<Arc<dyn TrainedAge
     (k.load)(dir, overrides)
 }
 
+/// The files of run folder `dir` that its agent is loaded from (what `qphil eval --hosts`
+/// sends to each host): its kind record and settings where present, and the checkpoint of
+/// each of its kind's stages. A folder without any stage checkpoint is an error.
+pub fn checkpoint_files(dir: &Path) -> Result<Vec<String>, String> {
+    let name = crate::run_dir::kind_of(dir)?;
+    let k = kind(&name).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let mut files: Vec<String> = [crate::run_dir::KIND_FILE, "config.toml"]
+        .into_iter()
+        .filter(|f| dir.join(f).is_file())
+        .map(str::to_string)
+        .collect();
+    let stages: Vec<String> = k.stages.iter().map(|s| format!("{s}.safetensors")).collect();
+    if !stages.iter().any(|f| dir.join(f).is_file()) {
+        return Err(format!("{} holds no checkpoint of a `{name}` run ({})", dir.display(), stages.join(", ")));
+    }
+    files.extend(stages.into_iter().filter(|f| dir.join(f).is_file()));
+    Ok(files)
+}
+
 /// Run-time settings of `qphil eval --checkpoint` that override a folder's own. They are
 /// QPHIL's; a kind without plans refuses any of them.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
