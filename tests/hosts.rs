@@ -215,3 +215,32 @@ fn a_host_pinned_to_another_checkpoint_or_env_is_refused() {
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && e.contains(&format!("cannot reach the host at {nobody}")), "{e}");
 }
+
+#[test]
+fn ctrl_c_writes_what_is_done_and_resume_runs_the_rest_on_the_hosts() {
+    let dir = temp_dir("hosts-resume");
+    let a = host("hia", &["--workers", "1", "--envs-per-worker", "4"]);
+    let b = host("hib", &["--jobs", "1", "--envs-per-worker", "4"]);
+    let out = dir.join("hosts.json");
+    let e = endpoints(&[&a, &b]);
+    let args =
+        ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", "192", "--hosts", &e, "--chunk", "4"];
+    let args = [&args[..], &["--out", s(&out)]].concat();
+    let coordinator = qphil(&domain("hicoord"), &args).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_until(Duration::from_secs(60), || {
+        std::fs::read_to_string(&out).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()).is_some()
+    });
+    common::signal(coordinator.id(), libc::SIGINT);
+    let done = coordinator.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert_eq!(done.status.code(), Some(130), "{stderr}");
+    let partial = report(&out);
+    let n = partial["episodes"].as_array().unwrap().len();
+    assert_eq!(partial["complete"], false);
+    assert!(n > 0 && n < 192, "{n} episodes written at Ctrl-C");
+    run_ok(&domain("hicoord"), &[&args[..], &["--resume"]].concat());
+    let got = report(&out);
+    assert_eq!(got["complete"], true);
+    let want = one_host(&["--policy", "expert"], "antmaze-umaze", "192", &dir.join("one.json"));
+    assert_eq!(got["episodes"], want["episodes"]);
+}

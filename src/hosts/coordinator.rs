@@ -228,7 +228,24 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
     let (mut worker_restarts, mut lost, mut reasons) = (0usize, 0usize, Vec::<String>::new());
     let mut overheads: Vec<f64> = Vec::new();
     let line = ProgressLine::new();
+    let (mut wins, mut steps) = (0usize, 0u64);
     let mut written = (Instant::now(), 0usize);
+    // Partial reports are serialised and written on their own thread, off the loop that
+    // serves the hosts; a newer one replaces any that could not be queued.
+    let (queue, queued) = mpsc::sync_channel::<Report>(1);
+    let writer = partial.clone().map(|path| {
+        std::thread::spawn(move || {
+            let mut warned = false;
+            for report in queued {
+                if let Err(e) = report.save_compact(&path) {
+                    if !warned {
+                        eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
+                    }
+                    warned = true;
+                }
+            }
+        })
+    });
     let already = record.total - record.tasks.len();
     let mut complete = true;
 
@@ -267,6 +284,10 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
             }
         }
         if links.iter().all(|l| !l.alive) {
+            drop(queue);
+            if let Some(w) = writer {
+                w.join().expect("the partial results writer");
+            }
             if let Some(path) = &partial {
                 record.report(results.clone(), false).save(path)?;
             }
@@ -306,6 +327,8 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
                         overheads.push(round_trip.as_secs_f64() - d.seconds - d.queued);
                         for e in d.episodes {
                             if recorded.insert(e.task_id) {
+                                wins += e.success as usize;
+                                steps += e.steps as u64;
                                 results.push(e);
                             }
                         }
@@ -318,8 +341,6 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
                 }
                 if show_progress {
                     let n = results.len() + already;
-                    let wins = results.iter().filter(|e| e.success).count();
-                    let steps: u64 = results.iter().map(|e| e.steps as u64).sum();
                     let alive = links.iter().filter(|l| l.alive).count();
                     line.update(
                         "tasks",
@@ -333,18 +354,19 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
                         ),
                     );
                 }
-                if let Some(path) = &partial {
-                    if partial_due(results.len(), written.1, written.0.elapsed(), record.tasks.len()) {
-                        written = (Instant::now(), results.len());
-                        if let Err(e) = record.report(results.clone(), false).save_compact(path) {
-                            eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
-                        }
-                    }
+                if writer.is_some() && partial_due(results.len(), written.1, written.0.elapsed(), record.tasks.len()) {
+                    written = (Instant::now(), results.len());
+                    let _ = queue.try_send(record.report(results.clone(), false));
                 }
             }
         }
     }
     drop(watches);
+    // The last partial write ends before the final report exists.
+    drop(queue);
+    if let Some(w) = writer {
+        w.join().expect("the partial results writer");
+    }
     if show_progress && !overheads.is_empty() {
         overheads.sort_by(f64::total_cmp);
         let q = |p: f64| overheads[((overheads.len() - 1) as f64 * p).round() as usize] * 1e3;
