@@ -19,6 +19,7 @@ trap 'rm -rf "$tmp"' EXIT
 
 # Mazes, shared-memory messages and worker command lines, made by qphil's own types.
 cargo test --release --test fuzz -- --ignored --exact write_seed_corpus >/dev/null
+cargo test --release --test fuzz -- --ignored --exact write_host_seed_corpus >/dev/null
 
 "$bin" collect pointmaze-umaze --style diverse --episodes 2 --steps 12 --seed 1 --out $tmp/d.npz >/dev/null
 cp $tmp/d.npz $c/npz/qphil_dataset.npz

@@ -99,11 +99,16 @@ macro_rules! mutation_tests {
 mod random_mutations {
     use super::mutate_for;
     mutation_tests!(maze, npy, npz, checkpoint, config, results, messages, worker_args);
+    #[cfg(feature = "hosts")]
+    mutation_tests!(host_messages);
 }
 
 #[test]
 fn every_target_has_a_mutation_test() {
-    let names = ["maze", "npy", "npz", "checkpoint", "config", "results", "messages", "worker_args"];
+    let mut names = vec!["maze", "npy", "npz", "checkpoint", "config", "results", "messages", "worker_args"];
+    if cfg!(feature = "hosts") {
+        names.push("host_messages");
+    }
     assert_eq!(TARGETS.iter().map(|t| t.name).collect::<Vec<_>>(), names);
 }
 
@@ -195,4 +200,64 @@ fn write_seed_corpus() {
         args.extend(env);
         write("worker_args", name, args.join("\0").as_bytes());
     }
+}
+
+/// Writes the seeds of the `host_messages` target (`cargo test --release --test fuzz --
+/// --ignored write_host_seed_corpus`).
+#[cfg(feature = "hosts")]
+#[test]
+#[ignore]
+fn write_host_seed_corpus() {
+    use qphil::hosts::{bundle::Bundle, Chunk, ChunkDone, EnvWire, Job, PolicyWire, TaskWire};
+    let dir = root().join("corpus").join("host_messages");
+    std::fs::create_dir_all(&dir).unwrap();
+    let write = |name: &str, kind: u8, bytes: &[u8]| {
+        std::fs::write(dir.join(name), [&[kind][..], bytes].concat()).unwrap();
+    };
+    let bundle = Bundle {
+        files: vec![
+            ("agent.json".into(), br#"{"kind": "gcbc"}"#.to_vec()),
+            ("config.toml".into(), b"seed = 0\n".to_vec()),
+        ],
+    };
+    write("bundle.bin", 0, &bundle.encode());
+    let job = |policy| Job {
+        protocol: qphil::hosts::PROTOCOL,
+        version: qphil::hosts::VERSION.into(),
+        run: "1a2b3c".into(),
+        env: EnvWire { env: "antmaze-medium".into(), maze: None, physics: Some("d4rl".into()) },
+        env_fingerprint: "0".repeat(64),
+        policy,
+        seed: 3,
+    };
+    write("job-expert.json", 1, &serde_json::to_vec(&job(PolicyWire::Expert)).unwrap());
+    let agent = PolicyWire::Checkpoint {
+        hash: bundle.hash(),
+        replan: None,
+        constrain_plans: true,
+        keep_goal_policy: Some(false),
+    };
+    let mut custom = job(agent);
+    custom.env = EnvWire { env: "pointmaze-custom".into(), maze: Some("###\n#r#\n#g#\n###\n".into()), physics: None };
+    write("job-agent.json", 1, &serde_json::to_vec(&custom).unwrap());
+    let task = |id: u64| TaskWire { task_id: id, seed: 7 + id, start: [4.0, 4.0], goal: [8.0, 0.5], group: 0 };
+    write(
+        "chunk.json",
+        2,
+        &serde_json::to_vec(&Chunk { run: "1a2b3c".into(), tasks: vec![task(0), task(1)] }).unwrap(),
+    );
+    let episode = |id: u64| qphil::eval::EpisodeResult {
+        task_id: id,
+        group: 0,
+        start: [4.0, 4.0],
+        goal: [8.0, 0.5],
+        success: id == 0,
+        steps: 120,
+        final_distance: 0.42,
+        physics_error: false,
+        final_position: [7.9, 0.7],
+        plan: None,
+    };
+    let done = ChunkDone { episodes: vec![episode(0), episode(1)], worker_restarts: 1, seconds: 0.5, queued: 0.01 };
+    write("done.json", 3, &serde_json::to_vec(&done).unwrap());
 }

@@ -1,7 +1,7 @@
 //! Fuzz targets: every parser of what users and other processes hand qphil (maze text,
 //! `.npy`/`.npz`, safetensors checkpoints, settings TOML, `results.json` for `--resume`, the
-//! shared-memory message views, the worker's command line), each as a function of arbitrary
-//! bytes. The coverage-guided runs (`cargo fuzz`, `fuzz/`) and the stable replay and random
+//! shared-memory message views, the worker's command line, what a `qphil host` and its
+//! coordinator send each other), each as a function of arbitrary bytes. The coverage-guided runs (`cargo fuzz`, `fuzz/`) and the stable replay and random
 //! mutation test (`tests/fuzz.rs`, in CI) call the same functions.
 //!
 //! A target returns whether its input was accepted. It panics only on a bug: a rejection
@@ -33,6 +33,8 @@ pub const TARGETS: &[Target] = &[
     Target { name: "results", run: results },
     Target { name: "messages", run: messages },
     Target { name: "worker_args", run: worker_args },
+    #[cfg(feature = "hosts")]
+    Target { name: "host_messages", run: host_messages },
 ];
 
 /// The target called `name`.
@@ -272,5 +274,57 @@ pub fn worker_args(data: &[u8]) -> bool {
             true
         }
         Err(e) => rejected(e),
+    }
+}
+
+/// What travels between `qphil host` and `qphil eval --hosts`: the first byte picks the
+/// message (a checkpoint bundle, a job, a chunk, a chunk's results), the rest is its bytes.
+/// A bundle that decodes encodes back to the same bytes (the encoding is canonical); a
+/// message that parses survives a write and a re-read.
+#[cfg(feature = "hosts")]
+pub fn host_messages(data: &[u8]) -> bool {
+    use crate::hosts::{bundle::Bundle, parse, Chunk, ChunkDone, Job};
+    fn again<T: serde::Serialize + serde::de::DeserializeOwned>(what: &str, m: &T) -> T {
+        parse(what, &serde_json::to_vec(m).expect("a message serialises")).expect("a message's own bytes parse")
+    }
+    let Some((&kind, rest)) = data.split_first() else { return false };
+    match kind % 4 {
+        0 => match Bundle::decode(rest) {
+            Ok(b) => {
+                assert_eq!(b.encode(), rest, "a bundle's encoding is canonical");
+                true
+            }
+            Err(e) => rejected(format!("{e:#}")),
+        },
+        1 => match parse::<Job>("job", rest) {
+            Ok(j) => {
+                let k = again("job", &j);
+                assert_eq!((k.env, k.policy, k.seed), (j.env.clone(), j.policy, j.seed));
+                // The host builds a built-in env from it (a custom maze would be written).
+                if j.env.maze.is_none() {
+                    let physics = j.env.physics.as_deref().and_then(sim_workers::ant::Physics::parse);
+                    let _ = EnvSpec::parse(&j.env.env, None, physics);
+                }
+                true
+            }
+            Err(e) => rejected(format!("{e:#}")),
+        },
+        2 => match parse::<Chunk>("chunk", rest) {
+            Ok(c) => {
+                let tasks: Vec<ipc_schemas::TaskSpec> = c.tasks.iter().map(Into::into).collect();
+                let back: Vec<crate::hosts::TaskWire> = tasks.iter().map(Into::into).collect();
+                assert_eq!(format!("{back:?}"), format!("{:?}", again("chunk", &c).tasks));
+                true
+            }
+            Err(e) => rejected(format!("{e:#}")),
+        },
+        _ => match parse::<ChunkDone>("chunk results", rest) {
+            Ok(d) => {
+                let e = again("chunk results", &d);
+                assert_eq!(format!("{:?}", e.episodes), format!("{:?}", d.episodes));
+                true
+            }
+            Err(e) => rejected(format!("{e:#}")),
+        },
     }
 }
