@@ -20,7 +20,7 @@ printf "%-8s %12s %12s %8s\n" run "workers 1 s" "1 host s" ratio
 for r in $(seq "$reps"); do
   a=$(wall env QPHIL_IPC_DOMAIN=benchlocal "$bin" eval --policy expert --env "$env_id" --pairs "$pairs" --workers 1 --out "$dir/local.json")
   b=$(wall "$bin" eval --policy expert --env "$env_id" --pairs "$pairs" --hosts "tcp/127.0.0.1:$port" --chunk "$chunk" --out "$dir/hosts.json")
-  grep "per-chunk" "$dir/last.log" | sed 's/^/  /'
+  grep "per chunk" "$dir/last.log" | sed 's/^/  /'
   cmp -s <(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['episodes'])" "$dir/local.json") \
          <(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['episodes'])" "$dir/hosts.json") \
     || { echo "error: the results differ" >&2; exit 1; }

@@ -4,10 +4,10 @@
 # two hosts, one `iox2-tunnel-zenoh` per domain bridges them over zenoh TCP.
 # Installs the tunnel CLI (crates.io, iceoryx2-integrations-zenoh-link-tunnel-cli 0.10.0)
 # under ~/.cache/qphil-iox2-link the first time (about 10 minutes on 2 cores).
-# Usage: benches/link_round_trip.sh [N] [POLL_MS]
+# Usage: benches/link_round_trip.sh [N] [POLL_MS] [REACTIVE: yes, or "" for polling only]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-n="${1:-1000}"; poll="${2:-1}"
+n="${1:-1000}"; poll="${2:-1}"; reactive="${3-yes}"
 root="$HOME/.cache/qphil-iox2-link"
 tunnel=$(ls "$root"/bin/* 2>/dev/null | head -1 || true)
 if [ -z "$tunnel" ]; then
@@ -34,8 +34,8 @@ echo "local shared memory (one domain):"
 "$bench" pong iox2_linkl_ & pids+=($!)
 "$bench" ping iox2_linkl_ "$n"
 for side in a b; do
-  (cd "$dir/$side" && exec "$tunnel" --zenoh-config zenoh.json5 --poll "$poll" --reactive -a 'qphil/link/*' >"$dir/$side.log" 2>&1) & pids+=($!)
+  (cd "$dir/$side" && exec "$tunnel" --zenoh-config zenoh.json5 --poll "$poll" ${reactive:+--reactive} -a 'qphil/link/*' >"$dir/$side.log" 2>&1) & pids+=($!)
 done
 "$bench" pong iox2_linkb_ & pids+=($!)
-echo "through the zenoh link (two domains, tunnels polling every $poll ms, reactive):"
+echo "through the zenoh link (two domains, tunnels polling every $poll ms${reactive:+, reactive}):"
 "$bench" ping iox2_linka_ "$n"

@@ -11,7 +11,7 @@ use learner::agents::AgentOverrides;
 use qphil::eval::{set_name, EvalRequest, Execution, Report};
 use sim_workers::TaskSet;
 
-use super::{default_jobs, env_spec, physics_of, PhysicsArg};
+use super::{env_spec, physics_of, LocalRunArgs, PhysicsArg};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum PolicyArg {
@@ -67,23 +67,8 @@ pub struct EvalArgs {
     episodes: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Threads of the in-process path (`--workers 0`; default: all cores).
-    #[arg(long)]
-    jobs: Option<usize>,
-    /// Simulator worker processes (the iceoryx2 runtime); 0 runs in this process.
-    #[arg(long, default_value_t = 0)]
-    workers: usize,
-    /// Envs per worker process (or per thread in process).
-    #[arg(long, alias = "envs-per-job", default_value_t = 16)]
-    envs_per_worker: usize,
-    /// Seconds a worker may stay silent before it is treated as dead and replaced.
-    #[arg(long, default_value_t = 30.0)]
-    worker_timeout: f64,
-    /// Microseconds the learner and the workers poll shared memory for an answer before
-    /// blocking on an event (0: block at once). Default: 50 when the learner and the
-    /// workers have a core each, else 0 (polling processes would take turns on a core).
-    #[arg(long)]
-    spin_us: Option<u64>,
+    #[command(flatten)]
+    local: LocalRunArgs,
     /// Finish an interrupted run: keep the episodes already in --out, run the others.
     #[arg(long)]
     resume: bool,
@@ -122,11 +107,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         tasks,
         episodes,
         seed,
-        jobs,
-        workers,
-        envs_per_worker,
-        worker_timeout,
-        spin_us,
+        local,
         resume,
         hosts,
         zenoh_config,
@@ -142,26 +123,12 @@ pub fn run(a: EvalArgs) -> Result<()> {
         (None, Some(TasksArg::Ogbench)) => TaskSet::Ogbench { episodes },
         _ => bail!("give --pairs N or --tasks d4rl|ogbench"),
     };
-    if envs_per_worker == 0 {
-        bail!("--envs-per-worker must be at least 1");
-    }
-    if !(worker_timeout > 0.0 && worker_timeout.is_finite()) {
-        bail!("--worker-timeout must be a positive number of seconds");
-    }
-    if workers > 0 && jobs.is_some() {
-        bail!("--jobs is the thread count of the in-process path (--workers 0); with --workers the worker count sets the parallelism");
-    }
-    let execution = if workers == 0 {
-        Execution::InProcess { jobs: jobs.unwrap_or_else(default_jobs), envs: envs_per_worker }
+    local.check()?;
+    let execution = if local.workers == 0 {
+        Execution::InProcess { jobs: local.jobs(), envs: local.envs_per_worker }
     } else {
         let env_args = qphil::sim_worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
-        Execution::workers(
-            workers,
-            envs_per_worker,
-            env_args,
-            Duration::from_secs_f64(worker_timeout),
-            spin_us.map(Duration::from_micros).unwrap_or_else(|| runtime::rollout::default_spin(workers)),
-        )?
+        Execution::workers(local.workers, local.envs_per_worker, env_args, local.worker_timeout(), local.spin())?
     };
     let previous = if resume {
         if !out.exists() {
@@ -228,7 +195,6 @@ struct Hosts {
 }
 
 /// `qphil eval --hosts`: the run spread over hosts (the expert without a checkpoint).
-#[cfg(feature = "hosts")]
 #[allow(clippy::too_many_arguments)]
 fn on_hosts(
     spec: Arc<sim_workers::EnvSpec>,
@@ -241,63 +207,61 @@ fn on_hosts(
     resume: Option<Report>,
     out: &std::path::Path,
 ) -> Result<Report> {
-    use qphil::hosts::{bundle::Bundle, coordinator, env_fingerprint, EnvWire, Job, PolicyWire};
-    let (policy, policy_wire, bundle) = match checkpoint {
-        Some(dir) => {
-            let agent = qphil::agents::load_for(dir, &overrides, &spec)?;
-            let bundle = Bundle::read(dir)?;
-            let wire = PolicyWire::Checkpoint {
-                hash: bundle.hash(),
-                replan: overrides.replan,
-                constrain_plans: overrides.constrain_plans,
-                keep_goal_policy: overrides.keep_goal_policy,
-            };
-            (agent.describe(), wire, Some(bundle))
-        }
-        None => ("expert".to_string(), PolicyWire::Expert, None),
-    };
-    let job = Job {
-        protocol: qphil::hosts::PROTOCOL,
-        version: qphil::hosts::VERSION.into(),
-        run: coordinator::new_run_id(),
-        env: EnvWire::new(env.env, env.maze_file, env.physics)?,
-        env_fingerprint: env_fingerprint(&spec),
-        policy: policy_wire,
-        seed,
-    };
-    eprintln!("{}: {}, {} hosts, chunks of {}, {policy}", spec.name, set_name(set), plan.endpoints.len(), plan.chunk);
-    coordinator::evaluate(coordinator::HostsRequest {
-        spec,
-        set,
-        seed,
-        policy,
-        job,
-        bundle,
-        plan: coordinator::HostsPlan {
-            endpoints: plan.endpoints,
-            zenoh_file: plan.zenoh_config,
-            chunk: plan.chunk,
-            deadline: plan.deadline,
-        },
-        resume,
-        show_progress: true,
-        partial: Some(out.to_path_buf()),
-    })
-}
-
-#[cfg(not(feature = "hosts"))]
-#[allow(clippy::too_many_arguments)]
-fn on_hosts(
-    _: Arc<sim_workers::EnvSpec>,
-    _: TaskSet,
-    _: u64,
-    env: EnvOf,
-    _: Option<&std::path::Path>,
-    _: AgentOverrides,
-    plan: Hosts,
-    _: Option<Report>,
-    _: &std::path::Path,
-) -> Result<Report> {
-    let _ = (env.env, env.maze_file, env.physics, plan.endpoints, plan.zenoh_config, plan.chunk, plan.deadline);
-    bail!("this qphil was built without the `hosts` feature: rebuild with `--features hosts` for --hosts")
+    #[cfg(not(feature = "hosts"))]
+    {
+        let _ = (spec, set, seed, env.env, env.maze_file, env.physics, checkpoint, overrides, resume, out);
+        let _ = (plan.endpoints, plan.zenoh_config, plan.chunk, plan.deadline);
+        bail!("this qphil was built without the `hosts` feature: rebuild with `--features hosts` for --hosts")
+    }
+    #[cfg(feature = "hosts")]
+    {
+        use qphil::hosts::{bundle::Bundle, coordinator, env_fingerprint, EnvWire, Job, PolicyWire};
+        let (policy, policy_wire, bundle) = match checkpoint {
+            Some(dir) => {
+                let agent = qphil::agents::load_for(dir, &overrides, &spec)?;
+                let bundle = Bundle::read(dir)?;
+                let wire = PolicyWire::Checkpoint {
+                    hash: bundle.hash(),
+                    replan: overrides.replan,
+                    constrain_plans: overrides.constrain_plans,
+                    keep_goal_policy: overrides.keep_goal_policy,
+                };
+                (agent.describe(), wire, Some(bundle))
+            }
+            None => ("expert".to_string(), PolicyWire::Expert, None),
+        };
+        let job = Job {
+            protocol: qphil::hosts::PROTOCOL,
+            version: qphil::hosts::VERSION.into(),
+            run: coordinator::new_run_id(),
+            env: EnvWire::new(env.env, env.maze_file, env.physics)?,
+            env_fingerprint: env_fingerprint(&spec),
+            policy: policy_wire,
+            seed,
+        };
+        eprintln!(
+            "{}: {}, {} hosts, chunks of {}, {policy}",
+            spec.name,
+            set_name(set),
+            plan.endpoints.len(),
+            plan.chunk
+        );
+        coordinator::evaluate(coordinator::HostsRequest {
+            spec,
+            set,
+            seed,
+            policy,
+            job,
+            bundle,
+            plan: coordinator::HostsPlan {
+                endpoints: plan.endpoints,
+                zenoh_file: plan.zenoh_config,
+                chunk: plan.chunk,
+                deadline: plan.deadline,
+            },
+            resume,
+            show_progress: true,
+            partial: Some(out.to_path_buf()),
+        })
+    }
 }

@@ -2,12 +2,11 @@
 //! zenoh, running them with the local runtime.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use clap::Args;
 
-use super::{default_jobs, env_spec, PhysicsArg};
+use super::{env_spec, LocalRunArgs, PhysicsArg};
 
 #[derive(Args)]
 pub struct HostArgs {
@@ -18,21 +17,9 @@ pub struct HostArgs {
     /// A zenoh config file (JSON5); --listen replaces its listen endpoints.
     #[arg(long)]
     zenoh_config: Option<PathBuf>,
-    /// Simulator worker processes per chunk (the iceoryx2 runtime); 0 runs in this process.
-    #[arg(long, default_value_t = 0)]
-    workers: usize,
-    /// Threads of the in-process path (`--workers 0`; default: all cores).
-    #[arg(long)]
-    jobs: Option<usize>,
-    /// Envs per worker process (or per thread in process).
-    #[arg(long, default_value_t = 16)]
-    envs_per_worker: usize,
-    /// Seconds a worker may stay silent before it is treated as dead and replaced.
-    #[arg(long, default_value_t = 30.0)]
-    worker_timeout: f64,
-    /// Microseconds the processes poll shared memory before blocking (as `qphil eval`).
-    #[arg(long)]
-    spin_us: Option<u64>,
+    /// Where this host runs each chunk's episodes, as `qphil eval` does.
+    #[command(flatten)]
+    local: LocalRunArgs,
     /// Where received checkpoints and mazes are kept (default: ~/.cache/qphil/host).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -53,26 +40,18 @@ pub struct HostArgs {
 #[cfg(feature = "hosts")]
 pub fn run(a: HostArgs) -> Result<()> {
     use qphil::hosts::host::{serve, HostOptions, LocalRun};
-    if a.envs_per_worker == 0 {
-        bail!("--envs-per-worker must be at least 1");
-    }
-    if !(a.worker_timeout > 0.0 && a.worker_timeout.is_finite()) {
-        bail!("--worker-timeout must be a positive number of seconds");
-    }
-    if a.workers > 0 && a.jobs.is_some() {
-        bail!("--jobs is the thread count of the in-process path (--workers 0)");
-    }
+    a.local.check()?;
     let env = match &a.env {
         Some(e) => Some(env_spec(e, a.maze_file.as_deref(), a.physics)?),
         None => None,
     };
     let zenoh = qphil::hosts::zenoh_config(a.zenoh_config.as_deref(), "peer", &a.listen, &[])?;
     let local = LocalRun {
-        workers: a.workers,
-        jobs: a.jobs.unwrap_or_else(default_jobs),
-        envs: a.envs_per_worker,
-        worker_timeout: Duration::from_secs_f64(a.worker_timeout),
-        spin: a.spin_us.map(Duration::from_micros).unwrap_or_else(|| runtime::rollout::default_spin(a.workers)),
+        workers: a.local.workers,
+        jobs: a.local.jobs(),
+        envs: a.local.envs_per_worker,
+        worker_timeout: a.local.worker_timeout(),
+        spin: a.local.spin(),
     };
     runtime::process::install_termination_handler();
     serve(HostOptions {
@@ -86,7 +65,7 @@ pub fn run(a: HostArgs) -> Result<()> {
 }
 
 #[cfg(not(feature = "hosts"))]
-pub fn run(_: HostArgs) -> Result<()> {
-    let _ = (default_jobs, env_spec, Duration::ZERO);
-    bail!("this qphil was built without the `hosts` feature: rebuild with `--features hosts` for `qphil host`")
+pub fn run(a: HostArgs) -> Result<()> {
+    let _ = (a.listen, a.zenoh_config, a.local, a.cache, a.checkpoint, a.env, a.maze_file, a.physics, env_spec);
+    anyhow::bail!("this qphil was built without the `hosts` feature: rebuild with `--features hosts` for `qphil host`")
 }

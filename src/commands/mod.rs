@@ -64,6 +64,58 @@ pub fn save_dataset(data: &Dataset, path: &Path) -> Result<usize> {
     Ok(bytes.len())
 }
 
+/// Where episodes run on this machine: the flags `qphil eval` and `qphil host` share.
+#[derive(Args)]
+pub struct LocalRunArgs {
+    /// Threads of the in-process path (`--workers 0`; default: all cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Simulator worker processes (the iceoryx2 runtime); 0 runs in this process.
+    #[arg(long, default_value_t = 0)]
+    pub workers: usize,
+    /// Envs per worker process (or per thread in process).
+    #[arg(long, alias = "envs-per-job", default_value_t = 16)]
+    pub envs_per_worker: usize,
+    /// Seconds a worker may stay silent before it is treated as dead and replaced.
+    #[arg(long, default_value_t = 30.0)]
+    pub worker_timeout: f64,
+    /// Microseconds the learner and the workers poll shared memory for an answer before
+    /// blocking on an event (0: block at once). Default: 50 when the learner and the
+    /// workers have a core each, else 0 (polling processes would take turns on a core).
+    #[arg(long)]
+    pub spin_us: Option<u64>,
+}
+
+impl LocalRunArgs {
+    /// Refuses flags that do not make a run.
+    pub fn check(&self) -> Result<()> {
+        if self.envs_per_worker == 0 {
+            anyhow::bail!("--envs-per-worker must be at least 1");
+        }
+        if !(self.worker_timeout > 0.0 && self.worker_timeout.is_finite()) {
+            anyhow::bail!("--worker-timeout must be a positive number of seconds");
+        }
+        if self.workers > 0 && self.jobs.is_some() {
+            anyhow::bail!("--jobs is the thread count of the in-process path (--workers 0); with --workers the worker count sets the parallelism");
+        }
+        Ok(())
+    }
+
+    pub fn jobs(&self) -> usize {
+        self.jobs.unwrap_or_else(default_jobs)
+    }
+
+    pub fn worker_timeout(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(self.worker_timeout)
+    }
+
+    pub fn spin(&self) -> std::time::Duration {
+        self.spin_us
+            .map(std::time::Duration::from_micros)
+            .unwrap_or_else(|| runtime::rollout::default_spin(self.workers))
+    }
+}
+
 pub fn default_jobs() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }

@@ -226,7 +226,9 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
     let mut results: Vec<EpisodeResult> = Vec::with_capacity(record.tasks.len());
     let mut recorded: HashSet<u64> = HashSet::new();
     let (mut worker_restarts, mut lost, mut reasons) = (0usize, 0usize, Vec::<String>::new());
-    let mut overheads: Vec<f64> = Vec::new();
+    // Per chunk: its transfer time (round trip less the host's queue and run time) and the
+    // host's run time.
+    let (mut overheads, mut host_times): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     let line = ProgressLine::new();
     let (mut wins, mut steps) = (0usize, 0u64);
     let mut written = (Instant::now(), 0usize);
@@ -325,6 +327,7 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
                         chunks_left -= 1;
                         worker_restarts += d.worker_restarts;
                         overheads.push(round_trip.as_secs_f64() - d.seconds - d.queued);
+                        host_times.push(d.seconds);
                         for e in d.episodes {
                             if recorded.insert(e.task_id) {
                                 wins += e.success as usize;
@@ -368,13 +371,16 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
         w.join().expect("the partial results writer");
     }
     if show_progress && !overheads.is_empty() {
-        overheads.sort_by(f64::total_cmp);
-        let q = |p: f64| overheads[((overheads.len() - 1) as f64 * p).round() as usize] * 1e3;
+        let q = |v: &mut Vec<f64>, p: f64| {
+            v.sort_by(f64::total_cmp);
+            v[((v.len() - 1) as f64 * p).round() as usize] * 1e3
+        };
         eprintln!(
-            "\n{} chunks; per-chunk transfer time (round trip less the host's queue and run time): p50 {:.2} ms, p99 {:.2} ms",
+            "\n{} chunks; per chunk: transfer (round trip less the host's queue and run time) p50 {:.2} ms, p99 {:.2} ms; host run time p50 {:.0} ms",
             overheads.len(),
-            q(0.5),
-            q(0.99)
+            q(&mut overheads, 0.5),
+            q(&mut overheads, 0.99),
+            q(&mut host_times, 0.5)
         );
     }
     let mut report = record.report(results, complete);

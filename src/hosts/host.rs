@@ -179,20 +179,21 @@ pub fn serve(opts: HostOptions) -> Result<()> {
                 (q, a)
             }
             Request::Chunk(q) => {
-                let a = parse::<Chunk>("chunk", &payload(&q)).and_then(|chunk| match &active {
+                let queued = parse::<Chunk>("chunk", &payload(&q)).and_then(|chunk| match &active {
                     Some(run) if run.run == chunk.run && !matches!(run.policy, Loaded::Awaiting { .. }) => {
-                        let tasks = chunk.tasks.iter().map(TaskSpec::from).collect();
-                        chunk_tx
-                            .send((run.clone(), q.clone(), tasks, Instant::now()))
-                            .map_err(|_| anyhow!("the host is stopping"))?;
-                        Ok(Vec::<u8>::new())
+                        Ok((run.clone(), chunk.tasks.iter().map(TaskSpec::from).collect()))
                     }
                     Some(run) if run.run == chunk.run => bail!("run {}: the checkpoint has not arrived", chunk.run),
                     _ => bail!("this host has no run {}: send its job first", chunk.run),
                 });
-                match a {
-                    // Queued: the runner answers.
-                    Ok(_) => continue,
+                match queued {
+                    // The runner answers it.
+                    Ok((run, tasks)) => {
+                        if chunk_tx.send((run, q, tasks, Instant::now())).is_err() {
+                            break;
+                        }
+                        continue;
+                    }
                     Err(e) => (q, Err(e)),
                 }
             }
