@@ -79,6 +79,12 @@ impl AgentRun {
         AgentController { policy: self.agent.clone().policy(slots, self.seed), plans: self.plans.clone() }
     }
 
+    /// Moves a finished episode's plan into its result (the plan is kept no longer: for a
+    /// run that goes on, a host's).
+    pub fn take_plan(&self, result: &mut EpisodeResult) {
+        result.plan = self.plans.lock().unwrap().remove(&result.task_id);
+    }
+
     /// Adds each finished episode's plan to its result.
     pub fn finish(&self, results: &mut [EpisodeResult]) {
         let plans = self.plans.lock().unwrap();

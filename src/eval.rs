@@ -158,11 +158,25 @@ pub fn evaluate<P: Controller>(
     execution: &Execution,
     make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
     show_progress: bool,
-    on_tick: &(dyn Fn() + Sync),
+    on_tick: &(dyn Fn(&runtime::RunProgress) + Sync),
+) -> anyhow::Result<EvalRun> {
+    let mut feed = runtime::FixedTasks::new(tasks);
+    evaluate_feed(spec, &mut feed, execution, make_policy, show_progress, on_tick)
+}
+
+/// [`evaluate`] over the tasks of `feed` as they arrive (a host's chunks): the envs, threads
+/// and workers stay up until the feed is closed and its last task has finished.
+pub fn evaluate_feed<P: Controller>(
+    spec: Arc<EnvSpec>,
+    feed: &mut (dyn runtime::TaskFeed + Send),
+    execution: &Execution,
+    make_policy: impl Fn(&EnvSpec, usize) -> P + Sync,
+    show_progress: bool,
+    on_tick: &(dyn Fn(&runtime::RunProgress) + Sync),
 ) -> anyhow::Result<EvalRun> {
     let line = ProgressLine::new();
     let report = |p: &runtime::RunProgress| {
-        on_tick();
+        on_tick(p);
         if show_progress {
             let pct = if p.done > 0 { 100.0 * p.successes as f64 / p.done as f64 } else { 0.0 };
             let restarts = if p.restarts > 0 { format!("  {} worker restarts", p.restarts) } else { String::new() };
@@ -185,7 +199,7 @@ pub fn evaluate<P: Controller>(
                 };
                 (step, make_policy(&spec, *envs))
             };
-            runtime::run_in_process(&config, tasks, make, report)?
+            runtime::run_in_process_feed(&config, feed, make, report)?
         }
         Execution::Workers { workers, envs, command, reply_timeout, spin } => {
             let config = runtime::RolloutConfig {
@@ -198,7 +212,7 @@ pub fn evaluate<P: Controller>(
                 spin: *spin,
             };
             let mut controller = make_policy(&spec, workers * envs);
-            runtime::run_episodes(&config, command, tasks, &mut controller, report)?
+            runtime::run_feed(&config, command, feed, &mut controller, report)?
         }
     };
     let results = summary.outcomes.iter().map(|o| EpisodeResult::new(&o.task, &o.status, &o.final_obs)).collect();
@@ -362,7 +376,7 @@ pub fn evaluate_tasks<P: Controller>(
                 }
             })
         });
-        let tick = || {
+        let tick = |_: &runtime::RunProgress| {
             if writer.is_none() {
                 return;
             }

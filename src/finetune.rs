@@ -255,7 +255,7 @@ fn rollout(
     let make = |_: &EnvSpec, slots| {
         OnlineController::new(published.clone(), slots, seed, sink.lock().unwrap().clone(), dims, noise as f32)
     };
-    crate::eval::evaluate(spec.clone(), tasks, execution, make, false, &|| {})
+    crate::eval::evaluate(spec.clone(), tasks, execution, make, false, &|_| {})
 }
 
 /// Streams of the run's seed.

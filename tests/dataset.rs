@@ -202,7 +202,7 @@ fn the_expert_reaches_the_goal_on_a_fixed_medium_task() {
             .collect();
         let execution = qphil::eval::Execution::InProcess { jobs: 1, envs: 3 };
         let results =
-            qphil::eval::evaluate(spec.clone(), &tasks, &execution, qphil::eval::ExpertPolicy::new, false, &|| {})
+            qphil::eval::evaluate(spec.clone(), &tasks, &execution, qphil::eval::ExpertPolicy::new, false, &|_| {})
                 .unwrap()
                 .results;
         assert_eq!(results.len(), 3);

@@ -258,6 +258,6 @@ fn write_host_seed_corpus() {
         final_position: [7.9, 0.7],
         plan: None,
     };
-    let done = ChunkDone { episodes: vec![episode(0), episode(1)], worker_restarts: 1, seconds: 0.5, queued: 0.01 };
+    let done = ChunkDone { episodes: vec![episode(0), episode(1)], worker_restarts: 1, seconds: 0.5 };
     write("done.json", 3, &serde_json::to_vec(&done).unwrap());
 }

@@ -25,10 +25,12 @@ pub mod serve;
 mod slots;
 pub mod transport;
 
-pub use local::{run_in_process, LocalConfig};
+pub use local::{run_in_process, run_in_process_feed, LocalConfig};
 pub use lockstep::{Lockstep, LockstepConfig};
 pub use process::WorkerCommand;
-pub use rollout::{run_episodes, Controller, Outcome, RolloutConfig, RunProgress, RunSummary};
+pub use rollout::{
+    run_episodes, run_feed, Controller, FixedTasks, Outcome, RolloutConfig, RunProgress, RunSummary, TaskFeed,
+};
 pub use serve::{serve, ServeEnd, WorkerArgs, MAX_WORKER_ENVS};
 pub use transport::{RunId, Shape};
 

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use ipc_schemas::{EnvCommand, EnvStatus, TaskSpec};
 
 use crate::process::termination_requested;
-use crate::rollout::{Controller, Outcome, RunProgress, RunSummary};
+use crate::rollout::{Controller, FixedTasks, Outcome, RunProgress, RunSummary, TaskFeed, FEED_POLL};
 use crate::schedule::Schedule;
 use crate::slots::Slots;
 use crate::RuntimeError;
@@ -27,8 +27,9 @@ pub struct LocalConfig {
     pub act_dim: usize,
 }
 
-struct Shared {
+struct Shared<'f> {
     schedule: Schedule<Outcome>,
+    feed: &'f mut (dyn TaskFeed + Send),
     progress: RunProgress,
     last_report: Instant,
 }
@@ -49,14 +50,30 @@ where
     S: FnMut(&[EnvCommand], &[f32], &mut [f32], &mut [EnvStatus]),
     C: Controller,
 {
+    Schedule::<Outcome>::new(tasks).map_err(RuntimeError::Arguments)?;
+    run_in_process_feed(config, &mut FixedTasks::new(tasks), make, on_progress)
+}
+
+/// [`run_in_process`] over the tasks of `feed`, as they arrive: the threads wait (polling
+/// every [`FEED_POLL`]) while there is nothing to run, until the feed is closed and its
+/// last task has finished.
+pub fn run_in_process_feed<S, C>(
+    config: &LocalConfig,
+    feed: &mut (dyn TaskFeed + Send),
+    make: impl Fn(usize) -> (S, C) + Sync,
+    on_progress: impl Fn(&RunProgress) + Sync,
+) -> Result<RunSummary, RuntimeError>
+where
+    S: FnMut(&[EnvCommand], &[f32], &mut [f32], &mut [EnvStatus]),
+    C: Controller,
+{
     if config.threads == 0 || config.envs_per_thread == 0 {
         return Err(RuntimeError::Arguments(
             "the in-process path needs at least one thread of at least one env".into(),
         ));
     }
-    let schedule = Schedule::<Outcome>::new(tasks).map_err(RuntimeError::Arguments)?;
-    let progress = RunProgress { total: tasks.len(), ..Default::default() };
-    let shared = Mutex::new(Shared { schedule, progress, last_report: Instant::now() });
+    let schedule = Schedule::<Outcome>::new(&[]).map_err(RuntimeError::Arguments)?;
+    let shared = Mutex::new(Shared { schedule, feed, progress: RunProgress::default(), last_report: Instant::now() });
     let ended: Vec<Result<(), RuntimeError>> = std::thread::scope(|scope| {
         let threads: Vec<_> = (0..config.threads)
             .map(|t| {
@@ -67,16 +84,17 @@ where
         threads.into_iter().map(|h| h.join().expect("an in-process rollout thread panicked")).collect()
     });
     ended.into_iter().collect::<Result<Vec<()>, _>>()?;
-    let Shared { schedule, progress, .. } = shared.into_inner().expect("rollout threads ended");
+    let Shared { schedule, feed, progress, .. } = shared.into_inner().expect("rollout threads ended");
     on_progress(&progress);
-    Ok(RunSummary { complete: schedule.is_complete(), outcomes: schedule.into_results(), progress })
+    let complete = schedule.is_complete() && feed.closed();
+    Ok(RunSummary { complete, outcomes: schedule.into_results(), progress })
 }
 
 fn run_thread<S, C>(
     config: &LocalConfig,
     thread: usize,
     make: &(impl Fn(usize) -> (S, C) + Sync),
-    shared: &Mutex<Shared>,
+    shared: &Mutex<Shared<'_>>,
     on_progress: &(impl Fn(&RunProgress) + Sync),
 ) -> Result<(), RuntimeError>
 where
@@ -97,10 +115,15 @@ where
         }
         {
             let mut guard = shared.lock().expect("no rollout thread panicked");
-            let Shared { schedule, progress, last_report } = &mut *guard;
+            let Shared { schedule, feed, progress, last_report } = &mut *guard;
             if stepped {
                 let what = |e: String| RuntimeError::Protocol(format!("thread {thread}: {e}"));
                 slots.record(&statuses, &obs, schedule, &mut controller, progress).map_err(what)?;
+            }
+            let arrived = feed.poll();
+            if !arrived.is_empty() {
+                schedule.extend(&arrived).map_err(RuntimeError::Arguments)?;
+                progress.total = schedule.total();
             }
             let busy = slots.take_tasks(schedule);
             if last_report.elapsed() > Duration::from_millis(100) {
@@ -108,7 +131,14 @@ where
                 *last_report = Instant::now();
             }
             if !busy {
-                return Ok(());
+                if feed.closed() {
+                    return Ok(());
+                }
+                // Nothing to run yet: wait for the feed, with no step in between.
+                drop(guard);
+                stepped = false;
+                std::thread::sleep(FEED_POLL);
+                continue;
             }
         }
         slots.write_commands(
@@ -229,5 +259,42 @@ mod tests {
         assert!(calls.load(std::sync::atomic::Ordering::Relaxed) >= 1, "progress is reported at the end");
         assert!(run_in_process(&LocalConfig { threads: 0, ..config }, &tasks, |_| (step, Counting::default()), |_| {})
             .is_err());
+    }
+
+    /// Tasks in batches, one batch per `every` polls, closed after the last.
+    struct Batches {
+        batches: Vec<Vec<TaskSpec>>,
+        polls: usize,
+        every: usize,
+    }
+
+    impl TaskFeed for Batches {
+        fn poll(&mut self) -> Vec<TaskSpec> {
+            self.polls += 1;
+            if self.polls.is_multiple_of(self.every) && !self.batches.is_empty() {
+                self.batches.remove(0)
+            } else {
+                Vec::new()
+            }
+        }
+        fn closed(&self) -> bool {
+            self.batches.is_empty()
+        }
+    }
+
+    #[test]
+    fn tasks_fed_in_batches_give_the_results_of_the_whole_list() {
+        let tasks: Vec<TaskSpec> = (0..41).map(|k| TaskSpec { task_id: 7 + k, ..Default::default() }).collect();
+        let config = LocalConfig { threads: 2, envs_per_thread: 3, obs_dim: 3, act_dim: 1 };
+        let whole = run_in_process(&config, &tasks, |_| (step, Counting::default()), |_| {}).unwrap();
+        // Batches arrive while the threads are busy and while they wait with nothing to run.
+        let mut feed = Batches { batches: tasks.chunks(6).map(<[TaskSpec]>::to_vec).collect(), polls: 0, every: 9 };
+        let fed = run_in_process_feed(&config, &mut feed, |_| (step, Counting::default()), |_| {}).unwrap();
+        assert!(fed.complete && feed.closed());
+        assert_eq!(fed.outcomes, whole.outcomes);
+        assert_eq!((fed.progress.total, fed.progress.done), (41, 41));
+        let mut twice = Batches { batches: vec![tasks[..3].to_vec(), tasks[2..4].to_vec()], polls: 0, every: 1 };
+        let e = run_in_process_feed(&config, &mut twice, |_| (step, Counting::default()), |_| {}).unwrap_err();
+        assert!(e.to_string().contains("appears twice"), "{e}");
     }
 }

@@ -66,6 +66,37 @@ pub trait Controller {
     }
 }
 
+/// Where a run's tasks come from: a fixed list ([`FixedTasks`]), or tasks that arrive
+/// while the run goes (a host's chunks); the run ends once the feed is closed and every task
+/// it gave has finished.
+pub trait TaskFeed {
+    /// The tasks that arrived since the last call; never blocks.
+    fn poll(&mut self) -> Vec<TaskSpec>;
+    /// True once no task will arrive after those [`TaskFeed::poll`] has returned.
+    fn closed(&self) -> bool;
+}
+
+/// A fixed list of tasks, all given at once.
+pub struct FixedTasks<'a>(Option<&'a [TaskSpec]>);
+
+impl<'a> FixedTasks<'a> {
+    pub fn new(tasks: &'a [TaskSpec]) -> FixedTasks<'a> {
+        FixedTasks(Some(tasks))
+    }
+}
+
+impl TaskFeed for FixedTasks<'_> {
+    fn poll(&mut self) -> Vec<TaskSpec> {
+        self.0.take().map(<[TaskSpec]>::to_vec).unwrap_or_default()
+    }
+    fn closed(&self) -> bool {
+        self.0.is_none()
+    }
+}
+
+/// How often a run with nothing to do looks for new tasks while its feed is open.
+pub const FEED_POLL: Duration = Duration::from_millis(2);
+
 /// Settings of [`run_episodes`].
 #[derive(Clone, Debug)]
 pub struct RolloutConfig {
@@ -153,6 +184,19 @@ pub fn run_episodes(
     command: &WorkerCommand,
     tasks: &[TaskSpec],
     controller: &mut dyn Controller,
+    on_progress: impl FnMut(&RunProgress),
+) -> Result<RunSummary, RuntimeError> {
+    Schedule::<Outcome>::new(tasks).map_err(RuntimeError::Arguments)?;
+    run_feed(config, command, &mut FixedTasks::new(tasks), controller, on_progress)
+}
+
+/// [`run_episodes`] over the tasks of `feed`, as they arrive: the workers stay up (idle
+/// while there is nothing to run) until the feed is closed and its last task has finished.
+pub fn run_feed(
+    config: &RolloutConfig,
+    command: &WorkerCommand,
+    feed: &mut dyn TaskFeed,
+    controller: &mut dyn Controller,
     mut on_progress: impl FnMut(&RunProgress),
 ) -> Result<RunSummary, RuntimeError> {
     check_workers("the runtime", config.workers, config.envs_per_worker)?;
@@ -160,8 +204,8 @@ pub fn run_episodes(
     let shape = Shape { envs: config.envs_per_worker, obs_dim: config.obs_dim, act_dim: config.act_dim };
     let run = RunId::new();
     let node = node(&run, "learner")?;
-    let mut schedule = Schedule::<Outcome>::new(tasks).map_err(RuntimeError::Arguments)?;
-    let mut progress = RunProgress { total: tasks.len(), ..Default::default() };
+    let mut schedule = Schedule::<Outcome>::new(&[]).map_err(RuntimeError::Arguments)?;
+    let mut progress = RunProgress::default();
     let mut workers = Vec::with_capacity(config.workers);
     for w in 0..config.workers as u32 {
         workers.push(start_worker(&node, &run, command, w, 1, shape, config.spin)?);
@@ -172,7 +216,12 @@ pub fn run_episodes(
     // Per worker: an error met while serving it, handled after the poll.
     let mut failed: Vec<Option<RuntimeError>> = (0..workers.len()).map(|_| None).collect();
     let complete = loop {
-        if schedule.is_complete() {
+        let arrived = feed.poll();
+        if !arrived.is_empty() {
+            schedule.extend(&arrived).map_err(RuntimeError::Arguments)?;
+            progress.total = schedule.total();
+        }
+        if schedule.is_complete() && feed.closed() {
             break true;
         }
         if termination_requested() {
@@ -193,6 +242,9 @@ pub fn run_episodes(
         fds.clear();
         let mut wait =
             if served || failed.iter().any(Option::is_some) { Duration::ZERO } else { Duration::from_millis(200) };
+        if !feed.closed() {
+            wait = wait.min(FEED_POLL);
+        }
         for w in &workers {
             fds.push(watch(w.port.wakeup_fd()));
             fds.push(watch(w.process.pidfd()));
@@ -248,7 +300,7 @@ pub fn run_episodes(
                 progress.restarts += 1;
             }
         }
-        // Re-queued tasks wake idle workers.
+        // Re-queued and newly arrived tasks wake idle workers.
         for w in workers.iter_mut() {
             if let Phase::Idle { next_seq } = w.phase {
                 if schedule.has_pending() {

@@ -34,6 +34,25 @@ impl<R> Schedule<R> {
         })
     }
 
+    /// Appends tasks to the queue, for a run whose tasks arrive while it goes (a host's
+    /// chunks); their ids must be new to the run.
+    pub fn extend(&mut self, tasks: &[TaskSpec]) -> Result<(), String> {
+        for t in tasks {
+            let i = self.order.len();
+            if self.order.insert(t.task_id, i).is_some() {
+                return Err(format!("task id {} appears twice in the task list", t.task_id));
+            }
+            self.pending.push_back(*t);
+            self.total += 1;
+        }
+        Ok(())
+    }
+
+    /// Every task of the run so far.
+    pub fn total(&self) -> usize {
+        self.total
+    }
+
     /// The next task to start, now in flight.
     pub fn next_task(&mut self) -> Option<TaskSpec> {
         let t = self.pending.pop_front()?;
@@ -110,5 +129,21 @@ mod tests {
     #[test]
     fn duplicate_ids_are_refused() {
         assert!(Schedule::<()>::new(&[task(1), task(1)]).is_err());
+        let mut s = Schedule::<()>::new(&[task(1)]).unwrap();
+        assert!(s.extend(&[task(2), task(1)]).is_err(), "an id of the run so far");
+    }
+
+    #[test]
+    fn tasks_that_arrive_later_queue_behind_the_others() {
+        let mut s = Schedule::<u64>::new(&[task(5)]).unwrap();
+        let a = s.next_task().unwrap();
+        s.record(a.task_id, 5).unwrap();
+        assert!(s.is_complete());
+        s.extend(&[task(3), task(4)]).unwrap();
+        assert!(!s.is_complete() && s.total() == 3);
+        assert_eq!([s.next_task().unwrap().task_id, s.next_task().unwrap().task_id], [3, 4]);
+        s.record(3, 3).unwrap();
+        s.record(4, 4).unwrap();
+        assert_eq!(s.into_results(), vec![5, 3, 4], "in order of arrival");
     }
 }

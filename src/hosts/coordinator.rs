@@ -1,7 +1,7 @@
 //! `qphil eval --hosts`: the coordinator. It opens one zenoh client session per host (so each
 //! endpoint is one known host), sends each the run's job (and the checkpoint, once, where the
-//! host lacks it), then hands out chunks of tasks, [`IN_FLIGHT`] per host so that a host
-//! never waits for its next chunk. Results are recorded once per task id. A host that is
+//! host lacks it), then hands out chunks of tasks, at least [`IN_FLIGHT`] per host and
+//! twice its env slots' worth, so that a host never waits for its next tasks. Results are recorded once per task id. A host that is
 //! lost (its liveliness token gone, an error, or no answer within the deadline) has its
 //! unfinished chunks handed to the others; the run fails only when no host is left.
 
@@ -21,7 +21,8 @@ use super::{parse, run_key, zenoh_config, Chunk, ChunkDone, Job, Ready, TaskWire
 use crate::eval::{partial_due, EpisodeResult, Report, RunRecord};
 use crate::progress::ProgressLine;
 
-/// Chunks in flight per host: one running, one queued behind it.
+/// Chunks in flight per host, at least: one running, one queued behind it. A host with more
+/// env slots than two chunks fill gets more (twice its slots in tasks).
 pub const IN_FLIGHT: usize = 2;
 
 /// How long a host may take to answer the job or to store the checkpoint.
@@ -65,6 +66,8 @@ struct Link {
     key: String,
     describe: String,
     alive: bool,
+    /// How many chunks it may have in flight.
+    depth: usize,
     in_flight: Vec<usize>,
     _run_token: zenoh::liveliness::LivelinessToken,
 }
@@ -146,6 +149,7 @@ fn connect(endpoint: &str, plan: &HostsPlan, job: &[u8], run: &str, bundle: Opti
         key,
         describe: ready.host,
         alive: true,
+        depth: IN_FLIGHT.max((2 * ready.slots).div_ceil(plan.chunk.max(1))),
         in_flight: Vec::new(),
         _run_token: run_token,
     })
@@ -226,8 +230,8 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
     let mut results: Vec<EpisodeResult> = Vec::with_capacity(record.tasks.len());
     let mut recorded: HashSet<u64> = HashSet::new();
     let (mut worker_restarts, mut lost, mut reasons) = (0usize, 0usize, Vec::<String>::new());
-    // Per chunk: its transfer time (round trip less the host's queue and run time) and the
-    // host's run time.
+    // Per chunk: its transfer time (round trip less its time at the host) and its time at
+    // the host.
     let (mut overheads, mut host_times): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     let line = ProgressLine::new();
     let (mut wins, mut steps) = (0usize, 0u64);
@@ -268,7 +272,7 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
             break;
         }
         for (i, link) in links.iter_mut().enumerate().filter(|(_, l)| l.alive) {
-            while link.in_flight.len() < IN_FLIGHT {
+            while link.in_flight.len() < link.depth {
                 let Some(c) = pending.pop_front() else { break };
                 link.in_flight.push(c);
                 let (session, key, payload, tx) =
@@ -326,7 +330,7 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
                         done[chunk] = true;
                         chunks_left -= 1;
                         worker_restarts += d.worker_restarts;
-                        overheads.push(round_trip.as_secs_f64() - d.seconds - d.queued);
+                        overheads.push(round_trip.as_secs_f64() - d.seconds);
                         host_times.push(d.seconds);
                         for e in d.episodes {
                             if recorded.insert(e.task_id) {
@@ -376,7 +380,7 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
             v[((v.len() - 1) as f64 * p).round() as usize] * 1e3
         };
         eprintln!(
-            "\n{} chunks; per chunk: transfer (round trip less the host's queue and run time) p50 {:.2} ms, p99 {:.2} ms; host run time p50 {:.0} ms",
+            "\n{} chunks; per chunk: transfer (round trip less its time at the host) p50 {:.2} ms, p99 {:.2} ms; time at the host p50 {:.0} ms",
             overheads.len(),
             q(&mut overheads, 0.5),
             q(&mut overheads, 0.99),
@@ -418,7 +422,6 @@ mod tests {
             episodes: ids.iter().map(|&i| result(i)).collect(),
             worker_restarts: 0,
             seconds: 0.0,
-            queued: 0.0,
         };
         let tasks = [task(1), task(2)];
         assert!(check_results(&tasks, &done(&[1, 2])).is_ok());

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{anyhow, bail, Result};
 use ipc_schemas::TaskSpec;
@@ -19,9 +19,9 @@ use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 use super::bundle::Bundle;
-use super::{env_fingerprint, host_key, parse, run_key, Chunk, ChunkDone, EnvWire, Job, PolicyWire, Ready};
-use crate::agents::AgentRun;
-use crate::eval::{evaluate, EpisodeResult, Execution, ExpertPolicy};
+use super::stream::{RunSpec, RunStream};
+use super::{env_fingerprint, host_key, parse, run_key, Chunk, EnvWire, Job, PolicyWire, Ready};
+use crate::eval::Execution;
 
 /// Where a host runs its episodes: the flags of `qphil eval`'s local paths.
 #[derive(Clone, Debug)]
@@ -67,6 +67,24 @@ struct ActiveRun {
     seed: u64,
     /// Set when the run's coordinator is gone: its queued chunks are dropped.
     ended: Arc<AtomicBool>,
+}
+
+impl ActiveRun {
+    /// The run's rollout, once its policy is loaded.
+    fn stream(&self) -> Option<RunStream> {
+        let agent = match &self.policy {
+            Loaded::Expert => None,
+            Loaded::Agent(a) => Some(a.clone()),
+            Loaded::Awaiting { .. } => return None,
+        };
+        Some(RunStream::start(RunSpec {
+            run: self.run.clone(),
+            spec: self.spec.clone(),
+            execution: self.execution.clone(),
+            agent,
+            seed: self.seed,
+        }))
+    }
 }
 
 enum Loaded {
@@ -122,78 +140,66 @@ pub fn serve(opts: HostOptions) -> Result<()> {
         eprintln!("serving only checkpoint {} ({})", dir.display(), &hash[..12]);
     }
 
-    // Chunks run on their own thread, in arrival order, so that requests are answered
-    // while one runs.
-    let (chunk_tx, chunk_rx) = mpsc::channel::<(Arc<ActiveRun>, Query, Vec<TaskSpec>, Instant)>();
-    let runner = std::thread::spawn(move || {
-        for (run, query, tasks, arrived) in chunk_rx {
-            if run.ended.load(Ordering::Relaxed) || runtime::process::termination_requested() {
-                continue;
-            }
-            let t0 = Instant::now();
-            let answer = run_chunk(&run, &tasks).and_then(|(episodes, worker_restarts)| {
-                let (seconds, queued) = (t0.elapsed().as_secs_f64(), (t0 - arrived).as_secs_f64());
-                let done = ChunkDone { episodes, worker_restarts, seconds, queued };
-                Ok(serde_json::to_vec(&done)?)
-            });
-            let sent = match answer {
-                Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
-                Err(e) => query.reply_err(format!("{e:#}")).wait(),
-            };
-            if let Err(e) = sent {
-                eprintln!("warning: answering a chunk of run {}: {e}", run.run);
-            }
-        }
-    });
-
     let mut active: Option<Arc<ActiveRun>> = None;
-    // The watch of the active run's coordinator.
+    // The watch of the active run's coordinator, and the run's rollout once its policy is
+    // loaded.
     let mut watch = None;
+    let mut stream: Option<RunStream> = None;
     while !runtime::process::termination_requested() {
+        // A run whose coordinator is gone ends: its rollout takes no more chunks, finishes
+        // the tasks it has, and stops its workers.
+        if active.as_ref().is_some_and(|a| a.ended.load(Ordering::Relaxed)) {
+            eprintln!("run {} ended (its coordinator is gone)", active.as_ref().unwrap().run);
+            active = None;
+            watch = None;
+            stream = None;
+        }
         let request = match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(r) => r,
             Err(mpsc::RecvTimeoutError::Timeout) => continue,
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         };
-        if active.as_ref().is_some_and(|a| a.ended.load(Ordering::Relaxed)) {
-            eprintln!("run {} ended (its coordinator is gone)", active.as_ref().unwrap().run);
-            active = None;
-            watch = None;
-        }
         let (query, answer) = match request {
             Request::Job(q) => {
                 let a = take_job(&q, &session, &opts.cache, opts.env.as_ref(), pinned.as_ref(), &opts.local, &active);
                 let a = a.map(|(run, coordinator, needs_checkpoint)| {
                     eprintln!("run {}: {}", run.run, run.spec.name);
+                    stream = run.stream();
                     active = Some(Arc::new(run));
                     watch = Some(coordinator);
-                    serde_json::to_vec(&Ready { host: describe.clone(), needs_checkpoint }).unwrap()
+                    let slots =
+                        opts.local.envs * if opts.local.workers == 0 { opts.local.jobs } else { opts.local.workers };
+                    serde_json::to_vec(&Ready { host: describe.clone(), needs_checkpoint, slots }).unwrap()
                 });
                 (q, a)
             }
             Request::Checkpoint(q) => {
                 let a = take_checkpoint(&q, &opts.cache, active.as_ref()).map(|run| {
+                    stream = run.stream();
                     active = Some(Arc::new(run));
                     b"ok".to_vec()
                 });
                 (q, a)
             }
             Request::Chunk(q) => {
-                let queued = parse::<Chunk>("chunk", &payload(&q)).and_then(|chunk| match &active {
-                    Some(run) if run.run == chunk.run && !matches!(run.policy, Loaded::Awaiting { .. }) => {
-                        Ok((run.clone(), chunk.tasks.iter().map(TaskSpec::from).collect()))
+                let queued = parse::<Chunk>("chunk", &payload(&q)).and_then(|chunk| match (&active, &stream) {
+                    (Some(run), Some(s)) if run.run == chunk.run => {
+                        Ok((s, chunk.tasks.iter().map(TaskSpec::from).collect()))
                     }
-                    Some(run) if run.run == chunk.run => bail!("run {}: the checkpoint has not arrived", chunk.run),
+                    (Some(run), None) if run.run == chunk.run => {
+                        bail!("run {}: the checkpoint has not arrived", chunk.run)
+                    }
                     _ => bail!("this host has no run {}: send its job first", chunk.run),
                 });
                 match queued {
-                    // The runner answers it.
-                    Ok((run, tasks)) => {
-                        if chunk_tx.send((run, q, tasks, Instant::now())).is_err() {
-                            break;
+                    // The run's rollout answers it when its last episode ends.
+                    Ok((s, tasks)) => match s.send(q, tasks) {
+                        Ok(()) => continue,
+                        Err(back) => {
+                            let (q, why) = *back;
+                            (q, Err(anyhow!(why)))
                         }
-                        continue;
-                    }
+                    },
                     Err(e) => (q, Err(e)),
                 }
             }
@@ -209,11 +215,10 @@ pub fn serve(opts: HostOptions) -> Result<()> {
             eprintln!("warning: answering a request: {e}");
         }
     }
-    drop(chunk_tx);
-    drop((active, watch));
-    // A chunk in progress stops with the termination request; its query goes unanswered
-    // and the coordinator hands it to another host.
-    let _ = runner.join();
+    // The rollout stops with the termination request; its chunks are answered with an
+    // error, and the coordinator hands them to another host.
+    drop((stream, active, watch));
+    std::thread::sleep(Duration::from_millis(200));
     eprintln!("qphil host {zid} stopped");
     Ok(())
 }
@@ -254,7 +259,9 @@ fn take_job(
         );
     }
     if let Some(a) = active {
-        if a.run != job.run {
+        // The run's coordinator may have just gone, its token's loss not yet seen here: ask
+        // whether the token is still there before refusing.
+        if a.run != job.run && coordinator_alive(session, &a.run) {
             bail!("this host is busy with run {} of another coordinator", a.run);
         }
     }
@@ -340,6 +347,15 @@ fn take_job(
     Ok((run, coordinator, needs))
 }
 
+/// Whether the coordinator of `run` still holds its liveliness token.
+fn coordinator_alive(session: &zenoh::Session, run: &str) -> bool {
+    match session.liveliness().get(run_key(run)).timeout(Duration::from_secs(1)).wait() {
+        Ok(replies) => replies.recv().map(|r| r.result().is_ok()).unwrap_or(false),
+        // Cannot tell: count it as alive (the new run is refused with the reason).
+        Err(_) => true,
+    }
+}
+
 fn describe_env(env: &EnvWire) -> String {
     let physics = env.physics.as_deref().map(|p| format!(" ({p} physics)")).unwrap_or_default();
     format!("{}{physics}", env.env)
@@ -376,28 +392,4 @@ fn take_checkpoint(q: &Query, cache: &std::path::Path, active: Option<&Arc<Activ
         seed: run.seed,
         ended: run.ended.clone(),
     })
-}
-
-/// Runs one chunk's tasks: their results (with an agent's plans) and the worker restarts.
-fn run_chunk(run: &ActiveRun, tasks: &[TaskSpec]) -> Result<(Vec<EpisodeResult>, usize)> {
-    let tick = || {};
-    let (mut results, restarts, complete) = match &run.policy {
-        Loaded::Expert => {
-            let r = evaluate(run.spec.clone(), tasks, &run.execution, ExpertPolicy::new, false, &tick)?;
-            (r.results, r.worker_restarts, r.complete)
-        }
-        Loaded::Agent(agent) => {
-            let a = AgentRun::new(agent.clone(), run.seed);
-            let r = evaluate(run.spec.clone(), tasks, &run.execution, |_: &EnvSpec, n| a.controller(n), false, &tick)?;
-            let mut results = r.results;
-            a.finish(&mut results);
-            (results, r.worker_restarts, r.complete)
-        }
-        Loaded::Awaiting { .. } => bail!("run {}: the checkpoint has not arrived", run.run),
-    };
-    if !complete {
-        bail!("the host was stopped during the chunk");
-    }
-    results.sort_by_key(|r| r.task_id);
-    Ok((results, restarts))
 }

@@ -13,9 +13,11 @@
 //!   not hold it yet: each host receives a checkpoint once, and keeps it under its content
 //!   hash (SHA3-256), which it checks on arrival.
 //! - `qphil/host/<zid>/chunk` takes a [`Chunk`] of tasks and answers [`ChunkDone`], one
-//!   result per task, when all of them have finished.
-//! - `qphil/run/<run>` is the coordinator's token: a host drops the queued chunks of a run
-//!   whose coordinator is gone.
+//!   result per task, when all of them have finished. A host runs one rollout per run and
+//!   feeds it every chunk as it arrives ([`stream`]).
+//! - `qphil/run/<run>` is the coordinator's token: a host ends the run of a coordinator that
+//!   is gone (it takes no more of its chunks and stops its workers once the tasks it has
+//!   finish).
 //!
 //! An episode depends only on its task and the policy, so the results do not depend on the
 //! hosts, the chunking or a host lost on the way ([`coordinator`]).
@@ -23,6 +25,7 @@
 pub mod bundle;
 pub mod coordinator;
 pub mod host;
+pub mod stream;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -185,6 +188,10 @@ pub struct Ready {
     pub host: String,
     /// The host does not hold the run's checkpoint: send it.
     pub needs_checkpoint: bool,
+    /// The env slots the host steps at once (workers x envs, or threads x envs): the
+    /// coordinator keeps at least twice as many tasks in flight there.
+    #[serde(default)]
+    pub slots: usize,
 }
 
 /// One task as it travels.
@@ -222,10 +229,8 @@ pub struct ChunkDone {
     pub episodes: Vec<EpisodeResult>,
     /// The host's worker processes replaced while it ran the chunk.
     pub worker_restarts: usize,
-    /// The host's time on the chunk.
+    /// The chunk's time at the host, from its arrival to its last episode's end.
     pub seconds: f64,
-    /// How long the chunk waited at the host behind the one before it.
-    pub queued: f64,
 }
 
 /// Parses a message, naming it in the error.
