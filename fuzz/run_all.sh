@@ -11,7 +11,7 @@ cd "$(dirname "$0")"
 seconds=${1:-60}
 runs=${2:--1}
 shift $(( $# > 2 ? 2 : $# ))
-targets=${*:-maze npy npz checkpoint config results messages worker_args}
+targets=${*:-maze npy npz checkpoint config results messages worker_args host_messages}
 work=${FUZZ_WORK:-/tmp/qphil-fuzz-corpus}
 flags=(-O -a -s none)
 cargo fuzz build "${flags[@]}" >/dev/null 2>&1 || cargo fuzz build "${flags[@]}"

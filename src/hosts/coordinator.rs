@@ -155,14 +155,19 @@ fn connect(endpoint: &str, plan: &HostsPlan, job: &[u8], run: &str, bundle: Opti
     })
 }
 
-/// Checks that a chunk's answer holds one result for each of its tasks, and of those tasks.
+/// Checks that a chunk's answer holds one result for each of its tasks (in any order), and
+/// of those tasks: the same id, start, goal and group.
 fn check_results(tasks: &[TaskSpec], done: &ChunkDone) -> Result<()> {
     if done.episodes.len() != tasks.len() {
         bail!("{} results for a chunk of {} tasks", done.episodes.len(), tasks.len());
     }
-    for (t, e) in tasks.iter().zip(&done.episodes) {
-        if (t.task_id, t.start, t.goal, t.group) != (e.task_id, e.start, e.goal, e.group) {
-            bail!("result of task {} where task {} was expected", e.task_id, t.task_id);
+    let mut by_id: std::collections::HashMap<u64, &TaskSpec> = tasks.iter().map(|t| (t.task_id, t)).collect();
+    for e in &done.episodes {
+        let Some(t) = by_id.remove(&e.task_id) else {
+            bail!("a result of task {}, which the chunk does not hold (or holds once)", e.task_id);
+        };
+        if (t.start, t.goal, t.group) != (e.start, e.goal, e.group) {
+            bail!("the result of task {} is of another start, goal or group than the task's", e.task_id);
         }
     }
     Ok(())
@@ -404,7 +409,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_chunk_answer_must_be_its_tasks_in_order() {
+    fn a_chunk_answer_must_be_its_tasks() {
         let task = |id| TaskSpec { task_id: id, start: [1.0, 2.0], goal: [3.0, 4.0], ..Default::default() };
         let result = |id| EpisodeResult {
             task_id: id,
@@ -426,7 +431,9 @@ mod tests {
         let tasks = [task(1), task(2)];
         assert!(check_results(&tasks, &done(&[1, 2])).is_ok());
         assert!(check_results(&tasks, &done(&[1])).unwrap_err().to_string().contains("1 results for a chunk of 2"));
-        assert!(check_results(&tasks, &done(&[2, 1])).unwrap_err().to_string().contains("task 2 where task 1"));
+        assert!(check_results(&tasks, &done(&[2, 1])).is_ok(), "in any order");
+        assert!(check_results(&tasks, &done(&[1, 1])).unwrap_err().to_string().contains("holds once"));
+        assert!(check_results(&tasks, &done(&[1, 3])).unwrap_err().to_string().contains("task 3"));
         let mut moved = done(&[1, 2]);
         moved.episodes[1].goal = [0.0, 0.0];
         assert!(check_results(&tasks, &moved).is_err());
