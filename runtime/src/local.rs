@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use ipc_schemas::{EnvCommand, EnvStatus, TaskSpec};
 
 use crate::process::termination_requested;
-use crate::rollout::{Controller, FixedTasks, Outcome, RunProgress, RunSummary, TaskFeed, FEED_POLL};
+use crate::rollout::{take_arrived, Controller, FixedTasks, Outcome, RunProgress, RunSummary, TaskFeed, FEED_POLL};
 use crate::schedule::Schedule;
 use crate::slots::Slots;
 use crate::RuntimeError;
@@ -50,7 +50,6 @@ where
     S: FnMut(&[EnvCommand], &[f32], &mut [f32], &mut [EnvStatus]),
     C: Controller,
 {
-    Schedule::<Outcome>::new(tasks).map_err(RuntimeError::Arguments)?;
     run_in_process_feed(config, &mut FixedTasks::new(tasks), make, on_progress)
 }
 
@@ -72,8 +71,10 @@ where
             "the in-process path needs at least one thread of at least one env".into(),
         ));
     }
-    let schedule = Schedule::<Outcome>::new(&[]).map_err(RuntimeError::Arguments)?;
-    let shared = Mutex::new(Shared { schedule, feed, progress: RunProgress::default(), last_report: Instant::now() });
+    let mut schedule = Schedule::<Outcome>::new(&[]).map_err(RuntimeError::Arguments)?;
+    let mut progress = RunProgress::default();
+    take_arrived(feed, &mut schedule, &mut progress)?;
+    let shared = Mutex::new(Shared { schedule, feed, progress, last_report: Instant::now() });
     let ended: Vec<Result<(), RuntimeError>> = std::thread::scope(|scope| {
         let threads: Vec<_> = (0..config.threads)
             .map(|t| {
@@ -120,11 +121,7 @@ where
                 let what = |e: String| RuntimeError::Protocol(format!("thread {thread}: {e}"));
                 slots.record(&statuses, &obs, schedule, &mut controller, progress).map_err(what)?;
             }
-            let arrived = feed.poll();
-            if !arrived.is_empty() {
-                schedule.extend(&arrived).map_err(RuntimeError::Arguments)?;
-                progress.total = schedule.total();
-            }
+            take_arrived(&mut **feed, schedule, progress)?;
             let busy = slots.take_tasks(schedule);
             if last_report.elapsed() > Duration::from_millis(100) {
                 on_progress(progress);

@@ -97,6 +97,21 @@ impl TaskFeed for FixedTasks<'_> {
 /// How often a run with nothing to do looks for new tasks while its feed is open.
 pub const FEED_POLL: Duration = Duration::from_millis(2);
 
+/// Queues the tasks that arrived from `feed` (both rollout loops call it each round, and
+/// once before they start, so a bad task list fails before any worker or thread does).
+pub(crate) fn take_arrived(
+    feed: &mut (impl TaskFeed + ?Sized),
+    schedule: &mut Schedule<Outcome>,
+    progress: &mut RunProgress,
+) -> Result<(), RuntimeError> {
+    let arrived = feed.poll();
+    if !arrived.is_empty() {
+        schedule.extend(&arrived).map_err(RuntimeError::Arguments)?;
+        progress.total = schedule.total();
+    }
+    Ok(())
+}
+
 /// Settings of [`run_episodes`].
 #[derive(Clone, Debug)]
 pub struct RolloutConfig {
@@ -186,7 +201,6 @@ pub fn run_episodes(
     controller: &mut dyn Controller,
     on_progress: impl FnMut(&RunProgress),
 ) -> Result<RunSummary, RuntimeError> {
-    Schedule::<Outcome>::new(tasks).map_err(RuntimeError::Arguments)?;
     run_feed(config, command, &mut FixedTasks::new(tasks), controller, on_progress)
 }
 
@@ -202,10 +216,11 @@ pub fn run_feed(
     check_workers("the runtime", config.workers, config.envs_per_worker)?;
     install_termination_handler();
     let shape = Shape { envs: config.envs_per_worker, obs_dim: config.obs_dim, act_dim: config.act_dim };
-    let run = RunId::new();
-    let node = node(&run, "learner")?;
     let mut schedule = Schedule::<Outcome>::new(&[]).map_err(RuntimeError::Arguments)?;
     let mut progress = RunProgress::default();
+    take_arrived(feed, &mut schedule, &mut progress)?;
+    let run = RunId::new();
+    let node = node(&run, "learner")?;
     let mut workers = Vec::with_capacity(config.workers);
     for w in 0..config.workers as u32 {
         workers.push(start_worker(&node, &run, command, w, 1, shape, config.spin)?);
@@ -216,11 +231,7 @@ pub fn run_feed(
     // Per worker: an error met while serving it, handled after the poll.
     let mut failed: Vec<Option<RuntimeError>> = (0..workers.len()).map(|_| None).collect();
     let complete = loop {
-        let arrived = feed.poll();
-        if !arrived.is_empty() {
-            schedule.extend(&arrived).map_err(RuntimeError::Arguments)?;
-            progress.total = schedule.total();
-        }
+        take_arrived(feed, &mut schedule, &mut progress)?;
         if schedule.is_complete() && feed.closed() {
             break true;
         }

@@ -19,19 +19,15 @@ pub struct Schedule<R> {
 impl<R> Schedule<R> {
     /// A schedule over `tasks`; their ids must be distinct.
     pub fn new(tasks: &[TaskSpec]) -> Result<Schedule<R>, String> {
-        let mut order = HashMap::with_capacity(tasks.len());
-        for (i, t) in tasks.iter().enumerate() {
-            if order.insert(t.task_id, i).is_some() {
-                return Err(format!("task id {} appears twice in the task list", t.task_id));
-            }
-        }
-        Ok(Schedule {
-            order,
-            pending: tasks.iter().copied().collect(),
+        let mut s = Schedule {
+            order: HashMap::with_capacity(tasks.len()),
+            pending: VecDeque::with_capacity(tasks.len()),
             in_flight: HashMap::new(),
             results: HashMap::new(),
-            total: tasks.len(),
-        })
+            total: 0,
+        };
+        s.extend(tasks)?;
+        Ok(s)
     }
 
     /// Appends tasks to the queue, for a run whose tasks arrive while it goes (a host's
