@@ -138,6 +138,36 @@ impl Execution {
             Execution::Workers { workers, envs, .. } => format!("{workers} worker processes x {envs} envs"),
         }
     }
+
+    /// The env slots stepped at once: threads or workers times their envs.
+    pub fn slots(&self) -> usize {
+        match self {
+            Execution::InProcess { jobs, envs } => jobs * envs,
+            Execution::Workers { workers, envs, .. } => workers * envs,
+        }
+    }
+}
+
+/// Where episodes run on this machine, before the env is known (`qphil eval`'s and `qphil
+/// host`'s flags): `workers` worker processes of `envs` envs, or, with none, `jobs` threads.
+#[derive(Clone, Debug)]
+pub struct LocalRun {
+    pub workers: usize,
+    pub jobs: usize,
+    pub envs: usize,
+    pub worker_timeout: Duration,
+    pub spin: Duration,
+}
+
+impl LocalRun {
+    /// The execution for the env that the worker arguments `env_args` build.
+    pub fn execution(&self, env_args: Vec<String>) -> anyhow::Result<Execution> {
+        if self.workers == 0 {
+            Ok(Execution::InProcess { jobs: self.jobs, envs: self.envs })
+        } else {
+            Execution::workers(self.workers, self.envs, env_args, self.worker_timeout, self.spin)
+        }
+    }
 }
 
 /// The episodes of a run: in task order; `complete` is false when SIGINT/SIGTERM stopped it.
@@ -335,9 +365,64 @@ impl RunRecord {
 
 /// When a running evaluation rewrites its partial report: `done` of `total` tasks finished,
 /// `last` of them in the last write, `since` ago (see [`EvalRequest::partial`]).
-pub fn partial_due(done: usize, last: usize, since: Duration, total: usize) -> bool {
+fn partial_due(done: usize, last: usize, since: Duration, total: usize) -> bool {
     let every_tasks = total.div_ceil(100).max(1);
     done > last && (since >= PARTIAL_EVERY || (done >= last + every_tasks && since >= PARTIAL_MIN_GAP))
+}
+
+/// The partial reports of a running evaluation (`EvalRequest::partial`, and the same for
+/// `qphil eval --hosts`): made when due, serialised and written on a thread of their own,
+/// off the rollouts' path. One waits at most; a newer one replaces any that could not be
+/// queued. A failed write is reported once and the run goes on (its final write says more).
+pub struct PartialWriter {
+    queue: Option<std::sync::mpsc::SyncSender<Report>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    /// When the last report was queued, and with how many finished tasks.
+    written: Mutex<(std::time::Instant, usize)>,
+}
+
+impl PartialWriter {
+    /// A writer to `path`; with none, it writes nothing.
+    pub fn start(path: Option<std::path::PathBuf>) -> PartialWriter {
+        let (queue, thread) = match path {
+            Some(path) => {
+                let (queue, queued) = std::sync::mpsc::sync_channel::<Report>(1);
+                let thread = std::thread::spawn(move || {
+                    let mut warned = false;
+                    for report in queued {
+                        if let Err(e) = report.save_compact(&path) {
+                            if !warned {
+                                eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
+                            }
+                            warned = true;
+                        }
+                    }
+                });
+                (Some(queue), Some(thread))
+            }
+            None => (None, None),
+        };
+        PartialWriter { queue, thread, written: Mutex::new((std::time::Instant::now(), 0)) }
+    }
+
+    /// With `done` of `total` tasks finished: queues `report()` when a write is due.
+    pub fn offer(&self, done: usize, total: usize, report: impl FnOnce() -> Report) {
+        let Some(queue) = &self.queue else { return };
+        let mut w = self.written.lock().unwrap();
+        if !partial_due(done, w.1, w.0.elapsed(), total) {
+            return;
+        }
+        *w = (std::time::Instant::now(), done);
+        let _ = queue.try_send(report());
+    }
+
+    /// Waits for the last queued write: call before the final report is written.
+    pub fn finish(mut self) {
+        self.queue = None;
+        if let Some(t) = self.thread.take() {
+            t.join().expect("the partial results writer");
+        }
+    }
 }
 
 /// Draws the request's tasks and runs `make_policy`'s policy over them into a report under
@@ -352,74 +437,52 @@ pub fn evaluate_tasks<P: Controller>(
 ) -> anyhow::Result<Report> {
     let EvalRequest { spec, set, seed, execution, resume, show_progress, partial } = request;
     let record = RunRecord::start(spec.clone(), set, seed, policy, execution.describe(), resume)?;
-    let total = record.total;
     // Every finished episode's result, as the controllers are told of it, for the partial
     // reports.
     let finished: Arc<Mutex<Vec<EpisodeResult>>> = Arc::default();
-    let written = Mutex::new((std::time::Instant::now(), 0usize));
-    // Partial reports are serialised and written on their own thread, off the rollouts'
-    // path; one waits at most, a newer one replaces any that could not be queued.
-    let (queue, queued) = std::sync::mpsc::sync_channel::<Report>(1);
-    std::thread::scope(|scope| {
-        let writer = partial.as_ref().map(|path| {
-            scope.spawn(move || {
-                let mut warned = false;
-                for report in queued {
-                    // A failed write is reported once; the run goes on (its final write
-                    // says more).
-                    if let Err(e) = report.save_compact(path) {
-                        if !warned {
-                            eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
-                        }
-                        warned = true;
-                    }
-                }
-            })
-        });
-        let tick = |_: &runtime::RunProgress| {
-            if writer.is_none() {
-                return;
-            }
-            let mut w = written.lock().unwrap();
-            let n = finished.lock().unwrap().len();
-            if !partial_due(n, w.1, w.0.elapsed(), total) {
-                return;
-            }
-            *w = (std::time::Instant::now(), n);
+    let writer = PartialWriter::start(partial);
+    let tick = |_: &runtime::RunProgress| {
+        let n = finished.lock().unwrap().len();
+        writer.offer(n, record.total, || {
             let mut new = finished.lock().unwrap().clone();
             finish(&mut new);
-            let _ = queue.try_send(record.report(new, false));
-        };
-        let make =
-            |spec: &EnvSpec, slots: usize| Recorded { inner: make_policy(spec, slots), finished: finished.clone() };
-        let run = evaluate(spec.clone(), &record.tasks, &execution, make, show_progress, &tick);
-        drop(queue);
-        // The last partial write ends before the final report exists.
-        if let Some(w) = writer {
-            w.join().expect("the partial results writer");
-        }
-        let run = run?;
-        let mut results = run.results;
-        finish(&mut results);
-        let mut report = record.report(results, run.complete);
-        report.worker_restarts = run.worker_restarts;
-        Ok(report)
-    })
+            record.report(new, false)
+        });
+    };
+    let make = |spec: &EnvSpec, slots: usize| {
+        let finished = finished.clone();
+        Recorded::new(make_policy(spec, slots), move |r| finished.lock().unwrap().push(r))
+    };
+    let run = evaluate(spec.clone(), &record.tasks, &execution, make, show_progress, &tick);
+    writer.finish();
+    let run = run?;
+    let mut results = run.results;
+    finish(&mut results);
+    let mut report = record.report(results, run.complete);
+    report.worker_restarts = run.worker_restarts;
+    Ok(report)
 }
 
-/// A controller that also keeps the result of each episode it is told has finished.
-struct Recorded<P> {
+/// A controller that also hands the result of each episode it is told has finished to
+/// `on_finish` (after the inner controller's own `finish`, so an agent's plan is there).
+pub struct Recorded<P, F> {
     inner: P,
-    finished: Arc<Mutex<Vec<EpisodeResult>>>,
+    on_finish: F,
 }
 
-impl<P: Controller> Controller for Recorded<P> {
+impl<P: Controller, F: FnMut(EpisodeResult)> Recorded<P, F> {
+    pub fn new(inner: P, on_finish: F) -> Recorded<P, F> {
+        Recorded { inner, on_finish }
+    }
+}
+
+impl<P: Controller, F: FnMut(EpisodeResult)> Controller for Recorded<P, F> {
     fn start(&mut self, slot: usize, task: &TaskSpec) {
         self.inner.start(slot, task)
     }
     fn finish(&mut self, slot: usize, task: &TaskSpec, status: &EnvStatus, final_obs: &[f32]) {
         self.inner.finish(slot, task, status, final_obs);
-        self.finished.lock().unwrap().push(EpisodeResult::new(task, status, final_obs));
+        (self.on_finish)(EpisodeResult::new(task, status, final_obs));
     }
     fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
         self.inner.act(slot, obs, action)

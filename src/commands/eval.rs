@@ -8,7 +8,7 @@ use std::time::Duration;
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use learner::agents::AgentOverrides;
-use qphil::eval::{set_name, EvalRequest, Execution, Report};
+use qphil::eval::{set_name, EvalRequest, Report};
 use sim_workers::TaskSet;
 
 use super::{env_spec, physics_of, LocalRunArgs, PhysicsArg};
@@ -124,12 +124,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
         _ => bail!("give --pairs N or --tasks d4rl|ogbench"),
     };
     local.check()?;
-    let execution = if local.workers == 0 {
-        Execution::InProcess { jobs: local.jobs(), envs: local.envs_per_worker }
-    } else {
-        let env_args = qphil::sim_worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
-        Execution::workers(local.workers, local.envs_per_worker, env_args, local.worker_timeout(), local.spin())?
-    };
+    let env_args = qphil::sim_worker::env_args(&env, maze_file.as_deref(), physics.map(physics_of));
+    let execution = local.local().execution(env_args)?;
     let previous = if resume {
         if !out.exists() {
             bail!("--resume: {} does not exist", out.display());

@@ -39,25 +39,18 @@ pub struct HostArgs {
 
 #[cfg(feature = "hosts")]
 pub fn run(a: HostArgs) -> Result<()> {
-    use qphil::hosts::host::{serve, HostOptions, LocalRun};
+    use qphil::hosts::host::{serve, HostOptions};
     a.local.check()?;
     let env = match &a.env {
         Some(e) => Some(env_spec(e, a.maze_file.as_deref(), a.physics)?),
         None => None,
     };
     let zenoh = qphil::hosts::zenoh_config(a.zenoh_config.as_deref(), "peer", &a.listen, &[])?;
-    let local = LocalRun {
-        workers: a.local.workers,
-        jobs: a.local.jobs(),
-        envs: a.local.envs_per_worker,
-        worker_timeout: a.local.worker_timeout(),
-        spin: a.local.spin(),
-    };
     runtime::process::install_termination_handler();
     serve(HostOptions {
         zenoh,
         listen: a.listen,
-        local,
+        local: a.local.local(),
         cache: a.cache.unwrap_or_else(qphil::hosts::default_cache),
         checkpoint: a.checkpoint,
         env,

@@ -101,18 +101,18 @@ impl LocalRunArgs {
         Ok(())
     }
 
-    pub fn jobs(&self) -> usize {
-        self.jobs.unwrap_or_else(default_jobs)
-    }
-
-    pub fn worker_timeout(&self) -> std::time::Duration {
-        std::time::Duration::from_secs_f64(self.worker_timeout)
-    }
-
-    pub fn spin(&self) -> std::time::Duration {
-        self.spin_us
-            .map(std::time::Duration::from_micros)
-            .unwrap_or_else(|| runtime::rollout::default_spin(self.workers))
+    /// The run these flags describe (defaults filled in); call [`LocalRunArgs::check`] first.
+    pub fn local(&self) -> qphil::eval::LocalRun {
+        qphil::eval::LocalRun {
+            workers: self.workers,
+            jobs: self.jobs.unwrap_or_else(default_jobs),
+            envs: self.envs_per_worker,
+            worker_timeout: std::time::Duration::from_secs_f64(self.worker_timeout),
+            spin: self
+                .spin_us
+                .map(std::time::Duration::from_micros)
+                .unwrap_or_else(|| runtime::rollout::default_spin(self.workers)),
+        }
     }
 }
 

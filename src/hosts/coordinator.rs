@@ -18,7 +18,7 @@ use zenoh::Wait;
 
 use super::bundle::Bundle;
 use super::{parse, run_key, zenoh_config, Chunk, ChunkDone, Job, Ready, TaskWire, ANY_HOST};
-use crate::eval::{partial_due, EpisodeResult, Report, RunRecord};
+use crate::eval::{EpisodeResult, PartialWriter, Report, RunRecord};
 use crate::progress::ProgressLine;
 
 /// Chunks in flight per host, at least: one running, one queued behind it. A host with more
@@ -240,23 +240,8 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
     let (mut overheads, mut host_times): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     let line = ProgressLine::new();
     let (mut wins, mut steps) = (0usize, 0u64);
-    let mut written = (Instant::now(), 0usize);
-    // Partial reports are serialised and written on their own thread, off the loop that
-    // serves the hosts; a newer one replaces any that could not be queued.
-    let (queue, queued) = mpsc::sync_channel::<Report>(1);
-    let writer = partial.clone().map(|path| {
-        std::thread::spawn(move || {
-            let mut warned = false;
-            for report in queued {
-                if let Err(e) = report.save_compact(&path) {
-                    if !warned {
-                        eprintln!("warning: writing the partial results to {}: {e:#}", path.display());
-                    }
-                    warned = true;
-                }
-            }
-        })
-    });
+    // Partial reports go to their own thread, off the loop that serves the hosts.
+    let writer = PartialWriter::start(partial.clone());
     let already = record.total - record.tasks.len();
     let mut complete = true;
 
@@ -295,10 +280,7 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
             }
         }
         if links.iter().all(|l| !l.alive) {
-            drop(queue);
-            if let Some(w) = writer {
-                w.join().expect("the partial results writer");
-            }
+            writer.finish();
             if let Some(path) = &partial {
                 record.report(results.clone(), false).save(path)?;
             }
@@ -366,19 +348,13 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
                         ),
                     );
                 }
-                if writer.is_some() && partial_due(results.len(), written.1, written.0.elapsed(), record.tasks.len()) {
-                    written = (Instant::now(), results.len());
-                    let _ = queue.try_send(record.report(results.clone(), false));
-                }
+                writer.offer(results.len(), record.tasks.len(), || record.report(results.clone(), false));
             }
         }
     }
     drop(watches);
     // The last partial write ends before the final report exists.
-    drop(queue);
-    if let Some(w) = writer {
-        w.join().expect("the partial results writer");
-    }
+    writer.finish();
     if show_progress && !overheads.is_empty() {
         let q = |v: &mut Vec<f64>, p: f64| {
             v.sort_by(f64::total_cmp);

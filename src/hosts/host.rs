@@ -21,28 +21,7 @@ use zenoh::Wait;
 use super::bundle::Bundle;
 use super::stream::{RunSpec, RunStream};
 use super::{env_fingerprint, host_key, parse, run_key, Chunk, EnvWire, Job, PolicyWire, Ready};
-use crate::eval::Execution;
-
-/// Where a host runs its episodes: the flags of `qphil eval`'s local paths.
-#[derive(Clone, Debug)]
-pub struct LocalRun {
-    /// Worker processes; 0 runs in the host process with `jobs` threads.
-    pub workers: usize,
-    pub jobs: usize,
-    pub envs: usize,
-    pub worker_timeout: Duration,
-    pub spin: Duration,
-}
-
-impl LocalRun {
-    fn execution(&self, env_args: Vec<String>) -> Result<Execution> {
-        if self.workers == 0 {
-            Ok(Execution::InProcess { jobs: self.jobs, envs: self.envs })
-        } else {
-            Execution::workers(self.workers, self.envs, env_args, self.worker_timeout, self.spin)
-        }
-    }
-}
+use crate::eval::{Execution, LocalRun};
 
 /// Settings of [`serve`].
 pub struct HostOptions {
@@ -59,6 +38,7 @@ pub struct HostOptions {
 }
 
 /// The run a host serves.
+#[derive(Clone)]
 struct ActiveRun {
     run: String,
     spec: Arc<EnvSpec>,
@@ -87,6 +67,7 @@ impl ActiveRun {
     }
 }
 
+#[derive(Clone)]
 enum Loaded {
     Expert,
     Agent(Arc<dyn TrainedAgent>),
@@ -127,14 +108,7 @@ pub fn serve(opts: HostOptions) -> Result<()> {
     let _checkpoint = queryable("checkpoint", Request::Checkpoint)?;
     let _chunk = queryable("chunk", Request::Chunk)?;
     let _token = session.liveliness().declare_token(&key).wait().map_err(|e| anyhow!("declaring {key}: {e}"))?;
-    let name = host_name();
-    let describe = format!(
-        "{name} ({})",
-        match opts.local.workers {
-            0 => format!("in process, {} threads x {} envs", opts.local.jobs, opts.local.envs),
-            w => format!("{w} worker processes x {} envs", opts.local.envs),
-        }
-    );
+    let describe = format!("{} ({})", host_name(), opts.local.execution(Vec::new())?.describe());
     eprintln!("qphil host {zid} on {}: {describe}", opts.listen.join(", "));
     if let Some((dir, hash)) = &pinned {
         eprintln!("serving only checkpoint {} ({})", dir.display(), &hash[..12]);
@@ -164,11 +138,10 @@ pub fn serve(opts: HostOptions) -> Result<()> {
                 let a = take_job(&q, &session, &opts.cache, opts.env.as_ref(), pinned.as_ref(), &opts.local, &active);
                 let a = a.map(|(run, coordinator, needs_checkpoint)| {
                     eprintln!("run {}: {}", run.run, run.spec.name);
+                    let slots = run.execution.slots();
                     stream = run.stream();
                     active = Some(Arc::new(run));
                     watch = Some(coordinator);
-                    let slots =
-                        opts.local.envs * if opts.local.workers == 0 { opts.local.jobs } else { opts.local.workers };
                     serde_json::to_vec(&Ready { host: describe.clone(), needs_checkpoint, slots }).unwrap()
                 });
                 (q, a)
@@ -384,12 +357,5 @@ fn take_checkpoint(q: &Query, cache: &std::path::Path, active: Option<&Arc<Activ
     let dir = checkpoint_dir(cache, hash)?;
     bundle.write(&dir)?;
     let agent = crate::agents::load_for(&dir, overrides, &run.spec)?;
-    Ok(ActiveRun {
-        run: run.run.clone(),
-        spec: run.spec.clone(),
-        execution: run.execution.clone(),
-        policy: Loaded::Agent(agent),
-        seed: run.seed,
-        ended: run.ended.clone(),
-    })
+    Ok(ActiveRun { policy: Loaded::Agent(agent), ..ActiveRun::clone(run) })
 }

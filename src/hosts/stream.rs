@@ -9,14 +9,14 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::Instant;
 
-use ipc_schemas::{EnvStatus, TaskSpec};
+use ipc_schemas::TaskSpec;
 use sim_workers::EnvSpec;
 use zenoh::query::Query;
 use zenoh::Wait;
 
 use super::ChunkDone;
 use crate::agents::AgentRun;
-use crate::eval::{evaluate_feed, Controller, EpisodeResult, Execution, ExpertPolicy};
+use crate::eval::{evaluate_feed, EpisodeResult, Execution, ExpertPolicy, Recorded};
 
 /// What a host runs for a run: the env, where, and the policy.
 pub struct RunSpec {
@@ -129,33 +129,6 @@ impl runtime::TaskFeed for Chunks {
     }
 }
 
-/// A controller that also hands each finished episode to the book.
-struct Answering<P> {
-    inner: P,
-    book: Arc<Mutex<Book>>,
-    agent: Option<Arc<AgentRun>>,
-}
-
-impl<P: Controller> Controller for Answering<P> {
-    fn start(&mut self, slot: usize, task: &TaskSpec) {
-        self.inner.start(slot, task)
-    }
-    fn finish(&mut self, slot: usize, task: &TaskSpec, status: &EnvStatus, final_obs: &[f32]) {
-        self.inner.finish(slot, task, status, final_obs);
-        let mut result = EpisodeResult::new(task, status, final_obs);
-        if let Some(a) = &self.agent {
-            a.take_plan(&mut result);
-        }
-        self.book.lock().unwrap().finished(result);
-    }
-    fn act(&mut self, slot: usize, obs: &[f32], action: &mut [f32]) {
-        self.inner.act(slot, obs, action)
-    }
-    fn act_batch(&mut self, first: usize, running: &[bool], obs: &[f32], actions: &mut [f32]) {
-        self.inner.act_batch(first, running, obs, actions)
-    }
-}
-
 /// A run's rollout on its own thread; dropping it closes the feed (the episodes already
 /// fed finish, then the rollout ends).
 pub struct RunStream {
@@ -174,19 +147,24 @@ impl RunStream {
             let restarts = book.lock().unwrap().restarts.clone();
             let mut feed = Chunks { arrivals: rx, book: book.clone(), closed: false };
             let tick = |p: &runtime::RunProgress| restarts.store(p.restarts, Ordering::Relaxed);
-            let agent = run.agent.clone().map(|a| Arc::new(AgentRun::new(a, run.seed)));
-            let ran = match &agent {
+            // Each finished episode (with its plan, for an agent) goes to the book.
+            let answer = |agent: Option<Arc<AgentRun>>| {
+                let book = book.clone();
+                move |mut r: EpisodeResult| {
+                    if let Some(a) = &agent {
+                        a.take_plan(&mut r);
+                    }
+                    book.lock().unwrap().finished(r);
+                }
+            };
+            let ran = match run.agent.clone() {
                 None => {
-                    let make =
-                        |s: &EnvSpec, n| Answering { inner: ExpertPolicy::new(s, n), book: book.clone(), agent: None };
+                    let make = |s: &EnvSpec, n| Recorded::new(ExpertPolicy::new(s, n), answer(None));
                     evaluate_feed(run.spec.clone(), &mut feed, &run.execution, make, false, &tick)
                 }
                 Some(a) => {
-                    let make = |_: &EnvSpec, n| Answering {
-                        inner: a.controller(n),
-                        book: book.clone(),
-                        agent: Some(a.clone()),
-                    };
+                    let a = Arc::new(AgentRun::new(a, run.seed));
+                    let make = |_: &EnvSpec, n| Recorded::new(a.controller(n), answer(Some(a.clone())));
                     evaluate_feed(run.spec.clone(), &mut feed, &run.execution, make, false, &tick)
                 }
             };
