@@ -377,3 +377,38 @@ fn fast_exp_is_accurate() {
     assert!(fast_exp_f32(-1000.0) > 0.0 && fast_exp_f32(-1000.0) < 1e-37);
     assert!(fast_exp_f32(1000.0).is_finite());
 }
+
+#[test]
+fn the_input_gradient_alone_has_the_backward_passes_bits() {
+    for layer_norm in [true, false] {
+        let mut rng = Rng::new(5);
+        let mut params = Params::<f32>::new();
+        let widths = vec![21, 40, 33, 3];
+        let mlp = Mlp::new(&mut params, MlpConfig { widths, activation: Activation::Gelu, layer_norm }, &mut rng);
+        let batch = 19;
+        let x: Vec<f32> = (0..21 * batch).map(|_| rng.normal() as f32).collect();
+        let dout: Vec<f32> = (0..3 * batch).map(|_| rng.normal() as f32).collect();
+        let mut cache = MlpCache::default();
+        mlp.forward(&params.values, &x, batch, &mut cache);
+        let mut full = vec![0.0; 21 * batch];
+        params.zero_grad();
+        let values = params.values.clone();
+        mlp.backward(&values, &mut params.grads, &x, batch, &mut cache, &dout, Some(&mut full));
+        assert!(params.grads.iter().any(|&g| g != 0.0));
+        for rows in [0..21, 13..21, 4..9] {
+            mlp.forward(&values, &x, batch, &mut cache);
+            let mut part = vec![f32::NAN; rows.len() * batch];
+            mlp.input_gradient(&values, batch, &mut cache, &dout, rows.clone(), &mut part);
+            for b in 0..batch {
+                for (i, r) in rows.clone().enumerate() {
+                    let (want, got) = (full[b * 21 + r], part[b * rows.len() + i]);
+                    assert_eq!(
+                        want.to_bits(),
+                        got.to_bits(),
+                        "layer_norm {layer_norm}, rows {rows:?}, sample {b}, input {r}"
+                    );
+                }
+            }
+        }
+    }
+}

@@ -198,8 +198,6 @@ pub struct GciqlTrainer {
     dmean: Vec<f32>,
     dbc: Vec<f32>,
     dlog_std: Vec<f32>,
-    /// Gradients of the critic from the actor's pass, thrown away (the critic is fixed there).
-    scratch_grads: Vec<f32>,
 }
 
 /// `[(obs_dim + goal_dim + act_dim) x B]`: each column of `x` (`[(obs_dim + goal_dim) x B]`)
@@ -266,7 +264,6 @@ impl Gciql {
             dmean: Vec::new(),
             dbc: Vec::new(),
             dlog_std: Vec::new(),
-            scratch_grads: Vec::new(),
         }
     }
 
@@ -359,25 +356,18 @@ impl Gciql {
         let width = s.xa.len() / n;
         s.dmean.clear();
         s.dmean.resize(n * ad, 0.0);
-        s.scratch_grads.resize(self.critic_params.values.len(), 0.0);
-        s.dx.resize(s.xa.len(), 0.0);
+        s.dx.resize(n * ad, 0.0);
         for k in 0..2 {
             s.grad.clear();
             s.grad.extend((0..n).map(|b| if (k == 0) == (q[0][b] <= q[1][b]) { dq } else { 0.0 }));
+            // Only the actor's parameters learn from this loss: through the critic, the
+            // gradient of its action inputs alone.
             let member = &self.critic.members[k];
-            member.backward(
-                &self.critic_params.values,
-                &mut s.scratch_grads,
-                &s.xa,
-                n,
-                &mut s.q[k],
-                &s.grad,
-                Some(&mut s.dx),
-            );
+            member.input_gradient(&self.critic_params.values, n, &mut s.q[k], &s.grad, width - ad..width, &mut s.dx);
             for b in 0..n {
                 for d in 0..ad {
                     if mean[b * ad + d].abs() <= 1.0 {
-                        s.dmean[b * ad + d] += s.dx[b * width + width - ad + d];
+                        s.dmean[b * ad + d] += s.dx[b * ad + d];
                     }
                 }
             }

@@ -48,8 +48,40 @@ impl LayerNorm {
     /// Accumulates dgamma, dbeta; writes dx.
     pub fn backward<T: Float>(&self, params: &[T], grads: &mut [T], x: &[T], dy: &[T], batch: usize, dx: &mut [T]) {
         let f = self.features;
-        let gamma = &params[self.offset..self.offset + f];
         let (ggamma, gbeta) = grads[self.offset..self.offset + 2 * f].split_at_mut(f);
+        self.backward_into(params, ggamma, gbeta, x, dy, batch, dx);
+    }
+
+    /// Writes dx alone, the same bits as [`LayerNorm::backward`]'s, for a pass whose
+    /// parameter gradients nobody reads: `scratch` (at least 2 x features) takes them.
+    pub fn input_gradient<T: Float>(
+        &self,
+        params: &[T],
+        x: &[T],
+        dy: &[T],
+        batch: usize,
+        dx: &mut [T],
+        scratch: &mut [T],
+    ) {
+        let f = self.features;
+        let (ggamma, gbeta) = scratch[..2 * f].split_at_mut(f);
+        self.backward_into(params, ggamma, gbeta, x, dy, batch, dx);
+    }
+
+    /// The backward pass, accumulating dgamma and dbeta into the given slices.
+    #[allow(clippy::too_many_arguments)]
+    fn backward_into<T: Float>(
+        &self,
+        params: &[T],
+        ggamma: &mut [T],
+        gbeta: &mut [T],
+        x: &[T],
+        dy: &[T],
+        batch: usize,
+        dx: &mut [T],
+    ) {
+        let f = self.features;
+        let gamma = &params[self.offset..self.offset + f];
         let n = T::from_f64(f as f64);
         simd::dispatch(
             #[inline(always)]

@@ -117,6 +117,33 @@ impl Linear {
     }
 }
 
+impl Linear {
+    /// Writes `dx [inputs.len() x batch] = W[:, inputs]^T dy` alone: the input gradient of
+    /// some of the inputs, with no parameter gradient (the same bits as those rows of
+    /// [`Linear::backward`]'s dx).
+    pub fn input_gradient<T: Float>(
+        &self,
+        params: &[T],
+        dy: &[T],
+        batch: usize,
+        inputs: std::ops::Range<usize>,
+        dx: &mut [T],
+    ) {
+        assert!(inputs.end <= self.inputs, "input rows {inputs:?} of a {}-input layer", self.inputs);
+        let (w, _) = self.split(params);
+        let (m, n, k) = (inputs.len(), batch, self.outputs);
+        super::products::note(Product { m, n, k, a_transposed: true, b_transposed: false, accumulate: false });
+        matmul(
+            mat_mut(dx, m, batch),
+            Accum::Replace,
+            mat(w, self.outputs, self.inputs).subcols(inputs.start, m).transpose(),
+            mat(dy, self.outputs, batch),
+            T::one(),
+            par_for(m, batch, self.outputs),
+        );
+    }
+}
+
 /// Checkpoint layout, PyTorch's: `NAME.weight` [out, in] row-major (the transpose of the
 /// flat buffer's column-major W) and `NAME.bias` [out].
 impl Linear {

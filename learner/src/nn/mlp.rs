@@ -38,6 +38,8 @@ pub struct MlpCache<T> {
     out: Vec<T>,
     grad_a: Vec<T>,
     grad_b: Vec<T>,
+    /// LayerNorm parameter gradients that [`Mlp::input_gradient`] computes and drops.
+    dropped: Vec<T>,
 }
 
 impl Mlp {
@@ -118,6 +120,7 @@ impl Mlp {
         let widest = widths.iter().max().unwrap() * batch;
         cache.grad_a = vec![T::zero(); widest];
         cache.grad_b = vec![T::zero(); widest];
+        cache.dropped = vec![T::zero(); 2 * widths.iter().max().unwrap()];
     }
 
     /// Forward pass of `x` `[inputs x batch]`; returns the output `[outputs x batch]`.
@@ -177,6 +180,48 @@ impl Mlp {
                 self.linears[0].backward(params, grads, input, &grad_a[..n_out], batch, want.map(|d| &mut d[..n_in]));
             } else {
                 self.linears[k].backward(params, grads, input, &grad_a[..n_out], batch, Some(&mut grad_b[..n_in]));
+                grad_a[..n_in].copy_from_slice(&grad_b[..n_in]);
+            }
+        }
+    }
+}
+
+impl Mlp {
+    /// The input gradient alone after `forward` with the same cache: writes dL/dx for the
+    /// inputs in `inputs` into `dx` `[inputs.len() x batch]`, computing no parameter gradient
+    /// (a loss that flows through this MLP into another's parameters, as DDPG's actor loss
+    /// through the critic). The same bits as those rows of [`Mlp::backward`]'s `dx`.
+    pub fn input_gradient<T: Float>(
+        &self,
+        params: &[T],
+        batch: usize,
+        cache: &mut MlpCache<T>,
+        dout: &[T],
+        inputs: std::ops::Range<usize>,
+        dx: &mut [T],
+    ) {
+        let widths = self.config.widths.clone();
+        let MlpCache { pre, act, grad_a, grad_b, dropped, .. } = cache;
+        grad_a[..dout.len()].copy_from_slice(dout);
+        for k in (0..=self.hidden()).rev() {
+            let n_out = widths[k + 1] * batch;
+            let n_in = widths[k] * batch;
+            if k < self.hidden() {
+                if self.config.layer_norm {
+                    let (norm, d) = (&self.norms[k], &mut grad_b[..n_out]);
+                    norm.input_gradient(params, &act[k], &grad_a[..n_out], batch, d, dropped);
+                    self.config.activation.backward(&pre[k], &grad_b[..n_out], &mut grad_a[..n_out]);
+                } else {
+                    self.config.activation.backward(&pre[k], &grad_a[..n_out], &mut grad_b[..n_out]);
+                    grad_a[..n_out].copy_from_slice(&grad_b[..n_out]);
+                }
+            }
+            if k == 0 {
+                let rows = inputs.len() * batch;
+                self.linears[0].input_gradient(params, &grad_a[..n_out], batch, inputs.clone(), &mut dx[..rows]);
+            } else {
+                let all = 0..widths[k];
+                self.linears[k].input_gradient(params, &grad_a[..n_out], batch, all, &mut grad_b[..n_in]);
                 grad_a[..n_in].copy_from_slice(&grad_b[..n_in]);
             }
         }
