@@ -3,8 +3,9 @@
 # one core (BENCHMARKS.md): ROUNDS paired rounds, each `qphil bench agents` then
 # ../shared/peers/ogbench_agent_step.py on the same shapes, alternating; prints each round
 # and the median of the per-round ratios (JAX ms / qphil ms) per agent.
-# Usage: benches/agents_vs_jax.sh [--small]   (ROUNDS=5, VENV=the OGBench venv of
-#        ../shared/peers/README.md, default ../.venv-ogbench)
+# Usage: benches/agents_vs_jax.sh [--small]   (ROUNDS=5, AGENTS=hiql,gciql,gcivl,gcbc,
+#        VENV=the OGBench venv of ../shared/peers/README.md, default ../.venv-ogbench,
+#        QPHIL_BIN=a copy of the binary, else this checkout's release build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 small=${1:-}
@@ -12,11 +13,13 @@ rounds=${ROUNDS:-5}
 venv=${VENV:-../.venv-ogbench}
 peer=../shared/peers/ogbench_agent_step.py
 [ -x "$venv/bin/python" ] || { echo "no OGBench venv at $venv (see ../shared/peers/README.md)" >&2; exit 1; }
-cargo build --release --quiet
+agents=${AGENTS:-hiql,gciql,gcivl,gcbc}
+[ -n "${QPHIL_BIN:-}" ] || cargo build --release --quiet
+q=${QPHIL_BIN:-target/release/qphil}
 out=$(mktemp -d)
 for r in $(seq "$rounds"); do
-  taskset -c 0 target/release/qphil bench agents $small --json > "$out/qphil-$r.json"
-  taskset -c 0 "$venv/bin/python" "$peer" $small > "$out/jax-$r.json"
+  taskset -c 0 "$q" bench agents --agents "$agents" $small --json > "$out/qphil-$r.json"
+  taskset -c 0 "$venv/bin/python" "$peer" --agents "$agents" $small > "$out/jax-$r.json"
 done
 python3 - "$out" "$rounds" <<'PY'
 import json, statistics, sys
