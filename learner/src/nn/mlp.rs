@@ -164,15 +164,10 @@ impl Mlp {
             let n_out = widths[k + 1] * batch;
             let n_in = widths[k] * batch;
             if k < self.hidden() {
-                // grad_a is d(layer output): back through the LayerNorm, then the activation,
-                // into grad_a as d(pre).
-                if self.config.layer_norm {
-                    self.norms[k].backward(params, grads, &act[k], &grad_a[..n_out], batch, &mut grad_b[..n_out]);
-                    self.config.activation.backward(&pre[k], &grad_b[..n_out], &mut grad_a[..n_out]);
-                } else {
-                    self.config.activation.backward(&pre[k], &grad_a[..n_out], &mut grad_b[..n_out]);
-                    grad_a[..n_out].copy_from_slice(&grad_b[..n_out]);
-                }
+                let (a, b) = (&mut grad_a[..n_out], &mut grad_b[..n_out]);
+                self.hidden_backward(k, &pre[k], a, b, |norm, dy, d| {
+                    norm.backward(params, grads, &act[k], dy, batch, d)
+                });
             }
             let input = self.layer_input(k, x, act, normed);
             if k == 0 {
@@ -182,6 +177,28 @@ impl Mlp {
                 self.linears[k].backward(params, grads, input, &grad_a[..n_out], batch, Some(&mut grad_b[..n_in]));
                 grad_a[..n_in].copy_from_slice(&grad_b[..n_in]);
             }
+        }
+    }
+}
+
+impl Mlp {
+    /// Back through hidden layer `k`'s LayerNorm (by `norm_backward(norm, dy, dx)`, when
+    /// the MLP has one) and its activation: `grad_a` holds d(layer output) on entry and
+    /// d(pre-activation) on return; `grad_b` is scratch.
+    fn hidden_backward<T: Float>(
+        &self,
+        k: usize,
+        pre: &[T],
+        grad_a: &mut [T],
+        grad_b: &mut [T],
+        norm_backward: impl FnOnce(&LayerNorm, &[T], &mut [T]),
+    ) {
+        if self.config.layer_norm {
+            norm_backward(&self.norms[k], grad_a, grad_b);
+            self.config.activation.backward(pre, grad_b, grad_a);
+        } else {
+            self.config.activation.backward(pre, grad_a, grad_b);
+            grad_a.copy_from_slice(grad_b);
         }
     }
 }
@@ -207,14 +224,11 @@ impl Mlp {
             let n_out = widths[k + 1] * batch;
             let n_in = widths[k] * batch;
             if k < self.hidden() {
-                if self.config.layer_norm {
-                    let (norm, d) = (&self.norms[k], &mut grad_b[..n_out]);
-                    norm.input_gradient(params, &act[k], &grad_a[..n_out], batch, d, dropped);
-                    self.config.activation.backward(&pre[k], &grad_b[..n_out], &mut grad_a[..n_out]);
-                } else {
-                    self.config.activation.backward(&pre[k], &grad_a[..n_out], &mut grad_b[..n_out]);
-                    grad_a[..n_out].copy_from_slice(&grad_b[..n_out]);
-                }
+                let (a, b) = (&mut grad_a[..n_out], &mut grad_b[..n_out]);
+                let norm_dx = |norm: &LayerNorm, dy: &[T], d: &mut [T]| {
+                    norm.input_gradient(params, &act[k], dy, batch, d, dropped)
+                };
+                self.hidden_backward(k, &pre[k], a, b, norm_dx);
             }
             if k == 0 {
                 let rows = inputs.len() * batch;
