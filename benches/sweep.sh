@@ -13,7 +13,8 @@
 # default's row can be checked against the table. One JSON line per run; finished runs are
 # kept. One core per copy: training runs on the threads it has, evaluation with --jobs 1.
 # Usage: benches/sweep.sh   (MAZE=large SEED=0 VAL_SEED=1000 OUT=folder
-#        AGENTS="qphil hiql hiql-norep gcivl gciql gcbc" VARIANTS="default lr/3 lr*3 ext/3 ext*3")
+#        AGENTS="qphil hiql hiql-norep gcivl gciql gcbc" VARIANTS="default lr/3 lr*3 ext/3 ext*3";
+#        one more variant: lr*10)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 maze=${MAZE:-large}
@@ -33,7 +34,8 @@ data="$out/pointmaze-$maze-diverse.npz"
 # agent's own defaults (qphil train KIND --print-config).
 settings() {
   local v=$1 a=$2 f
-  case $v in default) return ;; lr/3) f=0.333333333 ;; lr\*3) f=3 ;; ext/3) f=0.333333333 ;; ext\*3) f=3 ;; esac
+  case $v in default) return ;; lr/3) f=0.333333333 ;; lr\*3) f=3 ;; lr\*10) f=10 ;; ext/3) f=0.333333333 ;; ext\*3) f=3 ;;
+    *) echo "unknown variant $v" >&2; exit 1 ;; esac
   local kind=${a%-norep}
   [ "$a" = hiql-norep ] && echo 'use_rep = false'
   python3 - "$kind" "${v%[/*]*}" "$f" <<'PY'
@@ -64,7 +66,8 @@ export Q=$q
 for a in $agents; do
   for v in $variants; do
     [ "$a" = gcbc ] && [ "${v#ext}" != "$v" ] && continue
-    case $v in default) name=$a ;; lr/3) name=$a-lr-d3 ;; lr\*3) name=$a-lr-x3 ;; ext/3) name=$a-ext-d3 ;; ext\*3) name=$a-ext-x3 ;; esac
+    case $v in default) name=$a ;; lr/3) name=$a-lr-d3 ;; lr\*3) name=$a-lr-x3 ;; lr\*10) name=$a-lr-x10 ;;
+      ext/3) name=$a-ext-d3 ;; ext\*3) name=$a-ext-x3 ;; esac
     dir="$out/pointmaze-$maze-$name-seed-$seed"
     cfgfile="$out/$name.toml"
     { [ "$a" = hiql-norep ] && [ "$v" = default ] && echo 'use_rep = false'; settings "$v" "$a"; } > "$cfgfile"
