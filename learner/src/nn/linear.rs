@@ -102,17 +102,7 @@ impl Linear {
             },
         );
         if let Some(dx) = dx {
-            let (w, _) = self.split(params);
-            let (m, n, k) = (self.inputs, batch, self.outputs);
-            super::products::note(Product { m, n, k, a_transposed: true, b_transposed: false, accumulate: false });
-            matmul(
-                mat_mut(dx, self.inputs, batch),
-                Accum::Replace,
-                mat(w, self.outputs, self.inputs).transpose(),
-                mat(dy, self.outputs, batch),
-                T::one(),
-                par_for(self.inputs, batch, self.outputs),
-            );
+            self.input_gradient(params, dy, batch, 0..self.inputs, dx);
         }
     }
 }

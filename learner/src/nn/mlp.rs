@@ -155,7 +155,7 @@ impl Mlp {
         dout: &[T],
         dx: Option<&mut [T]>,
     ) {
-        let widths = self.config.widths.clone();
+        let widths = &self.config.widths;
         let mut dx = dx;
         let MlpCache { pre, normed, act, grad_a, grad_b, .. } = cache;
         // grad_a holds dL/d(output of layer k) as we walk down.
@@ -217,7 +217,7 @@ impl Mlp {
         inputs: std::ops::Range<usize>,
         dx: &mut [T],
     ) {
-        let widths = self.config.widths.clone();
+        let widths = &self.config.widths;
         let MlpCache { pre, act, grad_a, grad_b, dropped, .. } = cache;
         grad_a[..dout.len()].copy_from_slice(dout);
         for k in (0..=self.hidden()).rev() {
