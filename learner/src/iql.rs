@@ -228,6 +228,18 @@ fn members(
     value.forward(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
 }
 
+/// [`members`] for outputs no backward pass follows (targets, advantages): the same bits,
+/// less memory written.
+fn members_inference(
+    value: &Ensemble,
+    params: &Params<f32>,
+    x: &[f32],
+    n: usize,
+    caches: &mut Vec<MlpCache<f32>>,
+) -> Vec<Vec<f32>> {
+    value.forward_inference(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
+}
+
 /// The mean over members of row `b`.
 fn member_mean(v: &[Vec<f32>], b: usize) -> f32 {
     v.iter().map(|m| m[b]).reduce(|a, x| a + x).unwrap_or(0.0) / v.len() as f32
@@ -368,8 +380,8 @@ impl GoalPolicy {
         let n = batch.len();
         self.input(&batch.obs, &batch.goals, &mut s.x);
         self.input(&batch.next_obs, &batch.goals, &mut s.x_next);
-        let tn = members(&self.value, &self.target_params, &s.x_next, n, &mut s.t_next);
-        let tc = members(&self.value, &self.target_params, &s.x, n, &mut s.t);
+        let tn = members_inference(&self.value, &self.target_params, &s.x_next, n, &mut s.t_next);
+        let tc = members_inference(&self.value, &self.target_params, &s.x, n, &mut s.t);
         s.values = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
         let gamma = c.discount as f32;
         s.adv.resize(n, 0.0);
@@ -410,10 +422,10 @@ impl GoalPolicy {
         if !same {
             self.input(&actor_batch.obs, &actor_batch.goals, &mut s.x);
             self.input(&actor_batch.next_obs, &actor_batch.goals, &mut s.x_next);
-            s.values = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
+            s.values = members_inference(&self.value, &self.value_params, &s.x, n, &mut s.v);
         }
         assert_eq!(s.values[0].len(), n, "the actor batch has the value batch's size");
-        let vn = members(&self.value, &self.value_params, &s.x_next, n, &mut s.v_next);
+        let vn = members_inference(&self.value, &self.value_params, &s.x_next, n, &mut s.v_next);
         s.weights.resize(n, 0.0);
         let (beta, clip) = (self.config.beta as f32, self.config.awr_clip as f32);
         let mut mean_adv = 0.0f64;
@@ -519,7 +531,7 @@ impl GoalPolicy {
         let n = goals.len() / self.goal_dim;
         let mut x = Vec::new();
         self.input(obs, goals, &mut x);
-        let v = members(&self.value, &self.value_params, &x, n, &mut Vec::new());
+        let v = members_inference(&self.value, &self.value_params, &x, n, &mut Vec::new());
         (0..n).map(|b| member_mean(&v, b)).collect()
     }
 

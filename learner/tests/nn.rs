@@ -412,3 +412,86 @@ fn the_input_gradient_alone_has_the_backward_passes_bits() {
         }
     }
 }
+
+/// The MLP's fused passes (each hidden layer's bias, activation and LayerNorm one sample at
+/// a time; inference in place) against its layers called one after another: the same bits.
+#[test]
+fn the_fused_mlp_passes_have_the_layers_bits() {
+    for (activation, layer_norm) in
+        [(Activation::Gelu, true), (Activation::Relu, true), (Activation::Gelu, false), (Activation::Relu, false)]
+    {
+        let what = format!("{activation:?}, layer_norm {layer_norm}");
+        let mut rng = Rng::new(8);
+        let mut params = Params::<f32>::new();
+        let widths = vec![21, 40, 33, 3];
+        let mlp = Mlp::new(&mut params, MlpConfig { widths: widths.clone(), activation, layer_norm }, &mut rng);
+        let batch = 19;
+        let x: Vec<f32> = (0..21 * batch).map(|_| rng.normal() as f32).collect();
+        let dout: Vec<f32> = (0..3 * batch).map(|_| rng.normal() as f32).collect();
+        let values = params.values.clone();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+
+        // The layers one after another.
+        let (lin, norms) = (mlp.linears(), mlp.norms());
+        let (mut inputs, mut pres, mut acts) = (vec![x.clone()], Vec::new(), Vec::new());
+        for k in 0..2 {
+            let mut pre = vec![0.0; widths[k + 1] * batch];
+            lin[k].forward(&values, &inputs[k], batch, &mut pre);
+            let mut act = vec![0.0; pre.len()];
+            activation.forward(&pre, &mut act);
+            let next = match layer_norm {
+                true => {
+                    let mut y = vec![0.0; act.len()];
+                    norms[k].forward(&values, &act, batch, &mut y);
+                    y
+                }
+                false => act.clone(),
+            };
+            pres.push(pre);
+            acts.push(act);
+            inputs.push(next);
+        }
+        let mut y = vec![0.0; 3 * batch];
+        lin[2].forward(&values, &inputs[2], batch, &mut y);
+        let mut grads = vec![0.0; values.len()];
+        let mut d = vec![0.0; widths[2] * batch];
+        lin[2].backward(&values, &mut grads, &inputs[2], &dout, batch, Some(&mut d));
+        for k in (0..2).rev() {
+            let mut da = vec![0.0; d.len()];
+            match layer_norm {
+                true => norms[k].backward(&values, &mut grads, &acts[k], &d, batch, &mut da),
+                false => da.copy_from_slice(&d),
+            }
+            let mut dpre = vec![0.0; d.len()];
+            activation.backward(&pres[k], &da, &mut dpre);
+            d = vec![0.0; widths[k] * batch];
+            lin[k].backward(&values, &mut grads, &inputs[k], &dpre, batch, Some(&mut d));
+        }
+
+        let mut cache = MlpCache::default();
+        let out = mlp.forward(&values, &x, batch, &mut cache).to_vec();
+        assert_eq!(bits(&out), bits(&y), "{what}: forward");
+        let mut dx = vec![0.0; 21 * batch];
+        params.zero_grad();
+        mlp.backward(&values, &mut params.grads, &x, batch, &mut cache, &dout, Some(&mut dx));
+        assert_eq!(bits(&params.grads), bits(&grads), "{what}: parameter gradients");
+        assert_eq!(bits(&dx), bits(&d), "{what}: input gradient");
+        let inference = mlp.forward_inference(&values, &x, batch, &mut cache).to_vec();
+        assert_eq!(bits(&inference), bits(&y), "{what}: inference forward");
+    }
+}
+
+#[test]
+#[should_panic(expected = "MLP backward after an inference forward pass")]
+fn backward_refuses_an_inference_pass() {
+    let mut rng = Rng::new(8);
+    let mut params = Params::<f32>::new();
+    let config = MlpConfig { widths: vec![3, 5, 2], activation: Activation::Gelu, layer_norm: true };
+    let mlp = Mlp::new(&mut params, config, &mut rng);
+    let x = vec![0.5f32; 3 * 4];
+    let mut cache = MlpCache::default();
+    mlp.forward(&params.values, &x, 4, &mut cache);
+    mlp.forward_inference(&params.values, &x, 4, &mut cache);
+    let values = params.values.clone();
+    mlp.backward(&values, &mut params.grads, &x, 4, &mut cache, &[1.0; 8], None);
+}

@@ -273,7 +273,7 @@ impl Gciql {
         let n = batch.len();
         self.norm.input(&batch.obs, &batch.goals, self.goal_dim, &mut s.x);
         with_actions(&s.x, &batch.actions, self.act_dim, &mut s.xa);
-        let q = self.critic.forward(&self.target_params.values, &s.xa, n, &mut s.q);
+        let q = self.critic.forward_inference(&self.target_params.values, &s.xa, n, &mut s.q);
         s.targets.clear();
         s.targets.extend((0..n).map(|b| q[0][b].min(q[1][b])));
         self.value_params.zero_grad();
@@ -299,7 +299,7 @@ impl Gciql {
         self.norm.input(&batch.obs, &batch.goals, self.goal_dim, &mut s.x);
         self.norm.input(&batch.next_obs, &batch.goals, self.goal_dim, &mut s.x_next);
         with_actions(&s.x, &batch.actions, self.act_dim, &mut s.xa);
-        let next_v = self.value.forward(&self.value_params.values, &s.x_next, n, &mut s.v_next);
+        let next_v = self.value.forward_inference(&self.value_params.values, &s.x_next, n, &mut s.v_next);
         let gamma = self.config.discount as f32;
         s.targets.clear();
         s.targets.extend((0..n).map(|b| batch.rewards[b] + gamma * batch.masks[b] * next_v[b]));

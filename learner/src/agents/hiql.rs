@@ -346,7 +346,10 @@ pub struct HiqlTrainer {
     x_next: Vec<f32>,
     v: Vec<MlpCache<f32>>,
     t: Vec<MlpCache<f32>>,
+    /// The actor pass of [`Hiql::awr_actor`]: the low actor's, and the high actor's (a shape
+    /// of its own, so that neither reallocates the other's buffers every update).
     actor: MlpCache<f32>,
+    high_actor: MlpCache<f32>,
     dv: Vec<f32>,
     dx: Vec<f32>,
     dz: Vec<f32>,
@@ -391,6 +394,18 @@ fn members(
     caches: &mut Vec<MlpCache<f32>>,
 ) -> Vec<Vec<f32>> {
     value.forward(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
+}
+
+/// [`members`] for outputs no backward pass follows (targets, advantages): the same bits,
+/// less memory written.
+fn members_inference(
+    value: &Ensemble,
+    params: &Params<f32>,
+    x: &[f32],
+    n: usize,
+    caches: &mut Vec<MlpCache<f32>>,
+) -> Vec<Vec<f32>> {
+    value.forward_inference(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
 }
 
 impl Hiql {
@@ -471,7 +486,7 @@ impl Hiql {
 
     /// z(s, g) for standardised states `s` and goals `g` into `pass` (its cache kept for
     /// [`Hiql::rep_backward`]); the goal itself without representation.
-    fn rep_forward(&self, s: &[f32], g: &[f32], pass: &mut RepPass) {
+    fn rep_forward(&self, s: &[f32], g: &[f32], pass: &mut RepPass, train: bool) {
         let (od, gd) = (self.obs_dim, self.goal_dim);
         let Some(rep) = &self.rep else {
             pass.z.clear();
@@ -481,7 +496,12 @@ impl Hiql {
         let n = s.len() / od;
         concat(s, od, g, gd, &mut pass.x);
         pass.raw.clear();
-        pass.raw.extend_from_slice(rep.forward(&self.rep_params.values, &pass.x, n, &mut pass.cache));
+        let values = &self.rep_params.values;
+        let raw = match train {
+            true => rep.forward(values, &pass.x, n, &mut pass.cache),
+            false => rep.forward_inference(values, &pass.x, n, &mut pass.cache),
+        };
+        pass.raw.extend_from_slice(raw);
         pass.z.resize(pass.raw.len(), 0.0);
         let d = self.config.rep_dim;
         l2_normalize(&pass.raw, d, (d as f64).sqrt(), &mut pass.z);
@@ -502,7 +522,7 @@ impl Hiql {
     fn value_of(&self, s: &[f32], z: &[f32], x: &mut Vec<f32>, caches: &mut Vec<MlpCache<f32>>) -> Vec<f32> {
         let n = s.len() / self.obs_dim;
         concat(s, self.obs_dim, z, self.z_dim(), x);
-        let v = members(&self.value, &self.value_params, x, n, caches);
+        let v = members_inference(&self.value, &self.value_params, x, n, caches);
         (0..n).map(|b| member_mean(&v, b)).collect()
     }
 
@@ -528,12 +548,12 @@ impl Hiql {
         let gamma = self.config.discount as f32;
         let mut pass = std::mem::take(&mut s.rep_value);
         let mut next = std::mem::take(&mut s.rep_value_next);
-        self.rep_forward(&s.s, &s.g_value, &mut pass);
-        self.rep_forward(&s.s_next, &s.g_value, &mut next);
+        self.rep_forward(&s.s, &s.g_value, &mut pass, true);
+        self.rep_forward(&s.s_next, &s.g_value, &mut next, false);
         concat(&s.s, od, &pass.z, zd, &mut s.x);
         concat(&s.s_next, od, &next.z, zd, &mut s.x_next);
-        let tn = members(&self.value, &self.target_params, &s.x_next, n, &mut s.t);
-        let tc = members(&self.value, &self.target_params, &s.x, n, &mut s.t);
+        let tn = members_inference(&self.value, &self.target_params, &s.x_next, n, &mut s.t);
+        let tc = members_inference(&self.value, &self.target_params, &s.x, n, &mut s.t);
         let v = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
         s.adv.resize(n, 0.0);
         for b in 0..n {
@@ -639,13 +659,13 @@ impl Hiql {
         let (n, od, zd) = (batch.len(), self.obs_dim, self.z_dim());
         let mut pass = std::mem::take(&mut s.rep_low);
         let mut next = std::mem::take(&mut s.rep_low_next);
-        self.rep_forward(&s.s, &s.g_low, &mut pass);
-        self.rep_forward(&s.s_next, &s.g_low, &mut next);
+        let rep_grad = self.config.low_actor_rep_grad && self.rep.is_some();
+        self.rep_forward(&s.s, &s.g_low, &mut pass, rep_grad);
+        self.rep_forward(&s.s_next, &s.g_low, &mut next, false);
         let v = self.value_of(&s.s, &pass.z, &mut s.x, &mut s.v);
         let nv = self.value_of(&s.s_next, &next.z, &mut s.x_next, &mut s.v);
         let mean_adv = self.awr_weights(self.config.low_alpha, &v, &nv, &mut s.weights);
         // s.x is [s; z(s, w)] from the value above: the low actor's input.
-        let rep_grad = self.config.low_actor_rep_grad && self.rep.is_some();
         s.dx.resize((od + zd) * n, 0.0);
         let names = ["low_actor/loss", "low_actor/adv", "low_actor/bc_log_prob", "low_actor/mse", "low_actor/std"];
         let x = std::mem::take(&mut s.x);
@@ -680,9 +700,9 @@ impl Hiql {
         let mut goal = std::mem::take(&mut s.rep_high);
         let mut at_target = std::mem::take(&mut s.rep_high_target);
         let mut target = std::mem::take(&mut s.rep_target);
-        self.rep_forward(&s.s, &s.g_high, &mut goal);
-        self.rep_forward(&s.s_target, &s.g_high, &mut at_target);
-        self.rep_forward(&s.s, &s.g_target, &mut target);
+        self.rep_forward(&s.s, &s.g_high, &mut goal, false);
+        self.rep_forward(&s.s_target, &s.g_high, &mut at_target, false);
+        self.rep_forward(&s.s, &s.g_target, &mut target, false);
         let v = self.value_of(&s.s, &goal.z, &mut s.x, &mut s.v);
         let nv = self.value_of(&s.s_target, &at_target.z, &mut s.x_next, &mut s.v);
         let mean_adv = self.awr_weights(self.config.high_alpha, &v, &nv, &mut s.weights);
@@ -690,8 +710,12 @@ impl Hiql {
         let names = ["high_actor/loss", "high_actor/adv", "high_actor/bc_log_prob", "high_actor/mse", "high_actor/std"];
         let x = std::mem::take(&mut s.x);
         let std = self.config.actor_std;
-        let (loss, metrics) =
-            Hiql::awr_actor(&self.high, &mut self.high_params, &x, &target.z, std, s, names, mean_adv, None);
+        let (loss, metrics) = {
+            std::mem::swap(&mut s.actor, &mut s.high_actor);
+            let out = Hiql::awr_actor(&self.high, &mut self.high_params, &x, &target.z, std, s, names, mean_adv, None);
+            std::mem::swap(&mut s.actor, &mut s.high_actor);
+            out
+        };
         s.x = x;
         (s.rep_high, s.rep_high_target, s.rep_target) = (goal, at_target, target);
         let _ = batch;
@@ -745,6 +769,7 @@ impl Hiql {
             v: Vec::new(),
             t: Vec::new(),
             actor: MlpCache::default(),
+            high_actor: MlpCache::default(),
             dv: Vec::new(),
             dx: Vec::new(),
             dz: Vec::new(),
@@ -790,7 +815,7 @@ impl Hiql {
         let (mut s, mut g, mut pass) = (Vec::new(), Vec::new(), RepPass::default());
         standardise(&self.norm, obs, self.obs_dim, &mut s);
         standardise(&self.norm, goals, self.goal_dim, &mut g);
-        self.rep_forward(&s, &g, &mut pass);
+        self.rep_forward(&s, &g, &mut pass, false);
         self.value_of(&s, &pass.z, &mut Vec::new(), &mut Vec::new())
     }
 
@@ -978,7 +1003,7 @@ mod tests {
     /// stop-gradient of the target side), as a function of the online pass alone.
     fn online_value_loss(h: &Hiql, s: &HiqlTrainer, targets: &[Vec<f32>], adv: &[f32]) -> f64 {
         let mut pass = RepPass::default();
-        h.rep_forward(&s.s, &s.g_value, &mut pass);
+        h.rep_forward(&s.s, &s.g_value, &mut pass, false);
         let mut x = Vec::new();
         concat(&s.s, h.obs_dim, &pass.z, h.z_dim(), &mut x);
         let v = members(&h.value, &h.value_params, &x, 4, &mut Vec::new());
@@ -995,8 +1020,8 @@ mod tests {
             // The value loss by hand from the networks' outputs.
             let mut z = RepPass::default();
             let mut zn = RepPass::default();
-            h.rep_forward(&s.s, &s.g_value, &mut z);
-            h.rep_forward(&s.s_next, &s.g_value, &mut zn);
+            h.rep_forward(&s.s, &s.g_value, &mut z, false);
+            h.rep_forward(&s.s_next, &s.g_value, &mut zn, false);
             if use_rep {
                 for col in z.z.chunks_exact(4) {
                     let norm: f32 = col.iter().map(|v| v * v).sum::<f32>().sqrt();

@@ -40,12 +40,7 @@ impl Activation {
     pub fn forward<T: Float>(self, x: &[T], y: &mut [T]) {
         super::simd::dispatch(
             #[inline(always)]
-            || match self {
-                Activation::Relu => {
-                    x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = if a > T::zero() { a } else { T::zero() })
-                }
-                Activation::Gelu => x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = gelu_from_tanh(a, gelu_tanh(a))),
-            },
+            || self.apply(x, y),
         )
     }
 
@@ -53,19 +48,81 @@ impl Activation {
     pub fn backward<T: Float>(self, x: &[T], dy: &[T], dx: &mut [T]) {
         super::simd::dispatch(
             #[inline(always)]
-            || match self {
-                Activation::Relu => x
-                    .iter()
-                    .zip(dy)
-                    .zip(dx.iter_mut())
-                    .for_each(|((&a, &g), d)| *d = if a > T::zero() { g } else { T::zero() }),
-                Activation::Gelu => x
-                    .iter()
-                    .zip(dy)
-                    .zip(dx.iter_mut())
-                    .for_each(|((&a, &g), d)| *d = gelu_grad_from_tanh(a, gelu_tanh(a), g)),
-            },
+            || self.apply_backward(x, dy, dx),
         )
+    }
+
+    /// [`Activation::forward`]'s loop alone, for a caller already inside
+    /// [`super::simd::dispatch`] (the same bits).
+    #[inline(always)]
+    pub(crate) fn apply<T: Float>(self, x: &[T], y: &mut [T]) {
+        match self {
+            Activation::Relu => {
+                x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = if a > T::zero() { a } else { T::zero() })
+            }
+            Activation::Gelu => x.iter().zip(y.iter_mut()).for_each(|(&a, b)| *b = gelu_from_tanh(a, gelu_tanh(a))),
+        }
+    }
+
+    /// [`Activation::backward`]'s loop alone, for a caller already inside
+    /// [`super::simd::dispatch`] (the same bits).
+    #[inline(always)]
+    pub(crate) fn apply_backward<T: Float>(self, x: &[T], dy: &[T], dx: &mut [T]) {
+        match self {
+            Activation::Relu => x
+                .iter()
+                .zip(dy)
+                .zip(dx.iter_mut())
+                .for_each(|((&a, &g), d)| *d = if a > T::zero() { g } else { T::zero() }),
+            Activation::Gelu => x
+                .iter()
+                .zip(dy)
+                .zip(dx.iter_mut())
+                .for_each(|((&a, &g), d)| *d = gelu_grad_from_tanh(a, gelu_tanh(a), g)),
+        }
+    }
+
+    /// y = f(y) in place, element-wise (the same bits as [`Activation::apply`]).
+    #[inline(always)]
+    pub(crate) fn apply_in_place<T: Float>(self, y: &mut [T]) {
+        match self {
+            Activation::Relu => y.iter_mut().for_each(|b| *b = if *b > T::zero() { *b } else { T::zero() }),
+            Activation::Gelu => y.iter_mut().for_each(|b| *b = gelu_from_tanh(*b, gelu_tanh(*b))),
+        }
+    }
+
+    /// dy = f'(x) dy in place, element-wise (the same bits as [`Activation::apply_backward`]
+    /// into another buffer).
+    #[inline(always)]
+    pub(crate) fn apply_backward_in_place<T: Float>(self, x: &[T], dy: &mut [T]) {
+        match self {
+            Activation::Relu => {
+                x.iter().zip(dy.iter_mut()).for_each(|(&a, d)| *d = if a > T::zero() { *d } else { T::zero() })
+            }
+            Activation::Gelu => {
+                x.iter().zip(dy.iter_mut()).for_each(|(&a, d)| *d = gelu_grad_from_tanh(a, gelu_tanh(a), *d))
+            }
+        }
+    }
+}
+
+/// GELU of `x` into `y` with each element's tanh into `tanh` (for [`gelu_grad_column`]),
+/// for a caller already inside [`super::simd::dispatch`]: the same bits as
+/// [`Activation::forward`].
+#[inline(always)]
+pub(crate) fn gelu_column<T: Float>(x: &[T], tanh: &mut [T], y: &mut [T]) {
+    for ((&a, t), y) in x.iter().zip(tanh.iter_mut()).zip(y.iter_mut()) {
+        *t = gelu_tanh(a);
+        *y = gelu_from_tanh(a, *t);
+    }
+}
+
+/// GELU's backward pass from the kept tanh, for a caller already inside
+/// [`super::simd::dispatch`]: the same bits as [`Activation::backward`].
+#[inline(always)]
+pub(crate) fn gelu_grad_column<T: Float>(x: &[T], tanh: &[T], dy: &[T], dx: &mut [T]) {
+    for (((&a, &t), &g), d) in x.iter().zip(tanh).zip(dy).zip(dx.iter_mut()) {
+        *d = gelu_grad_from_tanh(a, t, g);
     }
 }
 

@@ -31,18 +31,37 @@ impl LayerNorm {
 
     pub fn forward<T: Float>(&self, params: &[T], x: &[T], batch: usize, y: &mut [T]) {
         let f = self.features;
-        let (gamma, beta) = params[self.offset..self.offset + 2 * f].split_at(f);
         simd::dispatch(
             #[inline(always)]
             || {
                 for (xc, yc) in x[..batch * f].chunks_exact(f).zip(y[..batch * f].chunks_exact_mut(f)) {
-                    let (mean, rstd) = self.stats(xc);
-                    for (((y, &x), &g), &b) in yc.iter_mut().zip(xc).zip(gamma).zip(beta) {
-                        *y = (x - mean) * rstd * g + b;
-                    }
+                    self.forward_column(params, xc, yc);
                 }
             },
         )
+    }
+
+    /// One sample's forward pass, for a caller already inside [`simd::dispatch`] (the
+    /// column loop of [`LayerNorm::forward`], the same bits).
+    #[inline(always)]
+    pub(crate) fn forward_column<T: Float>(&self, params: &[T], xc: &[T], yc: &mut [T]) {
+        let f = self.features;
+        let (gamma, beta) = params[self.offset..self.offset + 2 * f].split_at(f);
+        let (mean, rstd) = self.stats(xc);
+        for (((y, &x), &g), &b) in yc.iter_mut().zip(xc).zip(gamma).zip(beta) {
+            *y = (x - mean) * rstd * g + b;
+        }
+    }
+
+    /// [`LayerNorm::forward_column`] in place (the same bits).
+    #[inline(always)]
+    pub(crate) fn forward_column_in_place<T: Float>(&self, params: &[T], col: &mut [T]) {
+        let f = self.features;
+        let (gamma, beta) = params[self.offset..self.offset + 2 * f].split_at(f);
+        let (mean, rstd) = self.stats(col);
+        for ((v, &g), &b) in col.iter_mut().zip(gamma).zip(beta) {
+            *v = (*v - mean) * rstd * g + b;
+        }
     }
 
     /// Accumulates dgamma, dbeta; writes dx.
@@ -81,8 +100,6 @@ impl LayerNorm {
         dx: &mut [T],
     ) {
         let f = self.features;
-        let gamma = &params[self.offset..self.offset + f];
-        let n = T::from_f64(f as f64);
         simd::dispatch(
             #[inline(always)]
             || {
@@ -91,47 +108,65 @@ impl LayerNorm {
                     .zip(dy[..batch * f].chunks_exact(f))
                     .zip(dx[..batch * f].chunks_exact_mut(f))
                 {
-                    let (mean, rstd) = self.stats(xc);
-                    // xhat = (x - mean) rstd; dxhat = dy gamma;
-                    // dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
-                    // s1 = sum(dy gamma); s2 = sum(dy gamma (x - mean)) rstd.
-                    // One pass: the parameter gradients and both sums (16 partial sums each).
-                    let (mut a1, mut a2) = ([T::zero(); 16], [T::zero(); 16]);
-                    let whole = f / 16 * 16;
-                    let (gg_main, gg_rest) = ggamma.split_at_mut(whole);
-                    let (gb_main, gb_rest) = gbeta.split_at_mut(whole);
-                    let lanes = dyc
-                        .chunks_exact(16)
-                        .zip(xc.chunks_exact(16))
-                        .zip(gamma.chunks_exact(16))
-                        .zip(gg_main.chunks_exact_mut(16))
-                        .zip(gb_main.chunks_exact_mut(16));
-                    for ((((d, x), g), gg), gb) in lanes {
-                        for l in 0..16 {
-                            let c = x[l] - mean;
-                            let dg = d[l] * g[l];
-                            gg[l] += d[l] * c * rstd;
-                            gb[l] += d[l];
-                            a1[l] += dg;
-                            a2[l] += dg * c;
-                        }
-                    }
-                    let (mut s1, mut s2) =
-                        (a1.iter().fold(T::zero(), |a, &v| a + v), a2.iter().fold(T::zero(), |a, &v| a + v));
-                    for (k, (gg, gb)) in gg_rest.iter_mut().zip(gb_rest.iter_mut()).enumerate() {
-                        let (d, c) = (dyc[whole + k], xc[whole + k] - mean);
-                        *gg += d * c * rstd;
-                        *gb += d;
-                        s1 += d * gamma[whole + k];
-                        s2 += d * gamma[whole + k] * c;
-                    }
-                    let (m1, m2) = (s1 / n, s2 * rstd / n);
-                    for (((d, &x), &dyv), &g) in dxc.iter_mut().zip(xc).zip(dyc).zip(gamma) {
-                        *d = rstd * (dyv * g - m1 - (x - mean) * rstd * m2);
-                    }
+                    self.backward_column(params, ggamma, gbeta, xc, dyc, dxc);
                 }
             },
         )
+    }
+
+    /// One sample's backward pass (dgamma and dbeta accumulated, dx written), for a caller
+    /// already inside [`simd::dispatch`]: the column loop of [`LayerNorm::backward`], so the
+    /// same bits when called for the columns in order.
+    #[inline(always)]
+    pub(crate) fn backward_column<T: Float>(
+        &self,
+        params: &[T],
+        ggamma: &mut [T],
+        gbeta: &mut [T],
+        xc: &[T],
+        dyc: &[T],
+        dxc: &mut [T],
+    ) {
+        let f = self.features;
+        let gamma = &params[self.offset..self.offset + f];
+        let n = T::from_f64(f as f64);
+        let (mean, rstd) = self.stats(xc);
+        // xhat = (x - mean) rstd; dxhat = dy gamma;
+        // dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
+        // s1 = sum(dy gamma); s2 = sum(dy gamma (x - mean)) rstd.
+        // One pass: the parameter gradients and both sums (16 partial sums each).
+        let (mut a1, mut a2) = ([T::zero(); 16], [T::zero(); 16]);
+        let whole = f / 16 * 16;
+        let (gg_main, gg_rest) = ggamma[..f].split_at_mut(whole);
+        let (gb_main, gb_rest) = gbeta[..f].split_at_mut(whole);
+        let lanes = dyc
+            .chunks_exact(16)
+            .zip(xc.chunks_exact(16))
+            .zip(gamma.chunks_exact(16))
+            .zip(gg_main.chunks_exact_mut(16))
+            .zip(gb_main.chunks_exact_mut(16));
+        for ((((d, x), g), gg), gb) in lanes {
+            for l in 0..16 {
+                let c = x[l] - mean;
+                let dg = d[l] * g[l];
+                gg[l] += d[l] * c * rstd;
+                gb[l] += d[l];
+                a1[l] += dg;
+                a2[l] += dg * c;
+            }
+        }
+        let (mut s1, mut s2) = (a1.iter().fold(T::zero(), |a, &v| a + v), a2.iter().fold(T::zero(), |a, &v| a + v));
+        for (k, (gg, gb)) in gg_rest.iter_mut().zip(gb_rest.iter_mut()).enumerate() {
+            let (d, c) = (dyc[whole + k], xc[whole + k] - mean);
+            *gg += d * c * rstd;
+            *gb += d;
+            s1 += d * gamma[whole + k];
+            s2 += d * gamma[whole + k] * c;
+        }
+        let (m1, m2) = (s1 / n, s2 * rstd / n);
+        for (((d, &x), &dyv), &g) in dxc.iter_mut().zip(xc).zip(dyc).zip(gamma) {
+            *d = rstd * (dyv * g - m1 - (x - mean) * rstd * m2);
+        }
     }
 }
 

@@ -79,18 +79,7 @@ impl Linear {
         batch: usize,
         dx: Option<&mut [T]>,
     ) {
-        let wlen = self.inputs * self.outputs;
-        let (gw, gb) = grads[self.offset..self.offset + wlen + self.outputs].split_at_mut(wlen);
-        let (m, n, k) = (self.outputs, self.inputs, batch);
-        super::products::note(Product { m, n, k, a_transposed: false, b_transposed: true, accumulate: true });
-        matmul(
-            mat_mut(gw, self.outputs, self.inputs),
-            Accum::Add,
-            mat(dy, self.outputs, batch),
-            mat(x, self.inputs, batch).transpose(),
-            T::one(),
-            par_for(self.outputs, self.inputs, batch),
-        );
+        let gb = self.bias_grad_mut(grads);
         super::simd::dispatch(
             #[inline(always)]
             || {
@@ -101,9 +90,41 @@ impl Linear {
                 }
             },
         );
+        self.weight_backward(params, grads, x, dy, batch, dx);
+    }
+
+    /// [`Linear::backward`] without db, for a caller that accumulated it in a pass of its
+    /// own (column by column, in order: the same bits).
+    pub fn weight_backward<T: Float>(
+        &self,
+        params: &[T],
+        grads: &mut [T],
+        x: &[T],
+        dy: &[T],
+        batch: usize,
+        dx: Option<&mut [T]>,
+    ) {
+        let wlen = self.inputs * self.outputs;
+        let gw = &mut grads[self.offset..self.offset + wlen];
+        let (m, n, k) = (self.outputs, self.inputs, batch);
+        super::products::note(Product { m, n, k, a_transposed: false, b_transposed: true, accumulate: true });
+        matmul(
+            mat_mut(gw, self.outputs, self.inputs),
+            Accum::Add,
+            mat(dy, self.outputs, batch),
+            mat(x, self.inputs, batch).transpose(),
+            T::one(),
+            par_for(self.outputs, self.inputs, batch),
+        );
         if let Some(dx) = dx {
             self.input_gradient(params, dy, batch, 0..self.inputs, dx);
         }
+    }
+
+    /// db `[out]`, the bias's slice of the gradient buffer.
+    pub fn bias_grad_mut<'a, T>(&self, grads: &'a mut [T]) -> &'a mut [T] {
+        let w = self.inputs * self.outputs;
+        &mut grads[self.offset + w..self.offset + w + self.outputs]
     }
 }
 

@@ -3,7 +3,7 @@
 
 use qphil_data::rng::Rng;
 
-use super::activation::Activation;
+use super::activation::{gelu_column, gelu_grad_column, Activation};
 use super::layer_norm::LayerNorm;
 use super::linear::Linear;
 use super::{Float, Params};
@@ -31,8 +31,13 @@ pub struct MlpCache<T> {
     batch: usize,
     /// The widths of the MLP the buffers were sized for (a cache may serve several MLPs).
     widths: Vec<usize>,
-    /// Per hidden layer: linear output, activation output, normalised output (with LayerNorm).
+    /// Whether the buffers hold a training forward pass (what backward needs); an
+    /// inference pass ([`Mlp::forward_inference`]) keeps only the layer outputs.
+    trained: bool,
+    /// Per hidden layer: linear output, activation output, normalised output (with LayerNorm),
+    /// and GELU's tanh (kept for the backward pass; empty for ReLU).
     pre: Vec<Vec<T>>,
+    tanh: Vec<Vec<T>>,
     normed: Vec<Vec<T>>,
     act: Vec<Vec<T>>,
     out: Vec<T>,
@@ -116,6 +121,7 @@ impl Mlp {
         cache.pre = (0..h).map(|k| vec![T::zero(); widths[k + 1] * batch]).collect();
         cache.normed = if self.config.layer_norm { cache.pre.clone() } else { Vec::new() };
         cache.act = cache.pre.clone();
+        cache.tanh = if self.config.activation == Activation::Gelu { cache.pre.clone() } else { Vec::new() };
         cache.out = vec![T::zero(); self.outputs() * batch];
         let widest = widths.iter().max().unwrap() * batch;
         cache.grad_a = vec![T::zero(); widest];
@@ -129,16 +135,43 @@ impl Mlp {
         self.ensure(cache, batch);
         let h = self.hidden();
         let ln = self.config.layer_norm;
-        let MlpCache { pre, normed, act, out, .. } = cache;
+        cache.trained = true;
+        let MlpCache { pre, normed, act, tanh, out, .. } = cache;
         for k in 0..h {
             let input = self.layer_input(k, x, act, normed);
-            self.linears[k].forward(params, input, batch, &mut pre[k]);
-            self.config.activation.forward(&pre[k], &mut act[k]);
-            if ln {
-                self.norms[k].forward(params, &act[k], batch, &mut normed[k]);
-            }
+            self.linears[k].forward_without_bias(params, input, batch, &mut pre[k]);
+            // (A cache sized by a ReLU MLP of the same widths has no tanh: GELU recomputes it.)
+            let tanh = tanh.get_mut(k).filter(|_| self.config.activation == Activation::Gelu).map(|t| &mut t[..]);
+            self.hidden_forward_tail(k, params, &mut pre[k], &mut act[k], tanh, ln.then(|| &mut normed[k][..]));
         }
         let input = self.layer_input(h, x, act, normed);
+        self.linears[h].forward(params, input, batch, out);
+        out
+    }
+
+    /// The forward pass alone, for outputs that no backward pass follows (a target
+    /// network, an advantage, acting): the same output bits as [`Mlp::forward`], each hidden
+    /// layer computed in place in one buffer, so less memory is written. A backward pass
+    /// needs [`Mlp::forward`] first.
+    pub fn forward_inference<'c, T: Float>(
+        &self,
+        params: &[T],
+        x: &[T],
+        batch: usize,
+        cache: &'c mut MlpCache<T>,
+    ) -> &'c [T] {
+        assert_eq!(x.len(), self.inputs() * batch, "MLP input: expected {} x {batch} values", self.inputs());
+        self.ensure(cache, batch);
+        cache.trained = false;
+        let h = self.hidden();
+        let MlpCache { pre, out, .. } = cache;
+        for k in 0..h {
+            let (done, rest) = pre.split_at_mut(k);
+            let input = if k == 0 { x } else { &done[k - 1][..] };
+            self.linears[k].forward_without_bias(params, input, batch, &mut rest[0]);
+            self.hidden_inference_tail(k, params, &mut rest[0]);
+        }
+        let input = if h == 0 { x } else { &pre[h - 1][..] };
         self.linears[h].forward(params, input, batch, out);
         out
     }
@@ -155,51 +188,172 @@ impl Mlp {
         dout: &[T],
         dx: Option<&mut [T]>,
     ) {
+        assert!(cache.trained, "MLP backward after an inference forward pass");
         let widths = &self.config.widths;
         let mut dx = dx;
-        let MlpCache { pre, normed, act, grad_a, grad_b, .. } = cache;
+        let MlpCache { pre, normed, act, tanh, grad_a, grad_b, .. } = cache;
         // grad_a holds dL/d(output of layer k) as we walk down.
         grad_a[..dout.len()].copy_from_slice(dout);
         for k in (0..=self.hidden()).rev() {
             let n_out = widths[k + 1] * batch;
             let n_in = widths[k] * batch;
+            let input = self.layer_input(k, x, act, normed);
             if k < self.hidden() {
                 let (a, b) = (&mut grad_a[..n_out], &mut grad_b[..n_out]);
-                self.hidden_backward(k, &pre[k], a, b, |norm, dy, d| {
-                    norm.backward(params, grads, &act[k], dy, batch, d)
-                });
+                let (bias, norm) = match self.config.layer_norm {
+                    true => {
+                        let (lin, ln) = (&self.linears[k], &self.norms[k]);
+                        let (lo, hi) = (lin.offset + lin.inputs * lin.outputs, ln.offset);
+                        // The bias's gradient and the LayerNorm's lie apart in the buffer.
+                        let (below, above) = grads.split_at_mut(hi);
+                        let (gg, gb) = above[..2 * ln.features].split_at_mut(ln.features);
+                        (&mut below[lo..lo + lin.outputs], Some((gg, gb)))
+                    }
+                    false => (self.linears[k].bias_grad_mut(grads), None),
+                };
+                let t = tanh.get(k).filter(|_| self.config.activation == Activation::Gelu).map(|t| &t[..]);
+                self.hidden_backward_tail(k, params, &pre[k], t, &act[k], a, b, Some(bias), norm);
             }
-            let input = self.layer_input(k, x, act, normed);
+            let d = &grad_a[..n_out];
             if k == 0 {
-                let want = dx.take();
-                self.linears[0].backward(params, grads, input, &grad_a[..n_out], batch, want.map(|d| &mut d[..n_in]));
+                let want = dx.take().map(|dx| &mut dx[..n_in]);
+                match k < self.hidden() {
+                    true => self.linears[0].weight_backward(params, grads, input, d, batch, want),
+                    false => self.linears[0].backward(params, grads, input, d, batch, want),
+                }
             } else {
-                self.linears[k].backward(params, grads, input, &grad_a[..n_out], batch, Some(&mut grad_b[..n_in]));
-                grad_a[..n_in].copy_from_slice(&grad_b[..n_in]);
+                let into = Some(&mut grad_b[..n_in]);
+                match k < self.hidden() {
+                    true => self.linears[k].weight_backward(params, grads, input, d, batch, into),
+                    false => self.linears[k].backward(params, grads, input, d, batch, into),
+                }
+                std::mem::swap(grad_a, grad_b);
             }
         }
     }
 }
 
 impl Mlp {
-    /// Back through hidden layer `k`'s LayerNorm (by `norm_backward(norm, dy, dx)`, when
-    /// the MLP has one) and its activation: `grad_a` holds d(layer output) on entry and
-    /// d(pre-activation) on return; `grad_b` is scratch.
-    fn hidden_backward<T: Float>(
+    /// Hidden layer `k`'s element-wise tail after its product, one sample (column) at a
+    /// time while it is in cache: the bias into `pre`, the activation into `act` (GELU's
+    /// tanh into `tanh`, given for GELU), the LayerNorm into `normed` (when given). The same
+    /// operations, element for element, as `Linear::forward`, `Activation::forward` and
+    /// `LayerNorm::forward` one after another, so the same bits.
+    fn hidden_forward_tail<T: Float>(
         &self,
         k: usize,
+        params: &[T],
+        pre: &mut [T],
+        act: &mut [T],
+        tanh: Option<&mut [T]>,
+        normed: Option<&mut [T]>,
+    ) {
+        let f = self.config.widths[k + 1];
+        let bias = self.linears[k].bias(params);
+        let activation = self.config.activation;
+        let norm = normed.map(|n| (&self.norms[k], n));
+        super::simd::dispatch(
+            #[inline(always)]
+            || {
+                let cols = pre.chunks_exact_mut(f).zip(act.chunks_exact_mut(f));
+                let mut tanh_cols = tanh.map(|t| t.chunks_exact_mut(f));
+                let mut norm_cols = norm.map(|(ln, n)| (ln, n.chunks_exact_mut(f)));
+                for (p, a) in cols {
+                    for (v, &b) in p.iter_mut().zip(bias) {
+                        *v += b;
+                    }
+                    match tanh_cols.as_mut().and_then(|t| t.next()) {
+                        Some(t) => gelu_column(p, t, a),
+                        None => activation.apply(p, a),
+                    }
+                    if let Some((ln, cols)) = norm_cols.as_mut() {
+                        ln.forward_column(params, a, cols.next().expect("a LayerNorm column per sample"));
+                    }
+                }
+            },
+        )
+    }
+
+    /// [`Mlp::hidden_forward_tail`] in place for an inference pass: bias, activation and
+    /// LayerNorm on each column of `h`, the same operations (so the same bits) with nothing
+    /// kept.
+    fn hidden_inference_tail<T: Float>(&self, k: usize, params: &[T], h: &mut [T]) {
+        let f = self.config.widths[k + 1];
+        let bias = self.linears[k].bias(params);
+        let activation = self.config.activation;
+        let norm = self.config.layer_norm.then(|| &self.norms[k]);
+        super::simd::dispatch(
+            #[inline(always)]
+            || {
+                for col in h.chunks_exact_mut(f) {
+                    for (v, &b) in col.iter_mut().zip(bias) {
+                        *v += b;
+                    }
+                    activation.apply_in_place(col);
+                    if let Some(ln) = norm {
+                        ln.forward_column_in_place(params, col);
+                    }
+                }
+            },
+        )
+    }
+
+    /// Back through hidden layer `k`'s LayerNorm (when the MLP has one) and its activation,
+    /// one sample at a time: `grad_a` holds d(layer output) on entry and d(pre-activation)
+    /// on return, `grad_b` is scratch. Accumulates the LayerNorm's dgamma and dbeta into
+    /// `norm` (when it has one) and the layer's bias gradient (the column sums of the
+    /// returned d(pre-activation)) into `bias` (when given). The same operations, column by
+    /// column in order, as `LayerNorm::backward`, `Activation::backward` and
+    /// `Linear::backward`'s bias pass one after another, so the same bits.
+    fn hidden_backward_tail<T: Float>(
+        &self,
+        k: usize,
+        params: &[T],
         pre: &[T],
+        tanh: Option<&[T]>,
+        act: &[T],
         grad_a: &mut [T],
         grad_b: &mut [T],
-        norm_backward: impl FnOnce(&LayerNorm, &[T], &mut [T]),
+        mut bias: Option<&mut [T]>,
+        norm: Option<(&mut [T], &mut [T])>,
     ) {
-        if self.config.layer_norm {
-            norm_backward(&self.norms[k], grad_a, grad_b);
-            self.config.activation.backward(pre, grad_b, grad_a);
-        } else {
-            self.config.activation.backward(pre, grad_a, grad_b);
-            grad_a.copy_from_slice(grad_b);
-        }
+        let f = self.config.widths[k + 1];
+        let activation = self.config.activation;
+        let mut add_bias = |col: &[T]| {
+            if let Some(gb) = bias.as_deref_mut() {
+                for (g, &d) in gb.iter_mut().zip(col) {
+                    *g += d;
+                }
+            }
+        };
+        super::simd::dispatch(
+            #[inline(always)]
+            || {
+                let mut norm = norm.map(|(gg, gb)| (&self.norms[k], gg, gb));
+                let mut tanh_cols = tanh.map(|t| t.chunks_exact(f));
+                let cols = pre.chunks_exact(f).zip(act.chunks_exact(f));
+                for ((p, a), (ga, gb)) in cols.zip(grad_a.chunks_exact_mut(f).zip(grad_b.chunks_exact_mut(f))) {
+                    let t = tanh_cols.as_mut().map(|t| t.next().expect("a tanh column per sample"));
+                    match norm.as_mut() {
+                        Some((ln, ggamma, gbeta)) => {
+                            ln.backward_column(params, ggamma, gbeta, a, ga, gb);
+                            match t {
+                                Some(t) => gelu_grad_column(p, t, gb, ga),
+                                None => activation.apply_backward(p, gb, ga),
+                            }
+                        }
+                        None => match t {
+                            Some(t) => {
+                                gb.copy_from_slice(ga);
+                                gelu_grad_column(p, t, gb, ga);
+                            }
+                            None => activation.apply_backward_in_place(p, ga),
+                        },
+                    }
+                    add_bias(ga);
+                }
+            },
+        )
     }
 }
 
@@ -218,17 +372,21 @@ impl Mlp {
         dx: &mut [T],
     ) {
         let widths = &self.config.widths;
-        let MlpCache { pre, act, grad_a, grad_b, dropped, .. } = cache;
+        assert!(cache.trained, "MLP input gradient after an inference forward pass");
+        let MlpCache { pre, act, tanh, grad_a, grad_b, dropped, .. } = cache;
         grad_a[..dout.len()].copy_from_slice(dout);
         for k in (0..=self.hidden()).rev() {
             let n_out = widths[k + 1] * batch;
             let n_in = widths[k] * batch;
             if k < self.hidden() {
                 let (a, b) = (&mut grad_a[..n_out], &mut grad_b[..n_out]);
-                let norm_dx = |norm: &LayerNorm, dy: &[T], d: &mut [T]| {
-                    norm.input_gradient(params, &act[k], dy, batch, d, dropped)
-                };
-                self.hidden_backward(k, &pre[k], a, b, norm_dx);
+                let f = widths[k + 1];
+                let norm = self.config.layer_norm.then(|| {
+                    let (gg, gb) = dropped[..2 * f].split_at_mut(f);
+                    (gg, gb)
+                });
+                let t = tanh.get(k).filter(|_| self.config.activation == Activation::Gelu).map(|t| &t[..]);
+                self.hidden_backward_tail(k, params, &pre[k], t, &act[k], a, b, None, norm);
             }
             if k == 0 {
                 let rows = inputs.len() * batch;
@@ -236,7 +394,7 @@ impl Mlp {
             } else {
                 let all = 0..widths[k];
                 self.linears[k].input_gradient(params, &grad_a[..n_out], batch, all, &mut grad_b[..n_in]);
-                grad_a[..n_in].copy_from_slice(&grad_b[..n_in]);
+                std::mem::swap(grad_a, grad_b);
             }
         }
     }
@@ -306,6 +464,18 @@ impl Ensemble {
     ) -> Vec<&'c [T]> {
         caches.resize_with(self.members.len(), MlpCache::default);
         self.members.iter().zip(caches.iter_mut()).map(|(m, c)| m.forward(params, x, batch, c)).collect()
+    }
+
+    /// [`Mlp::forward_inference`] of every member (outputs no backward pass follows).
+    pub fn forward_inference<'c, T: Float>(
+        &self,
+        params: &[T],
+        x: &[T],
+        batch: usize,
+        caches: &'c mut Vec<MlpCache<T>>,
+    ) -> Vec<&'c [T]> {
+        caches.resize_with(self.members.len(), MlpCache::default);
+        self.members.iter().zip(caches.iter_mut()).map(|(m, c)| m.forward_inference(params, x, batch, c)).collect()
     }
 
     /// Backward of member `k` (its cache from the last forward) with upstream gradient `dout`.

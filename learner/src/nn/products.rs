@@ -7,7 +7,9 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, Par};
+use faer::{Accum, Par};
+
+use super::{mat, mat_mut};
 
 /// One product `C [m x n] (+)= op(A) op(B)` with `k` the inner size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -51,33 +53,20 @@ pub fn record<R>(f: impl FnOnce() -> R) -> (R, Vec<Product>) {
 }
 
 /// Seconds per pass of `products` alone, on one thread: the median of `reps` timed blocks of
-/// `passes` passes over freshly allocated operands (allocated once, outside the timing).
+/// `passes` passes over freshly allocated operands (allocated once, outside the timing), laid
+/// out as the layers lay theirs out: contiguous column-major slices with no padding (a
+/// padded 1-row operand takes faer's slower strided path, which the layers never do).
 pub fn replay(products: &[Product], reps: usize, passes: usize) -> f64 {
-    let mut operands: Vec<(Mat<f32>, Mat<f32>, Mat<f32>)> = products
-        .iter()
-        .map(|p| {
-            let a = if p.a_transposed {
-                Mat::from_fn(p.k, p.m, |i, j| ((i + j) % 7) as f32 * 0.1)
-            } else {
-                Mat::from_fn(p.m, p.k, |i, j| ((i + 2 * j) % 5) as f32 * 0.1)
-            };
-            let b = if p.b_transposed {
-                Mat::from_fn(p.n, p.k, |i, j| ((i + j) % 3) as f32 * 0.1)
-            } else {
-                Mat::from_fn(p.k, p.n, |i, j| ((2 * i + j) % 7) as f32 * 0.1)
-            };
-            (a, b, Mat::zeros(p.m, p.n))
-        })
-        .collect();
+    let fill = |len: usize, salt: usize| -> Vec<f32> { (0..len).map(|i| ((i + salt) % 7) as f32 * 0.1).collect() };
+    let mut operands: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> =
+        products.iter().map(|p| (fill(p.m * p.k, 0), fill(p.k * p.n, 3), vec![0.0; p.m * p.n])).collect();
     let mut pass = || {
         for (p, (a, b, c)) in products.iter().zip(operands.iter_mut()) {
             let accum = if p.accumulate { Accum::Add } else { Accum::Replace };
-            match (p.a_transposed, p.b_transposed) {
-                (false, false) => matmul(c.as_mut(), accum, a.as_ref(), b.as_ref(), 1.0, Par::Seq),
-                (true, false) => matmul(c.as_mut(), accum, a.transpose(), b.as_ref(), 1.0, Par::Seq),
-                (false, true) => matmul(c.as_mut(), accum, a.as_ref(), b.transpose(), 1.0, Par::Seq),
-                (true, true) => matmul(c.as_mut(), accum, a.transpose(), b.transpose(), 1.0, Par::Seq),
-            }
+            // op(A) [m x k]: A stored m x k, or k x m when transposed; the same for B.
+            let a = if p.a_transposed { mat(a, p.k, p.m).transpose() } else { mat(a, p.m, p.k) };
+            let b = if p.b_transposed { mat(b, p.n, p.k).transpose() } else { mat(b, p.k, p.n) };
+            matmul(mat_mut(c, p.m, p.n), accum, a, b, 1.0, Par::Seq);
         }
     };
     pass();
