@@ -217,34 +217,6 @@ pub struct GoalPolicy {
     log_std: Params<f32>,
 }
 
-/// Each ensemble member's output on `x` (`[inputs x n]`), copied out of the caches.
-fn members(
-    value: &Ensemble,
-    params: &Params<f32>,
-    x: &[f32],
-    n: usize,
-    caches: &mut Vec<MlpCache<f32>>,
-) -> Vec<Vec<f32>> {
-    value.forward(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
-}
-
-/// [`members`] for outputs no backward pass follows (targets, advantages): the same bits,
-/// less memory written.
-fn members_inference(
-    value: &Ensemble,
-    params: &Params<f32>,
-    x: &[f32],
-    n: usize,
-    caches: &mut Vec<MlpCache<f32>>,
-) -> Vec<Vec<f32>> {
-    value.forward_inference(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
-}
-
-/// The mean over members of row `b`.
-fn member_mean(v: &[Vec<f32>], b: usize) -> f32 {
-    v.iter().map(|m| m[b]).reduce(|a, x| a + x).unwrap_or(0.0) / v.len() as f32
-}
-
 /// Training state of one [`GoalPolicy`]: its optimisers and the buffers kept between steps.
 pub struct IqlTrainer {
     optim_value: Adam<f32>,
@@ -380,14 +352,14 @@ impl GoalPolicy {
         let n = batch.len();
         self.input(&batch.obs, &batch.goals, &mut s.x);
         self.input(&batch.next_obs, &batch.goals, &mut s.x_next);
-        let tn = members_inference(&self.value, &self.target_params, &s.x_next, n, &mut s.t_next);
-        let tc = members_inference(&self.value, &self.target_params, &s.x, n, &mut s.t);
-        s.values = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
+        let tn = self.value.outputs(&self.target_params.values, &s.x_next, n, &mut s.t_next, false);
+        let tc = self.value.outputs(&self.target_params.values, &s.x, n, &mut s.t, false);
+        s.values = self.value.outputs(&self.value_params.values, &s.x, n, &mut s.v, true);
         let gamma = c.discount as f32;
         s.adv.resize(n, 0.0);
         for b in 0..n {
             let next = tn.iter().map(|m| m[b]).reduce(f32::min).unwrap_or(0.0);
-            s.adv[b] = batch.rewards[b] + gamma * batch.masks[b] * next - member_mean(&tc, b);
+            s.adv[b] = batch.rewards[b] + gamma * batch.masks[b] * next - Ensemble::mean_of(&tc, b);
         }
         // Each member regresses toward its own target's bootstrap, on the side the target
         // ensemble's advantage picks.
@@ -403,7 +375,7 @@ impl GoalPolicy {
             let Params { values, grads } = &mut self.value_params;
             self.value.backward_member(k, values, grads, &s.x, n, &mut s.v, &s.dv);
         }
-        let v: Vec<f64> = (0..n).map(|b| member_mean(&s.values, b) as f64).collect();
+        let v: Vec<f64> = (0..n).map(|b| Ensemble::mean_of(&s.values, b) as f64).collect();
         let metrics = vec![
             ("value/loss", loss),
             ("value/v_mean", v.iter().sum::<f64>() / n as f64),
@@ -422,15 +394,15 @@ impl GoalPolicy {
         if !same {
             self.input(&actor_batch.obs, &actor_batch.goals, &mut s.x);
             self.input(&actor_batch.next_obs, &actor_batch.goals, &mut s.x_next);
-            s.values = members_inference(&self.value, &self.value_params, &s.x, n, &mut s.v);
+            s.values = self.value.outputs(&self.value_params.values, &s.x, n, &mut s.v, false);
         }
         assert_eq!(s.values[0].len(), n, "the actor batch has the value batch's size");
-        let vn = members_inference(&self.value, &self.value_params, &s.x_next, n, &mut s.v_next);
+        let vn = self.value.outputs(&self.value_params.values, &s.x_next, n, &mut s.v_next, false);
         s.weights.resize(n, 0.0);
         let (beta, clip) = (self.config.beta as f32, self.config.awr_clip as f32);
         let mut mean_adv = 0.0f64;
         for b in 0..n {
-            let a = member_mean(&vn, b) - member_mean(&s.values, b);
+            let a = Ensemble::mean_of(&vn, b) - Ensemble::mean_of(&s.values, b);
             mean_adv += a as f64 / n as f64;
             s.weights[b] = (beta * a).exp().min(clip);
         }
@@ -531,8 +503,8 @@ impl GoalPolicy {
         let n = goals.len() / self.goal_dim;
         let mut x = Vec::new();
         self.input(obs, goals, &mut x);
-        let v = members_inference(&self.value, &self.value_params, &x, n, &mut Vec::new());
-        (0..n).map(|b| member_mean(&v, b)).collect()
+        let v = self.value.outputs(&self.value_params.values, &x, n, &mut Vec::new(), false);
+        (0..n).map(|b| Ensemble::mean_of(&v, b)).collect()
     }
 
     /// Every network's parameters, or with `grads` their gradients from the last losses,
@@ -719,7 +691,7 @@ mod tests {
         p.input(&b.obs, &b.goals, &mut x);
         p.input(&b.next_obs, &b.goals, &mut xn);
         let value = p.value.clone();
-        let out = |params: &Params<f32>, x: &[f32]| members(&value, params, x, 3, &mut Vec::new());
+        let out = |params: &Params<f32>, x: &[f32]| value.outputs(&params.values, x, 3, &mut Vec::new(), true);
         let (tn, tc, vc) = (out(&p.target_params, &xn), out(&p.target_params, &x), out(&p.value_params, &x));
         let mut want = 0.0f64;
         for k in 0..3 {

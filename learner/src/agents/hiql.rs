@@ -380,34 +380,6 @@ fn standardise(norm: &Standardizer, rows: &[f32], dims: usize, out: &mut Vec<f32
     }
 }
 
-/// The mean over the members' outputs of row `b`.
-fn member_mean(v: &[Vec<f32>], b: usize) -> f32 {
-    v.iter().map(|m| m[b]).reduce(|a, x| a + x).unwrap_or(0.0) / v.len() as f32
-}
-
-/// The members' outputs on `x`, copied out of the caches.
-fn members(
-    value: &Ensemble,
-    params: &Params<f32>,
-    x: &[f32],
-    n: usize,
-    caches: &mut Vec<MlpCache<f32>>,
-) -> Vec<Vec<f32>> {
-    value.forward(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
-}
-
-/// [`members`] for outputs no backward pass follows (targets, advantages): the same bits,
-/// less memory written.
-fn members_inference(
-    value: &Ensemble,
-    params: &Params<f32>,
-    x: &[f32],
-    n: usize,
-    caches: &mut Vec<MlpCache<f32>>,
-) -> Vec<Vec<f32>> {
-    value.forward_inference(&params.values, x, n, caches).into_iter().map(|v| v.to_vec()).collect()
-}
-
 impl Hiql {
     /// A fresh agent on `obs_dim`-d states, `goal_dim`-d goals (a state's first entries),
     /// `act_dim`-d actions.
@@ -522,8 +494,8 @@ impl Hiql {
     fn value_of(&self, s: &[f32], z: &[f32], x: &mut Vec<f32>, caches: &mut Vec<MlpCache<f32>>) -> Vec<f32> {
         let n = s.len() / self.obs_dim;
         concat(s, self.obs_dim, z, self.z_dim(), x);
-        let v = members_inference(&self.value, &self.value_params, x, n, caches);
-        (0..n).map(|b| member_mean(&v, b)).collect()
+        let v = self.value.outputs(&self.value_params.values, x, n, caches, false);
+        (0..n).map(|b| Ensemble::mean_of(&v, b)).collect()
     }
 
     /// Standardises the batch's states and goals into the trainer's buffers.
@@ -552,13 +524,13 @@ impl Hiql {
         self.rep_forward(&s.s_next, &s.g_value, &mut next, false);
         concat(&s.s, od, &pass.z, zd, &mut s.x);
         concat(&s.s_next, od, &next.z, zd, &mut s.x_next);
-        let tn = members_inference(&self.value, &self.target_params, &s.x_next, n, &mut s.t);
-        let tc = members_inference(&self.value, &self.target_params, &s.x, n, &mut s.t);
-        let v = members(&self.value, &self.value_params, &s.x, n, &mut s.v);
+        let tn = self.value.outputs(&self.target_params.values, &s.x_next, n, &mut s.t, false);
+        let tc = self.value.outputs(&self.target_params.values, &s.x, n, &mut s.t, false);
+        let v = self.value.outputs(&self.value_params.values, &s.x, n, &mut s.v, true);
         s.adv.resize(n, 0.0);
         for b in 0..n {
             let next_min = tn.iter().map(|m| m[b]).reduce(f32::min).unwrap_or(0.0);
-            s.adv[b] = batch.rewards[b] + gamma * batch.masks[b] * next_min - member_mean(&tc, b);
+            s.adv[b] = batch.rewards[b] + gamma * batch.masks[b] * next_min - Ensemble::mean_of(&tc, b);
         }
         self.value_params.zero_grad();
         s.dv.resize(n, 0.0);
@@ -590,7 +562,7 @@ impl Hiql {
             (s.dz, s.dv) = (dz, draw);
         }
         (s.rep_value, s.rep_value_next) = (pass, next);
-        let vm: Vec<f64> = (0..n).map(|b| member_mean(&v, b) as f64).collect();
+        let vm: Vec<f64> = (0..n).map(|b| Ensemble::mean_of(&v, b) as f64).collect();
         let metrics = vec![
             ("value/loss", loss),
             ("value/v_mean", vm.iter().sum::<f64>() / n as f64),
@@ -1006,7 +978,7 @@ mod tests {
         h.rep_forward(&s.s, &s.g_value, &mut pass, false);
         let mut x = Vec::new();
         concat(&s.s, h.obs_dim, &pass.z, h.z_dim(), &mut x);
-        let v = members(&h.value, &h.value_params, &x, 4, &mut Vec::new());
+        let v = h.value.outputs(&h.value_params.values, &x, 4, &mut Vec::new(), true);
         let mut g = vec![0.0; 4];
         (0..2).map(|k| expectile(&v[k], &targets[k], h.config.expectile, Some(adv), &mut g) as f64).sum()
     }
@@ -1033,7 +1005,7 @@ mod tests {
             let (mut x, mut xn) = (Vec::new(), Vec::new());
             concat(&s.s, 3, &z.z, h.z_dim(), &mut x);
             concat(&s.s_next, 3, &zn.z, h.z_dim(), &mut xn);
-            let out = |p: &Params<f32>, x: &[f32]| members(&h.value, p, x, 4, &mut Vec::new());
+            let out = |p: &Params<f32>, x: &[f32]| h.value.outputs(&p.values, x, 4, &mut Vec::new(), true);
             let (tn, tc, v) = (out(&h.target_params, &xn), out(&h.target_params, &x), out(&h.value_params, &x));
             let (mut want, mut targets, mut adv) = (0.0f64, vec![vec![0.0f32; 4]; 2], vec![0.0f32; 4]);
             for r in 0..4 {

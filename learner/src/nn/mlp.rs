@@ -478,6 +478,28 @@ impl Ensemble {
         self.members.iter().zip(caches.iter_mut()).map(|(m, c)| m.forward_inference(params, x, batch, c)).collect()
     }
 
+    /// Each member's output on `x`, copied out of the caches: a training pass
+    /// ([`Ensemble::forward`]) when `train`, else an inference pass (the same bits).
+    pub fn outputs<T: Float>(
+        &self,
+        params: &[T],
+        x: &[T],
+        batch: usize,
+        caches: &mut Vec<MlpCache<T>>,
+        train: bool,
+    ) -> Vec<Vec<T>> {
+        let out = match train {
+            true => self.forward(params, x, batch, caches),
+            false => self.forward_inference(params, x, batch, caches),
+        };
+        out.into_iter().map(<[T]>::to_vec).collect()
+    }
+
+    /// The mean over the members' outputs (from [`Ensemble::outputs`]) of row `b`.
+    pub fn mean_of<T: Float>(outputs: &[Vec<T>], b: usize) -> T {
+        outputs.iter().map(|m| m[b]).reduce(|a, x| a + x).unwrap_or(T::zero()) / T::from_f64(outputs.len() as f64)
+    }
+
     /// Backward of member `k` (its cache from the last forward) with upstream gradient `dout`.
     pub fn backward_member<T: Float>(
         &self,
