@@ -14,7 +14,7 @@
 # kept. One core per copy: training runs on the threads it has, evaluation with --jobs 1.
 # Usage: benches/sweep.sh   (MAZE=large SEED=0 VAL_SEED=1000 OUT=folder
 #        AGENTS="qphil hiql hiql-norep gcivl gciql gcbc" VARIANTS="default lr/3 lr*3 ext/3 ext*3";
-#        one more variant: lr*10)
+#        more variants: lr*10, lr*30)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 maze=${MAZE:-large}
@@ -34,7 +34,7 @@ data="$out/pointmaze-$maze-diverse.npz"
 # agent's own defaults (qphil train KIND --print-config).
 settings() {
   local v=$1 a=$2 f
-  case $v in default) return ;; lr/3) f=0.333333333 ;; lr\*3) f=3 ;; lr\*10) f=10 ;; ext/3) f=0.333333333 ;; ext\*3) f=3 ;;
+  case $v in default) return ;; lr/3) f=0.333333333 ;; lr\*3) f=3 ;; lr\*10) f=10 ;; lr\*30) f=30 ;; ext/3) f=0.333333333 ;; ext\*3) f=3 ;;
     *) echo "unknown variant $v" >&2; exit 1 ;; esac
   local kind=${a%-norep}
   [ "$a" = hiql-norep ] && echo 'use_rep = false'
@@ -66,7 +66,7 @@ export Q=$q
 for a in $agents; do
   for v in $variants; do
     [ "$a" = gcbc ] && [ "${v#ext}" != "$v" ] && continue
-    case $v in default) name=$a ;; lr/3) name=$a-lr-d3 ;; lr\*3) name=$a-lr-x3 ;; lr\*10) name=$a-lr-x10 ;;
+    case $v in default) name=$a ;; lr/3) name=$a-lr-d3 ;; lr\*3) name=$a-lr-x3 ;; lr\*10) name=$a-lr-x10 ;; lr\*30) name=$a-lr-x30 ;;
       ext/3) name=$a-ext-d3 ;; ext\*3) name=$a-ext-x3 ;; esac
     dir="$out/pointmaze-$maze-$name-seed-$seed"
     cfgfile="$out/$name.toml"
