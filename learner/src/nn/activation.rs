@@ -142,11 +142,10 @@ pub fn gelu_forward_with_bias<T: Float>(pre: &mut [T], bias: &[T], y: &mut [T], 
         #[inline(always)]
         || {
             for ((p, y), t) in pre.chunks_exact_mut(f).zip(y.chunks_exact_mut(f)).zip(tanh.chunks_exact_mut(f)) {
-                for (((a, &b), y), t) in p.iter_mut().zip(bias).zip(y.iter_mut()).zip(t.iter_mut()) {
+                for (a, &b) in p.iter_mut().zip(bias) {
                     *a += b;
-                    *t = gelu_tanh(*a);
-                    *y = gelu_from_tanh(*a, *t);
                 }
+                gelu_column(p, t, y);
             }
         },
     )
@@ -161,10 +160,6 @@ pub fn gelu_backward_from_tanh<T: Float>(x: &[T], tanh: &[T], dy: &[T], dx: &mut
     );
     super::simd::dispatch(
         #[inline(always)]
-        || {
-            for (((&a, &t), &g), d) in x.iter().zip(tanh).zip(dy).zip(dx.iter_mut()) {
-                *d = gelu_grad_from_tanh(a, t, g);
-            }
-        },
+        || gelu_grad_column(x, tanh, dy, dx),
     )
 }

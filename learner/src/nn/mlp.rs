@@ -29,8 +29,10 @@ pub struct Mlp {
 #[derive(Clone, Debug, Default)]
 pub struct MlpCache<T> {
     batch: usize,
-    /// The widths of the MLP the buffers were sized for (a cache may serve several MLPs).
+    /// The widths and activation of the MLP the buffers were sized for (a cache may serve
+    /// several MLPs); `tanh` has a buffer per hidden layer exactly when that is GELU.
     widths: Vec<usize>,
+    activation: Option<Activation>,
     /// Whether the buffers hold a training forward pass (what backward needs); an
     /// inference pass ([`Mlp::forward_inference`]) keeps only the layer outputs.
     trained: bool,
@@ -111,13 +113,17 @@ impl Mlp {
     }
 
     fn ensure<T: Float>(&self, cache: &mut MlpCache<T>, batch: usize) {
-        if cache.batch == batch && cache.widths == self.config.widths {
+        if cache.batch == batch
+            && cache.widths == self.config.widths
+            && cache.activation == Some(self.config.activation)
+        {
             return;
         }
         let h = self.hidden();
         let widths = &self.config.widths;
         cache.batch = batch;
         cache.widths.clone_from(widths);
+        cache.activation = Some(self.config.activation);
         cache.pre = (0..h).map(|k| vec![T::zero(); widths[k + 1] * batch]).collect();
         cache.normed = if self.config.layer_norm { cache.pre.clone() } else { Vec::new() };
         cache.act = cache.pre.clone();
@@ -140,8 +146,7 @@ impl Mlp {
         for k in 0..h {
             let input = self.layer_input(k, x, act, normed);
             self.linears[k].forward_without_bias(params, input, batch, &mut pre[k]);
-            // (A cache sized by a ReLU MLP of the same widths has no tanh: GELU recomputes it.)
-            let tanh = tanh.get_mut(k).filter(|_| self.config.activation == Activation::Gelu).map(|t| &mut t[..]);
+            let tanh = tanh.get_mut(k).map(|t| &mut t[..]);
             self.hidden_forward_tail(k, params, &mut pre[k], &mut act[k], tanh, ln.then(|| &mut normed[k][..]));
         }
         let input = self.layer_input(h, x, act, normed);
@@ -211,7 +216,7 @@ impl Mlp {
                     }
                     false => (self.linears[k].bias_grad_mut(grads), None),
                 };
-                let t = tanh.get(k).filter(|_| self.config.activation == Activation::Gelu).map(|t| &t[..]);
+                let t = tanh.get(k).map(|t| &t[..]);
                 self.hidden_backward_tail(k, params, &pre[k], t, &act[k], a, b, Some(bias), norm);
             }
             let d = &grad_a[..n_out];
@@ -385,7 +390,7 @@ impl Mlp {
                     let (gg, gb) = dropped[..2 * f].split_at_mut(f);
                     (gg, gb)
                 });
-                let t = tanh.get(k).filter(|_| self.config.activation == Activation::Gelu).map(|t| &t[..]);
+                let t = tanh.get(k).map(|t| &t[..]);
                 self.hidden_backward_tail(k, params, &pre[k], t, &act[k], a, b, None, norm);
             }
             if k == 0 {
