@@ -5,7 +5,7 @@
 //! and on the policy, never on which thread, worker or env slot ran it, so results do not
 //! depend on `--jobs`, `--workers` or the batch size.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -13,6 +13,7 @@ use ipc_schemas::{EnvCommand, EnvStatus, TaskSpec};
 use learner::agents::EpisodePlan;
 use serde::{Deserialize, Serialize};
 use sim_workers::expert::Expert;
+use sim_workers::maze::{Cell, Maze};
 use sim_workers::{sample_tasks, EnvBatch, EnvSpec, TaskSet};
 
 use crate::progress::ProgressLine;
@@ -34,6 +35,11 @@ pub struct EpisodeResult {
     /// A planning agent's plan and how far along it the episode got (absent for the expert).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plan: Option<EpisodePlan>,
+    /// A trained agent's position [`crate::agents::TRAIL`] steps before the episode's end
+    /// (absent for the expert and for shorter episodes): [`FailureMotion`] tells from it
+    /// whether a failed episode stalled or was still moving toward the goal.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position_before_end: Option<[f32; 2]>,
 }
 
 impl EpisodeResult {
@@ -51,6 +57,7 @@ impl EpisodeResult {
             physics_error: s.physics_error(),
             final_position: [obs[0], obs[1]],
             plan: None,
+            position_before_end: None,
         }
     }
 }
@@ -535,6 +542,10 @@ pub struct Report {
     /// Where a planning agent's episodes succeed and fail (absent for the expert).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub diagnostics: Option<Diagnostics>,
+    /// How a trained agent's failed episodes ended: near the goal, stalled, or still moving
+    /// (absent for the expert).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure_motion: Option<FailureMotion>,
     pub episodes: Vec<EpisodeResult>,
 }
 
@@ -597,6 +608,57 @@ impl Diagnostics {
     }
 }
 
+/// How the failed episodes of a trained agent ended, from the maze's cell distance (BFS over
+/// free cells) to the goal's cell at the end and [`crate::agents::TRAIL`] steps before it.
+/// Each failure that timed out is in exactly one of the last four counts.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct FailureMotion {
+    /// Failed episodes, physics errors left out.
+    pub failures: usize,
+    /// Ended in the goal's cell, outside the success radius (the final approach failed).
+    pub in_goal_cell: usize,
+    /// Ended elsewhere, and the cell distance to the goal shrank by less than one cell over
+    /// the last [`crate::agents::TRAIL`] steps: no progress toward the goal.
+    pub stalled: usize,
+    /// Ended elsewhere, still getting closer: the time limit cut a walk that was going on.
+    pub moving: usize,
+    /// Shorter than [`crate::agents::TRAIL`] steps, or a position outside the free cells.
+    pub unclassified: usize,
+}
+
+impl FailureMotion {
+    /// The breakdown of `episodes` on `maze`; `None` when no episode records its position
+    /// before the end (the expert's).
+    pub fn of(maze: &Maze, episodes: &[EpisodeResult]) -> Option<FailureMotion> {
+        if episodes.iter().all(|e| e.position_before_end.is_none()) {
+            return None;
+        }
+        let mut m = FailureMotion { failures: 0, in_goal_cell: 0, stalled: 0, moving: 0, unclassified: 0 };
+        let mut from_goal: HashMap<Cell, Vec<Option<u32>>> = HashMap::new();
+        let cell = |p: [f32; 2]| maze.cell_of([p[0] as f64, p[1] as f64]).filter(|&c| maze.is_free(c));
+        for e in episodes.iter().filter(|e| !e.success && !e.physics_error) {
+            m.failures += 1;
+            let Some(goal) = maze.cell_of(e.goal) else {
+                m.unclassified += 1;
+                continue;
+            };
+            let end = cell(e.final_position);
+            if end == Some(goal) {
+                m.in_goal_cell += 1;
+                continue;
+            }
+            let dist = from_goal.entry(goal).or_insert_with(|| maze.distances_from(goal));
+            let d = |c: Option<Cell>| c.and_then(|(i, j)| dist[i * maze.cols() + j]);
+            match (d(e.position_before_end.and_then(cell)), d(end)) {
+                (Some(before), Some(after)) if before > after => m.moving += 1,
+                (Some(_), Some(_)) => m.stalled += 1,
+                _ => m.unclassified += 1,
+            }
+        }
+        Some(m)
+    }
+}
+
 impl Report {
     pub fn new(
         spec: &EnvSpec,
@@ -628,6 +690,7 @@ impl Report {
             worker_restarts: 0,
             hosts_lost: 0,
             diagnostics: Diagnostics::of(&episodes),
+            failure_motion: FailureMotion::of(&spec.maze, &episodes),
             episodes,
         }
     }

@@ -59,6 +59,15 @@ fn train_and_evaluate(kind: &str, config: &str, metric: &str) {
     assert!(ra["policy"].as_str().unwrap().starts_with(&format!("{kind} ")), "{}", ra["policy"]);
     assert_eq!(ra["episodes"].as_array().unwrap().len(), 60);
     assert!(ra.get("diagnostics").is_none(), "no plans, no plan diagnostics");
+    let m = &ra["failure_motion"];
+    let count = |k: &str| m[k].as_u64().unwrap_or_else(|| panic!("failure_motion.{k} in {m}"));
+    let failed = 60 - ra["successes"].as_u64().unwrap() - ra["physics_errors"].as_u64().unwrap();
+    assert_eq!(count("failures"), failed, "{m}");
+    assert_eq!(count("in_goal_cell") + count("stalled") + count("moving") + count("unclassified"), failed, "{m}");
+    for e in ra["episodes"].as_array().unwrap() {
+        let long = e["steps"].as_u64().unwrap() >= 200;
+        assert_eq!(e.get("position_before_end").is_some(), long, "{e}");
+    }
     let (ok, _, err) = eval(&["--replan", "1"], &a);
     assert!(!ok && err.contains(&format!("{kind} makes no plans")), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -145,4 +154,41 @@ fn save_every_keeps_the_checkpoints_a_shorter_run_trains() {
     let (ok, _, err) = qphil(&eval);
     assert!(ok, "{err}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The failure breakdown of an agent's report, on hand-made episodes in the U maze:
+/// distances to the goal's cell (3, 1) are 6, 5, 4, 3, 2, 1 along the U from (1, 1).
+#[test]
+fn failures_split_into_goal_cell_stalled_and_moving() {
+    use qphil::eval::{EpisodeResult, FailureMotion};
+    let maze = sim_workers::Maze::named("umaze").unwrap();
+    let episode = |success: bool, physics_error: bool, before: Option<[f32; 2]>, end: [f32; 2]| EpisodeResult {
+        task_id: 0,
+        group: 0,
+        start: [0.0, 0.0],
+        goal: [0.0, 8.0],
+        success,
+        steps: 1000,
+        final_distance: 1.0,
+        physics_error,
+        final_position: end,
+        plan: None,
+        position_before_end: before,
+    };
+    let episodes = [
+        episode(true, false, Some([4.0, 8.0]), [0.1, 8.0]), // a success: not a failure
+        episode(false, true, Some([0.0, 0.0]), [0.0, 0.0]), // a physics error: left out
+        episode(false, false, Some([4.0, 8.0]), [0.5, 8.7]), // in the goal's cell
+        episode(false, false, Some([0.0, 0.0]), [8.0, 0.5]), // 6 -> 4 cells: moving
+        episode(false, false, Some([8.0, 4.0]), [8.0, 8.0]), // 3 -> 2 cells: moving
+        episode(false, false, Some([4.0, 0.0]), [4.5, 0.3]), // 5 -> 5: stalled
+        episode(false, false, Some([8.0, 0.0]), [4.0, 0.0]), // 4 -> 5, walked away: stalled
+        episode(false, false, None, [4.0, 0.0]),            // too short to tell
+        episode(false, false, Some([-9.0, 0.0]), [4.0, 0.0]), // off the grid
+    ];
+    let m = FailureMotion::of(&maze, &episodes).unwrap();
+    assert_eq!(m, FailureMotion { failures: 7, in_goal_cell: 1, stalled: 2, moving: 2, unclassified: 2 });
+    let expert: Vec<EpisodeResult> =
+        episodes.iter().map(|e| EpisodeResult { position_before_end: None, ..e.clone() }).collect();
+    assert_eq!(FailureMotion::of(&maze, &expert), None, "no positions recorded, no breakdown");
 }

@@ -257,6 +257,7 @@ fn write_host_seed_corpus() {
         physics_error: false,
         final_position: [7.9, 0.7],
         plan: None,
+        position_before_end: None,
     };
     let done = ChunkDone { episodes: vec![episode(0), episode(1)], worker_restarts: 1, seconds: 0.5 };
     write("done.json", 3, &serde_json::to_vec(&done).unwrap());

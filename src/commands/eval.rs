@@ -168,6 +168,16 @@ pub fn run(a: EvalArgs) -> Result<()> {
 fn finish(report: Report, out: &std::path::Path) -> Result<()> {
     report.save(out)?;
     println!("{}; wrote {}", report.summary(), out.display());
+    if let Some(m) = &report.failure_motion {
+        println!(
+            "failures: {} ({} in the goal's cell, {} stalled, {} still moving toward the goal{})",
+            m.failures,
+            m.in_goal_cell,
+            m.stalled,
+            m.moving,
+            if m.unclassified > 0 { format!(", {} unclassified", m.unclassified) } else { String::new() }
+        );
+    }
     if !report.complete {
         eprintln!("interrupted: {} episodes written; `--resume` runs the rest", report.episodes.len());
         std::process::exit(130);

@@ -398,6 +398,7 @@ mod tests {
             physics_error: false,
             final_position: [3.0, 4.0],
             plan: None,
+            position_before_end: None,
         };
         let done = |ids: &[u64]| ChunkDone {
             episodes: ids.iter().map(|&i| result(i)).collect(),

@@ -152,7 +152,7 @@ impl RunStream {
                 let book = book.clone();
                 move |mut r: EpisodeResult| {
                     if let Some(a) = &agent {
-                        a.take_plan(&mut r);
+                        a.take_extras(&mut r);
                     }
                     book.lock().unwrap().finished(r);
                 }
