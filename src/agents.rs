@@ -114,14 +114,12 @@ pub fn load_for(
 pub struct AgentRun {
     agent: Arc<dyn learner::agents::TrainedAgent>,
     seed: u64,
-    obs_dim: usize,
     extras: Extras,
 }
 
 impl AgentRun {
     pub fn new(agent: Arc<dyn learner::agents::TrainedAgent>, seed: u64) -> AgentRun {
-        let obs_dim = agent.obs_dim();
-        AgentRun { agent, seed, obs_dim, extras: Arc::default() }
+        AgentRun { agent, seed, extras: Arc::default() }
     }
 
     /// A controller of `slots` env slots.
@@ -130,7 +128,7 @@ impl AgentRun {
             policy: self.agent.clone().policy(slots, self.seed),
             trails: (0..slots).map(|_| Trail::new()).collect(),
             extras: self.extras.clone(),
-            obs_dim: self.obs_dim,
+            obs_dim: self.agent.obs_dim(),
         }
     }
 

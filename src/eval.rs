@@ -635,10 +635,10 @@ impl FailureMotion {
         }
         let mut m = FailureMotion { failures: 0, in_goal_cell: 0, stalled: 0, moving: 0, unclassified: 0 };
         let mut from_goal: HashMap<Cell, Vec<Option<u32>>> = HashMap::new();
-        let cell = |p: [f32; 2]| maze.cell_of([p[0] as f64, p[1] as f64]).filter(|&c| maze.is_free(c));
+        let cell = |p: [f32; 2]| maze.free_cell_of([p[0] as f64, p[1] as f64]);
         for e in episodes.iter().filter(|e| !e.success && !e.physics_error) {
             m.failures += 1;
-            let Some(goal) = maze.cell_of(e.goal) else {
+            let Some(goal) = maze.free_cell_of(e.goal) else {
                 m.unclassified += 1;
                 continue;
             };

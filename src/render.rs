@@ -216,7 +216,7 @@ impl Picture {
                     self.origin[0] + (px as f64 + 0.5) / SCALE,
                     self.origin[1] + (self.height as f64 - py as f64 - 0.5) / SCALE,
                 ];
-                if maze.cell_of(p).is_some_and(|c| maze.is_free(c)) {
+                if maze.free_cell_of(p).is_some() {
                     xy.push(p);
                     at.push(py * self.width + px);
                 }

@@ -28,7 +28,7 @@ impl Waypoints {
     /// Waypoints toward `goal`. A goal outside the free cells (off the grid or inside a wall)
     /// is walked toward through the free cell whose centre is nearest to it.
     pub fn new(maze: Arc<Maze>, goal: [f64; 2]) -> Waypoints {
-        let goal_cell = maze.cell_of(goal).filter(|&c| maze.is_free(c)).unwrap_or_else(|| {
+        let goal_cell = maze.free_cell_of(goal).unwrap_or_else(|| {
             let d = |c: &Cell| {
                 let m = Maze::cell_center(*c);
                 (m[0] - goal[0]).powi(2) + (m[1] - goal[1]).powi(2)

@@ -319,6 +319,11 @@ impl Maze {
         Some((i as usize, j as usize))
     }
 
+    /// The free cell containing world position (x, y), or `None` off the grid or in a wall.
+    pub fn free_cell_of(&self, p: [f64; 2]) -> Option<Cell> {
+        self.cell_of(p).filter(|&c| self.is_free(c))
+    }
+
     /// World bounds of the whole grid, walls included: ([x_min, y_min], [x_max, y_max]).
     pub fn world_bounds(&self) -> ([f64; 2], [f64; 2]) {
         let h = CELL_SIZE / 2.0;
