@@ -192,3 +192,63 @@ fn failures_split_into_goal_cell_stalled_and_moving() {
         episodes.iter().map(|e| EpisodeResult { position_before_end: None, ..e.clone() }).collect();
     assert_eq!(FailureMotion::of(&maze, &expert), None, "no positions recorded, no breakdown");
 }
+
+/// `standardize = false` feeds states and goals raw (OGBench's way): the checkpoint holds the
+/// identity standardiser (QPHIL: in both policies), the default run the dataset's mean and
+/// spread; both evaluate.
+#[test]
+fn standardize_false_trains_on_raw_inputs() {
+    let dir = std::env::temp_dir().join(format!("qphil-raw-inputs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("pm.npz");
+    let (ok, _, err) =
+        qphil(&["collect", "pointmaze-umaze", "--style", "diverse", "--episodes", "20", "--out", s(&data)]);
+    assert!(ok, "{err}");
+    let norm_of = |kind: &str, standardize: bool| {
+        let (run, cfg) = (dir.join(format!("{kind}-{standardize}")), dir.join(format!("{kind}-{standardize}.toml")));
+        let text = match kind {
+            "hiql" => format!("steps = 20\nvalue_hidden = [16]\nactor_hidden = [16]\nstandardize = {standardize}\n"),
+            "qphil" => format!(
+                "[tokenizer.vq]\ncodes = 4\nsteps = 20\n[planner]\nsteps = 5\n[landmark_policy]\nsteps = 20\nhidden = [16]\n\
+                 standardize = {standardize}\n[goal_policy.iql]\nsteps = 20\nhidden = [16]\nstandardize = {standardize}\n"
+            ),
+            _ => format!("steps = 20\nhidden = [16]\nstandardize = {standardize}\n"),
+        };
+        std::fs::write(&cfg, text).unwrap();
+        let (ok, out, err) = qphil(&["train", kind, "--dataset", s(&data), "--out", s(&run), "--config", s(&cfg)]);
+        assert!(ok, "{out}{err}");
+        let (ok, _, err) = qphil(&[
+            "eval",
+            "--checkpoint",
+            s(&run),
+            "--env",
+            "pointmaze-umaze",
+            "--pairs",
+            "4",
+            "--out",
+            s(&dir.join("r.json")),
+        ]);
+        assert!(ok, "{err}");
+        let bytes = |f: &str| std::fs::read(run.join(f)).unwrap();
+        match kind {
+            "hiql" => learner::agents::hiql::Hiql::from_bytes(&bytes("policy.safetensors")).unwrap().norm,
+            "qphil" => {
+                let policy = |name: &str| {
+                    learner::iql::GoalPolicy::from_bytes(&bytes(&format!("{name}.safetensors")), name).unwrap().norm
+                };
+                let norm = policy("goal_policy");
+                assert_eq!(policy("landmark_policy"), norm, "both policies alike");
+                norm
+            }
+            _ => learner::agents::gcbc::Gcbc::from_bytes(&bytes("actor.safetensors")).unwrap().norm,
+        }
+    };
+    for kind in ["gcbc", "hiql", "qphil"] {
+        let raw = norm_of(kind, false);
+        assert!(raw.mean.iter().all(|&m| m == 0.0) && raw.std.iter().all(|&v| v == 1.0), "{kind}: {raw:?}");
+        let standardised = norm_of(kind, true);
+        assert!(standardised.mean.iter().any(|&m| m != 0.0), "{kind}: {standardised:?}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -208,6 +208,58 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     let (ok, _, err) = qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", config]);
     assert!(!ok && err.contains("already holds checkpoints"), "{err}");
 
+    // Gateway goals for the landmark policy, on a run whose tokenizer checkpoint predates
+    // gateways: --resume adds them from the data (nothing else of the tokenizer changes) and
+    // retrains the landmark policy alone; the agent evaluates; without gateways it is refused.
+    let gw = dir.join("agent-gateway");
+    std::fs::create_dir_all(&gw).unwrap();
+    for f in std::fs::read_dir(&ckpt).unwrap() {
+        let f = f.unwrap().path();
+        if f.is_file() {
+            std::fs::copy(&f, gw.join(f.file_name().unwrap())).unwrap();
+        }
+    }
+    let tokenizer = gw.join("tokenizer.safetensors");
+    let with_gateways = learner::landmarks::Landmarks::from_bytes(&std::fs::read(&tokenizer).unwrap()).unwrap();
+    assert!(with_gateways.map.has_gateways() && !with_gateways.map.edges.is_empty());
+    let mut old = with_gateways.clone();
+    old.map.gateways.clear();
+    std::fs::write(&tokenizer, old.to_bytes()).unwrap();
+    let gw_config = dir.join("gateway.toml");
+    std::fs::write(&gw_config, format!("landmark_goal = \"gateway\"\n{}", std::fs::read_to_string(config).unwrap()))
+        .unwrap();
+    let (ok, out, err) =
+        qphil(&["train", "qphil", "--dataset", s(&data), "--out", s(&gw), "--config", s(&gw_config), "--resume"]);
+    assert!(ok, "{out}\n{err}");
+    assert!(out.contains("gateways added to the kept checkpoint"), "{out}");
+    assert_eq!(out.matches("kept from an earlier run").count(), 3, "the landmark policy alone retrains: {out}");
+    let upgraded = learner::landmarks::Landmarks::from_bytes(&std::fs::read(&tokenizer).unwrap()).unwrap();
+    assert_eq!(upgraded.map, with_gateways.map, "the gateways of the data, the rest as it was");
+    assert_ne!(
+        std::fs::read(gw.join("landmark_policy.safetensors")).unwrap(),
+        std::fs::read(ckpt.join("landmark_policy.safetensors")).unwrap()
+    );
+    let gw_eval = |out: &Path| {
+        qphil(&[
+            "eval",
+            "--checkpoint",
+            s(&gw),
+            "--env",
+            "pointmaze-medium",
+            "--pairs",
+            "20",
+            "--seed",
+            "1",
+            "--out",
+            s(out),
+        ])
+    };
+    let (ok, out, err) = gw_eval(&dir.join("gateway.json"));
+    assert!(ok, "{out}\n{err}");
+    std::fs::write(&tokenizer, old.to_bytes()).unwrap();
+    let (ok, _, err) = gw_eval(&dir.join("gateway-old.json"));
+    assert!(!ok && err.contains("trained toward gateways") && err.contains("--resume"), "{err}");
+
     // The folder records its kind.
     let kind_file = ckpt.join("agent.json");
     assert_eq!(std::fs::read_to_string(&kind_file).unwrap(), "{\"kind\":\"qphil\"}\n");
@@ -272,5 +324,46 @@ fn train_refuses_bad_settings() {
     assert!(!ok && err.contains("plannr"), "{err}");
     let (ok, out, _) = qphil(&["train", "qphil", "--dataset", "x", "--out", "y", "--print-config"]);
     assert!(ok && out.contains("[planner]") && out.contains("contrastive"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_retrained_tokenizer_retrains_the_stages_that_learn_from_its_tokens() {
+    let dir = temp_dir("retokenize");
+    let data = dir.join("um.npz");
+    let (ok, _, err) = qphil(&[
+        "collect",
+        "pointmaze-umaze",
+        "--style",
+        "diverse",
+        "--episodes",
+        "20",
+        "--steps",
+        "200",
+        "--out",
+        s(&data),
+    ]);
+    assert!(ok, "{err}");
+    let tiny = "[tokenizer.vq]\ncodes = 8\nsteps = 40\n[planner]\nsteps = 10\n\
+                [landmark_policy]\nsteps = 20\nhidden = [16]\n[goal_policy.iql]\nsteps = 20\nhidden = [16]\n";
+    let (cfg, changed) = (dir.join("tiny.toml"), dir.join("changed.toml"));
+    std::fs::write(&cfg, tiny).unwrap();
+    std::fs::write(&changed, tiny.replace("steps = 40", "steps = 60")).unwrap();
+    let ckpt = dir.join("agent");
+    let train = |config: &Path, resume: bool| {
+        let mut args = vec!["train", "qphil", "--dataset", s(&data), "--out", s(&ckpt), "--config", s(config)];
+        if resume {
+            args.push("--resume");
+        }
+        let (ok, out, err) = qphil(&args);
+        assert!(ok, "{out}\n{err}");
+        out
+    };
+    train(&cfg, false);
+    let out = train(&changed, true);
+    assert_eq!(out.matches("kept from an earlier run").count(), 1, "the goal policy alone is kept: {out}");
+    assert_eq!(out.matches("trained anew, as the tokenizer was").count(), 2, "{out}");
+    let out = train(&changed, true);
+    assert_eq!(out.matches("kept from an earlier run").count(), 4, "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -19,6 +19,16 @@ pub fn hide(is_default: bool) -> bool {
     is_default && !EVERY_KEY.with(Cell::get)
 }
 
+/// `standardize`, the knob every agent has (on by default): for `skip_serializing_if`.
+pub fn hide_standardize(v: &bool) -> bool {
+    hide(*v)
+}
+
+/// `standardize`'s default, for a checkpoint's settings written before the knob existed.
+pub fn standardize_default() -> bool {
+    true
+}
+
 /// Runs `f` with every knob serialised, defaults included.
 pub fn with_every_key<R>(f: impl FnOnce() -> R) -> R {
     let before = EVERY_KEY.with(|k| k.replace(true));

@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::qphil::QphilConfig;
 use crate::iql::{GoalPolicy, IqlTrainer};
 use crate::landmark_relabel::LandmarkSampler;
-use crate::landmarks::{dataset_tokens, Landmarks};
+use crate::landmarks::{dataset_tokens, LandmarkGoal, Landmarks};
 use crate::navigation::Agent;
 use crate::nn::checkpoint::{self, Tensor};
 use crate::quantizer::Tokenizer;
@@ -218,8 +218,8 @@ struct Samplers {
 
 impl Samplers {
     /// None when the data has no transition toward a later landmark.
-    fn new(data: &Dataset, tokens: &[u32], landmarks: &Landmarks) -> Option<Samplers> {
-        let landmark = LandmarkSampler::new(data, tokens, landmarks);
+    fn new(data: &Dataset, tokens: &[u32], landmarks: &Landmarks, kind: LandmarkGoal) -> Option<Samplers> {
+        let landmark = LandmarkSampler::new(data, tokens, landmarks, kind);
         let goal = GoalSampler::new(data, 2).ok()?;
         (!landmark.rows.is_empty()).then_some(Samplers { landmark, goal })
     }
@@ -233,6 +233,8 @@ pub struct OnlineQphil {
     landmark_trainer: IqlTrainer,
     goal_trainer: IqlTrainer,
     offline: Samplers,
+    /// The landmark policy's goals, as in its offline training.
+    landmark_goal: LandmarkGoal,
     online: Option<Samplers>,
     /// The replay's rows when `online` was built.
     online_rows: usize,
@@ -275,7 +277,7 @@ impl OnlineQphil {
             goal_policy.config.lr = finetune.lr;
         }
         let tokens = dataset_tokens(offline, &agent.landmarks.tokenizer);
-        let samplers = Samplers::new(offline, &tokens, &agent.landmarks)
+        let samplers = Samplers::new(offline, &tokens, &agent.landmarks, agent.landmark_goal)
             .ok_or("the offline dataset has no step toward a later landmark")?;
         let actor_goal_horizon = config.goal_policy.actor_goal_horizon;
         Ok(OnlineQphil {
@@ -284,6 +286,7 @@ impl OnlineQphil {
             landmark_policy,
             goal_policy,
             offline: samplers,
+            landmark_goal: agent.landmark_goal,
             online: None,
             online_rows: 0,
             online_ratio: finetune.online_ratio,
@@ -301,7 +304,7 @@ impl OnlineQphil {
     /// Rebuilds the replay's samplers when it has grown since the last call.
     pub fn refresh(&mut self, replay: &Replay, landmarks: &Landmarks) {
         if replay.rows() != self.online_rows {
-            self.online = Samplers::new(&replay.data, &replay.tokens, landmarks);
+            self.online = Samplers::new(&replay.data, &replay.tokens, landmarks, self.landmark_goal);
             self.online_rows = replay.rows();
         }
     }
@@ -372,6 +375,7 @@ impl OnlineQphil {
             planner: base.planner.clone(),
             landmark_policy: self.landmark_policy.clone(),
             goal_policy: self.goal_policy.clone(),
+            landmark_goal: base.landmark_goal,
             config: base.config.clone(),
         }
     }
@@ -493,6 +497,7 @@ mod tests {
             planner,
             landmark_policy: policy(&config.landmark_policy, 1),
             goal_policy: policy(&config.goal_policy.iql, 2),
+            landmark_goal: Default::default(),
             config: Default::default(),
         };
         (data, agent, config)

@@ -66,6 +66,9 @@ pub struct IqlConfig {
     /// Activation of the actor MLP's hidden layers (`gelu` or `relu`).
     #[serde(skip_serializing_if = "activation_is_default")]
     pub actor_activation: Activation,
+    /// Standardise states and goals by the dataset's mean and spread (false: feed them raw).
+    #[serde(skip_serializing_if = "standardize_is_default")]
+    pub standardize: bool,
 }
 
 const DEFAULT_ENSEMBLE: usize = 2;
@@ -86,6 +89,9 @@ fn learn_std_is_default(v: &bool) -> bool {
 }
 fn activation_is_default(v: &Activation) -> bool {
     hide(*v == DEFAULT_ACTIVATION)
+}
+fn standardize_is_default(v: &bool) -> bool {
+    hide(*v)
 }
 
 impl Default for IqlConfig {
@@ -108,6 +114,7 @@ impl Default for IqlConfig {
             learn_actor_std: false,
             value_activation: DEFAULT_ACTIVATION,
             actor_activation: DEFAULT_ACTIVATION,
+            standardize: true,
         }
     }
 }
@@ -129,6 +136,7 @@ impl IqlConfig {
         ("learn_actor_std", "learn a state-independent log-std with the actor instead of fixing it"),
         ("value_activation", "activation of the value MLP's hidden layers: gelu or relu"),
         ("actor_activation", "activation of the actor MLP's hidden layers: gelu or relu"),
+        ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw)"),
     ];
 
     /// Refuses settings no policy can be built or trained with.
@@ -171,6 +179,20 @@ impl Standardizer {
             for d in 0..gd {
                 col[od + d] = (goals[gd * b + d] - self.mean[d]) / self.std[d];
             }
+        }
+    }
+
+    /// The identity: inputs fed raw.
+    pub fn identity(dims: usize) -> Standardizer {
+        Standardizer { mean: vec![0.0; dims], std: vec![1.0; dims] }
+    }
+
+    /// [`Standardizer::fit`] over `rows`, or the identity when `standardize` is off.
+    pub fn fit_if(standardize: bool, rows: &[f32], dims: usize) -> Standardizer {
+        if standardize {
+            Standardizer::fit(rows, dims)
+        } else {
+            Standardizer::identity(dims)
         }
     }
 

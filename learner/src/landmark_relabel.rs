@@ -1,12 +1,13 @@
 //! The landmark policy's relabelling in QPHIL: IQL on (s_t, a_t, s_t+1) with the goal the
-//! centroid of the first later landmark that differs from s_t's; reward -1 per step, the
-//! episode of that goal ending (mask 0) when s_t+1 is inside it.
+//! first later landmark that differs from s_t's, given as its centroid or as the gateway
+//! into it from s_t's landmark ([`LandmarkGoal`]); reward -1 per step, the episode of that
+//! goal ending (mask 0) when s_t+1 is inside it.
 
 use qphil_data::dataset::Dataset;
 use qphil_data::relabel::GoalBatch;
 use qphil_data::rng::Rng;
 
-use crate::landmarks::Landmarks;
+use crate::landmarks::{LandmarkGoal, Landmarks};
 use crate::sequences::landmark_targets;
 
 /// The landmark policy's relabelled transitions.
@@ -19,34 +20,35 @@ pub struct LandmarkSampler {
     pub targets: Vec<u32>,
     /// Whether the row's next state is inside its target (the episode of the goal ends).
     pub reached: Vec<bool>,
-    centroids: Vec<[f32; 2]>,
+    /// Each row's goal: the position standing for its target ([`Landmarks::goal`]).
+    pub goals: Vec<[f32; 2]>,
 }
 
 impl LandmarkSampler {
-    pub fn new(dataset: &Dataset, tokens: &[u32], landmarks: &Landmarks) -> LandmarkSampler {
-        let (mut rows, mut targets, mut reached) = (Vec::new(), Vec::new(), Vec::new());
+    pub fn new(dataset: &Dataset, tokens: &[u32], landmarks: &Landmarks, kind: LandmarkGoal) -> LandmarkSampler {
+        let (mut rows, mut targets, mut reached, mut goals) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for r in dataset.episodes() {
             let tg = landmark_targets(&tokens[r.clone()]);
             for (k, t) in r.clone().enumerate() {
-                let target = tg[k].filter(|&w| landmarks.centroid(w).is_some());
-                if let (Some(w), true) = (target, t + 1 < r.end) {
+                let Some(w) = tg[k] else { continue };
+                if let (Some(g), true) = (landmarks.goal(kind, tokens[t], w), t + 1 < r.end) {
                     rows.push(t);
                     targets.push(w);
                     reached.push(tokens[t + 1] == w);
+                    goals.push([g[0] as f32, g[1] as f32]);
                 }
             }
         }
-        let centroids = landmarks.map.centroids.iter().map(|c| [c[0] as f32, c[1] as f32]).collect();
-        LandmarkSampler { rows, targets, reached, centroids }
+        LandmarkSampler { rows, targets, reached, goals }
     }
 
-    /// Fills `b` with `n` rows drawn uniformly: goal the target's centroid, reward -1.
+    /// Fills `b` with `n` rows drawn uniformly: goal the target's position, reward -1.
     pub fn fill(&self, dataset: &Dataset, n: usize, rng: &mut Rng, b: &mut GoalBatch) {
         b.clear();
         for _ in 0..n {
             let i = rng.below(self.rows.len());
             b.push_transition(dataset, self.rows[i]);
-            b.goals.extend_from_slice(&self.centroids[self.targets[i] as usize]);
+            b.goals.extend_from_slice(&self.goals[i]);
             b.rewards.push(-1.0);
             b.masks.push(if self.reached[i] { 0.0 } else { 1.0 });
         }
@@ -87,7 +89,7 @@ mod tests {
         assert_eq!(tokens, vec![0, 0, 1, 1, 2, 2, 2, 2, 1, 1, 0, 0]);
         let landmarks =
             Landmarks { map: LandmarkMap::new(&d, &tokens, grid.tokens()), tokenizer: TrainedTokenizer::Grid(grid) };
-        let s = LandmarkSampler::new(&d, &tokens, &landmarks);
+        let s = LandmarkSampler::new(&d, &tokens, &landmarks, LandmarkGoal::Centroid);
         // Rows with a later landmark and a next row in the episode.
         assert_eq!(s.rows, vec![0, 1, 2, 3, 6, 7, 8, 9]);
         assert_eq!(s.targets, vec![1, 1, 2, 2, 1, 1, 0, 0]);
@@ -113,6 +115,39 @@ mod tests {
     }
 
     #[test]
+    fn gateway_goals_are_where_the_data_enters_the_target_from_the_row_s_landmark() {
+        let d = line_dataset();
+        let grid = GridTokenizer { min: [0.0, -1.0], max: [5.0, 1.0], nx: 3, ny: 1 };
+        let tokens = dataset_tokens(&d, &grid);
+        let map = LandmarkMap::new(&d, &tokens, grid.tokens());
+        // Steps 0 -> 1 enter at x = 2, 1 -> 2 at 4, 2 -> 1 at 3, 1 -> 0 at 1.
+        let want = [((0, 1), 2.0), ((1, 2), 4.0), ((2, 1), 3.0), ((1, 0), 1.0)];
+        assert_eq!(map.gateways.len(), 4);
+        for (e, x) in want {
+            assert_eq!(map.gateways[&e], [x, 0.0], "{e:?}");
+        }
+        let landmarks = Landmarks { map, tokenizer: TrainedTokenizer::Grid(grid) };
+        let s = LandmarkSampler::new(&d, &tokens, &landmarks, LandmarkGoal::Gateway);
+        let c = LandmarkSampler::new(&d, &tokens, &landmarks, LandmarkGoal::Centroid);
+        assert_eq!((&s.rows, &s.targets, &s.reached), (&c.rows, &c.targets, &c.reached), "only the goals differ");
+        // Landmark 1 is entered at x = 2 going right and at x = 3 going left; its centroid is 2.5.
+        let xs: Vec<f32> = s.goals.iter().map(|g| g[0]).collect();
+        assert_eq!(xs, vec![2.0, 2.0, 4.0, 4.0, 3.0, 3.0, 1.0, 1.0]);
+        assert!(c.goals.iter().zip(&c.targets).all(|(g, &t)| g[0] as f64 == landmarks.map.centroids[t as usize][0]));
+        // The checkpoint keeps the gateways; one written before they were kept reads back
+        // without, and gateway goals then fall back to the centroid.
+        let back = Landmarks::from_bytes(&landmarks.to_bytes()).unwrap();
+        assert_eq!(back.map, landmarks.map);
+        let mut old = landmarks.clone();
+        old.map.gateways.clear();
+        let old = Landmarks::from_bytes(&old.to_bytes()).unwrap();
+        assert!(!old.map.has_gateways() && back.map.has_gateways());
+        assert_eq!(old.goal(LandmarkGoal::Gateway, 0, 1), Some([2.5, 0.0]));
+        assert_eq!(back.goal(LandmarkGoal::Gateway, 0, 1), Some([2.0, 0.0]));
+        assert_eq!(back.goal(LandmarkGoal::Gateway, 0, 2), Some([4.5, 0.0]), "no step 0 -> 2: the centroid");
+    }
+
+    #[test]
     fn a_target_landmark_without_data_is_not_a_goal() {
         let d = line_dataset();
         let grid = GridTokenizer { min: [0.0, -1.0], max: [5.0, 1.0], nx: 3, ny: 1 };
@@ -125,7 +160,7 @@ mod tests {
         let map = LandmarkMap::new(&first, &dataset_tokens(&first, &grid), grid.tokens());
         let landmarks = Landmarks { map, tokenizer: TrainedTokenizer::Grid(grid.clone()) };
         assert!(landmarks.centroid(2).is_none());
-        let s = LandmarkSampler::new(&d, &dataset_tokens(&d, &grid), &landmarks);
+        let s = LandmarkSampler::new(&d, &dataset_tokens(&d, &grid), &landmarks, LandmarkGoal::Centroid);
         assert_eq!(s.rows, vec![0, 1, 6, 7, 8, 9], "rows 2 and 3, toward landmark 2, are left out");
         let mut b = GoalBatch::default();
         s.fill(&d, 32, &mut Rng::new(1), &mut b);

@@ -1,9 +1,12 @@
 //! Landmarks on a dataset: the token of every row, each episode's collapsed landmark
 //! sequence, the landmark map (each landmark's centroid and row count, the graph of the
-//! landmarks the data steps between), and `tokenizer.safetensors` (the trained tokenizer
-//! with its map).
+//! landmarks the data steps between with each step's gateway), the position the landmark
+//! policy is given for a target landmark ([`LandmarkGoal`]), and `tokenizer.safetensors`
+//! (the trained tokenizer with its map).
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde::{Deserialize, Serialize};
 
 use qphil_data::dataset::Dataset;
 
@@ -27,13 +30,30 @@ pub fn dataset_sequences(dataset: &Dataset, tokenizer: &dyn Tokenizer) -> Vec<Ve
 }
 
 /// What a tokenizer's landmarks look like on a dataset: each token's centroid (the mean
-/// position of the rows in it; how a landmark is fed to the landmark policy) and row count,
-/// and the landmark graph (an edge a -> b where a trajectory steps from a to b).
+/// position of the rows in it) and row count, the landmark graph (an edge a -> b where a
+/// trajectory steps from a to b) and each edge's gateway (the mean position of the first
+/// rows in b after such a step: where the data enters b from a).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LandmarkMap {
     pub centroids: Vec<[f64; 2]>,
     pub counts: Vec<usize>,
     pub edges: BTreeSet<(u32, u32)>,
+    /// One per edge; empty in a `tokenizer.safetensors` written before gateways were kept.
+    pub gateways: BTreeMap<(u32, u32), [f64; 2]>,
+}
+
+/// The position the landmark policy is given as the goal for its target landmark, in
+/// training and at run time alike.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum LandmarkGoal {
+    /// The target's centroid (qphil's first choice; the paper leaves it open).
+    #[default]
+    Centroid,
+    /// The gateway from the agent's landmark into the target (the target's centroid where
+    /// the data never stepped between the two). An ablation: on the ant it reached 10.6%
+    /// on antmaze-large against the centroid's 91.1% (RESULTS.md).
+    Gateway,
 }
 
 impl LandmarkMap {
@@ -57,15 +77,32 @@ impl LandmarkMap {
                     }
                 })
                 .collect();
-        let mut edges = BTreeSet::new();
+        let mut entries: BTreeMap<(u32, u32), ([f64; 2], usize)> = BTreeMap::new();
+        let xy: Vec<[f64; 2]> = dataset.positions().collect();
         for range in dataset.episodes() {
-            for w in tokens[range].windows(2) {
-                if w[0] != w[1] {
-                    edges.insert((w[0], w[1]));
+            for t in range.start..range.end.saturating_sub(1) {
+                let (a, b) = (tokens[t], tokens[t + 1]);
+                if a != b {
+                    let e = entries.entry((a, b)).or_insert(([0.0; 2], 0));
+                    e.0[0] += xy[t + 1][0];
+                    e.0[1] += xy[t + 1][1];
+                    e.1 += 1;
                 }
             }
         }
-        LandmarkMap { centroids, counts, edges }
+        let edges = entries.keys().copied().collect();
+        // Rounded to f32 like the centroids.
+        let gateways = entries
+            .into_iter()
+            .map(|(e, (s, n))| (e, [(s[0] / n as f64) as f32 as f64, (s[1] / n as f64) as f32 as f64]))
+            .collect();
+        LandmarkMap { centroids, counts, edges, gateways }
+    }
+
+    /// Whether this map has its edges' gateways (maps read from checkpoints written before
+    /// gateways were kept do not).
+    pub fn has_gateways(&self) -> bool {
+        self.gateways.len() == self.edges.len()
     }
 
     /// Tokens with at least one dataset row.
@@ -122,6 +159,16 @@ impl Landmarks {
         self.map.centroids.get(t as usize).copied().filter(|c| c[0].is_finite())
     }
 
+    /// The landmark policy's goal for an agent in landmark `from` targeting landmark `to`;
+    /// none when `to` has no centroid (no data fell in it).
+    pub fn goal(&self, kind: LandmarkGoal, from: u32, to: u32) -> Option<[f64; 2]> {
+        let centroid = self.centroid(to)?;
+        Some(match kind {
+            LandmarkGoal::Centroid => centroid,
+            LandmarkGoal::Gateway => self.map.gateways.get(&(from, to)).copied().unwrap_or(centroid),
+        })
+    }
+
     pub fn to_bytes(&self) -> Vec<u8> {
         let k = self.map.centroids.len();
         let (mut tensors, tok_meta) = match &self.tokenizer {
@@ -140,6 +187,13 @@ impl Landmarks {
             shape: vec![k],
             data: self.map.counts.iter().map(|&c| c as f32).collect(),
         });
+        if self.map.has_gateways() && !self.map.edges.is_empty() {
+            tensors.push(Tensor {
+                name: "landmarks.gateways".into(),
+                shape: vec![self.map.edges.len(), 2],
+                data: self.map.edges.iter().flat_map(|e| self.map.gateways[e].map(|v| v as f32)).collect(),
+            });
+        }
         let edges: Vec<[u32; 2]> = self.map.edges.iter().map(|&(a, b)| [a, b]).collect();
         checkpoint::to_bytes(&tensors, &serde_json::json!({"kind": "landmarks", "tokenizer": tok_meta, "edges": edges}))
     }
@@ -175,6 +229,8 @@ impl Landmarks {
             other => return Err(bad(format!("unknown tokenizer kind {other:?}"))),
         };
         let k = tokenizer.tokens();
+        let (gateway_tensor, landmark_tensors): (Vec<Tensor>, Vec<Tensor>) =
+            landmark_tensors.into_iter().partition(|t| t.name == "landmarks.gateways");
         let mut lm = checkpoint::expect_tensors(
             landmark_tensors,
             &[("landmarks.centroids".into(), vec![k, 2]), ("landmarks.counts".into(), vec![k])],
@@ -185,10 +241,22 @@ impl Landmarks {
         if let Some(e) = edges.iter().find(|e| e[0] as usize >= k || e[1] as usize >= k) {
             return Err(bad(format!("edge {e:?} names a token beyond {k}")));
         }
+        let edges: BTreeSet<(u32, u32)> = edges.iter().map(|e| (e[0], e[1])).collect();
+        let gateways = match gateway_tensor.into_iter().next() {
+            None => BTreeMap::new(),
+            Some(g) if g.shape != [edges.len(), 2] => {
+                return Err(CheckpointError::Tensor {
+                    name: g.name,
+                    message: format!("shape {:?}, the {} edges need [{}, 2]", g.shape, edges.len(), edges.len()),
+                })
+            }
+            Some(g) => edges.iter().copied().zip(g.data.chunks_exact(2).map(|p| [p[0] as f64, p[1] as f64])).collect(),
+        };
         let map = LandmarkMap {
             centroids: c.data.chunks_exact(2).map(|p| [p[0] as f64, p[1] as f64]).collect(),
             counts: n.data.iter().map(|&v| v as usize).collect(),
-            edges: edges.iter().map(|e| (e[0], e[1])).collect(),
+            edges,
+            gateways,
         };
         Ok(Landmarks { tokenizer, map })
     }

@@ -5,7 +5,8 @@
 //! Following a plan: the agent's current landmark is the token of its position. When that
 //! token appears further along the plan, the agent has reached that landmark and targets
 //! the one after it (landmarks skipped on the way count as passed). The landmark policy is
-//! given the target landmark's centroid as its goal. A plan that stopped short of the goal
+//! given the target landmark's centroid, or the gateway into it from the agent's landmark,
+//! as its goal (the one it was trained with: [`LandmarkGoal`]). A plan that stopped short of the goal
 //! is followed to its end, then the goal landmark is the target. With replanning on, an
 //! agent whose landmark is in none of its plan's landmarks plans again from where it is:
 //! greedily (`1`) or as the shortest of 10 plans sampled at temperature 1 (`10`).
@@ -18,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{EpisodePlan, SlotPolicy};
 
 use crate::iql::GoalPolicy;
-use crate::landmarks::Landmarks;
+use crate::landmarks::{LandmarkGoal, Landmarks};
 use crate::nn::mlp::MlpCache;
 use crate::planner::{Plan, Planner};
 use crate::quantizer::Tokenizer;
@@ -71,6 +72,8 @@ pub struct Agent {
     pub planner: Planner,
     pub landmark_policy: GoalPolicy,
     pub goal_policy: GoalPolicy,
+    /// The position standing for a target landmark, as in the landmark policy's training.
+    pub landmark_goal: LandmarkGoal,
     pub config: AgentConfig,
 }
 
@@ -224,7 +227,7 @@ impl Agent {
                 e.reached.push(tok);
             }
             let target = plan.landmarks.get(e.at + 1).copied().unwrap_or(e.goal_token);
-            match self.landmarks.centroid(target) {
+            match self.landmarks.goal(self.landmark_goal, tok, target) {
                 Some(c) => s.landmark_rows.push((i, [c[0] as f32, c[1] as f32])),
                 // A landmark no data fell in has no centroid: aim at the goal itself.
                 None => s.goal_rows.push((i, e.goal)),

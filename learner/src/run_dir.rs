@@ -193,6 +193,18 @@ impl RunDir {
         Ok(found)
     }
 
+    /// Whether this run may keep earlier checkpoints (`--resume`, or one stage rerun).
+    pub fn resumes(&self) -> bool {
+        self.resume || self.only.is_some()
+    }
+
+    /// Rewrites a kept stage's checkpoint alone (its stamp and metrics stay): for a
+    /// checkpoint brought up to date without retraining.
+    pub fn replace_checkpoint(&self, stage: &str, bytes: &[u8]) -> Result<(), String> {
+        self.index(stage);
+        save_atomically(&self.checkpoint(stage), bytes)
+    }
+
     fn stage_metrics_file(&self, stage: &str) -> PathBuf {
         self.dir.join(format!("{stage}.metrics.csv"))
     }

@@ -65,6 +65,10 @@ pub struct GcbcConfig {
     pub batch: usize,
     /// Updates.
     pub steps: usize,
+    /// Standardise states and goals by the dataset's mean and spread (qphil's); false feeds
+    /// them raw, as OGBench does.
+    #[serde(skip_serializing_if = "crate::config::hide_standardize", default = "crate::config::standardize_default")]
+    pub standardize: bool,
 }
 
 const DOCS: &[(&str, &str)] = &[
@@ -75,6 +79,7 @@ const DOCS: &[(&str, &str)] = &[
     ("lr", "Adam's learning rate"),
     ("batch", "transitions per update"),
     ("steps", "updates"),
+    ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw, as OGBench)"),
 ];
 
 impl Default for GcbcConfig {
@@ -89,6 +94,7 @@ impl Default for GcbcConfig {
             lr: 3e-4,
             batch: 256,
             steps: 16000,
+            standardize: true,
         }
     }
 }
@@ -251,7 +257,7 @@ pub fn train(
     if let Some(bytes) = dir.reuse(stage, &settings, |line| observer.note(stage, line))? {
         return Gcbc::from_bytes(&bytes).map_err(|e| format!("actor.safetensors: {e}"));
     }
-    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
+    let norm = Standardizer::fit_if(config.standardize, &dataset.observations, dataset.obs_dim);
     let mut actor = Gcbc::new(config, dataset.obs_dim, dataset.act_dim, norm, opts.seed);
     actor.goal_pose = resting_pose(dataset)[..actor.goal_dim].to_vec();
     let sampler = GoalSampler::new(dataset, actor.goal_dim).map_err(|e| format!("gcbc: {e}"))?;

@@ -81,6 +81,10 @@ pub struct GciqlConfig {
     pub value_p_cur: f64,
     pub value_p_traj: f64,
     pub value_p_random: f64,
+    /// Standardise states and goals by the dataset's mean and spread (qphil's); false feeds
+    /// them raw, as OGBench does.
+    #[serde(skip_serializing_if = "crate::config::hide_standardize", default = "crate::config::standardize_default")]
+    pub standardize: bool,
 }
 
 const DOCS: &[(&str, &str)] = &[
@@ -98,6 +102,7 @@ const DOCS: &[(&str, &str)] = &[
     ("value_p_cur", "share of value goals that are the state itself"),
     ("value_p_traj", "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)"),
     ("value_p_random", "share of value goals drawn from anywhere in the dataset"),
+    ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw, as OGBench)"),
 ];
 
 impl Default for GciqlConfig {
@@ -119,6 +124,7 @@ impl Default for GciqlConfig {
             value_p_cur: 0.2,
             value_p_traj: 0.5,
             value_p_random: 0.3,
+            standardize: true,
         }
     }
 }
@@ -498,7 +504,7 @@ pub fn train(
     if let Some(bytes) = dir.reuse(STAGE, &settings, |line| observer.note(STAGE, line))? {
         return Gciql::from_bytes(&bytes).map_err(|e| format!("{STAGE}.safetensors: {e}"));
     }
-    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
+    let norm = Standardizer::fit_if(config.standardize, &dataset.observations, dataset.obs_dim);
     let mut agent = Gciql::new(config, dataset.obs_dim, dataset.act_dim, norm, opts.seed);
     agent.goal_pose = resting_pose(dataset)[..agent.goal_dim].to_vec();
     let sampler = GoalSampler::new(dataset, agent.goal_dim).map_err(|e| format!("gciql: {e}"))?;

@@ -88,6 +88,7 @@ impl Default for GcivlConfig {
                 learn_actor_std: false,
                 value_activation: Activation::Gelu,
                 actor_activation: Activation::Gelu,
+                standardize: true,
             },
             goal: GoalForm::Position,
             value_p_cur: 0.2,
@@ -148,8 +149,8 @@ pub fn train(
     }
     let goal_dim = config.goal.dims(dataset.obs_dim);
     let sampler = GoalSampler::new(dataset, goal_dim).map_err(|e| format!("gcivl: {e}"))?;
-    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
     let c = &config.iql;
+    let norm = Standardizer::fit_if(c.standardize, &dataset.observations, dataset.obs_dim);
     let mut p = GoalPolicy::new(c, dataset.obs_dim, goal_dim, dataset.act_dim, norm, opts.seed);
     p.goal_pose = resting_pose(dataset)[..goal_dim].to_vec();
     let mut trainer = p.trainer();

@@ -118,6 +118,10 @@ pub struct HiqlConfig {
     pub value_p_cur: f64,
     pub value_p_traj: f64,
     pub value_p_random: f64,
+    /// Standardise states and goals by the dataset's mean and spread (qphil's); false feeds
+    /// them raw, as OGBench does.
+    #[serde(skip_serializing_if = "crate::config::hide_standardize", default = "crate::config::standardize_default")]
+    pub standardize: bool,
 }
 
 const DOCS: &[(&str, &str)] = &[
@@ -143,6 +147,7 @@ const DOCS: &[(&str, &str)] = &[
     ("value_p_cur", "share of value goals that are the state itself"),
     ("value_p_traj", "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)"),
     ("value_p_random", "share of value goals drawn from anywhere in the dataset"),
+    ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw, as OGBench)"),
 ];
 
 impl Default for HiqlConfig {
@@ -173,6 +178,7 @@ impl Default for HiqlConfig {
             value_p_cur: 0.2,
             value_p_traj: 0.5,
             value_p_random: 0.3,
+            standardize: true,
         }
     }
 }
@@ -887,7 +893,7 @@ pub fn train(
     }
     let goal_dim = config.goal.dims(dataset.obs_dim);
     let sampler = GoalSampler::new(dataset, goal_dim).map_err(|e| format!("hiql: {e}"))?;
-    let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
+    let norm = Standardizer::fit_if(config.standardize, &dataset.observations, dataset.obs_dim);
     let pose = resting_pose(dataset)[..goal_dim].to_vec();
     let dims = (dataset.obs_dim, goal_dim, dataset.act_dim);
     let mut agent = Hiql::new(config, dims, norm, pose, opts.seed);

@@ -6,9 +6,10 @@
 //!    landmark map (`tokenizer.safetensors`).
 //! 2. `planner`: the dataset's episodes as collapsed landmark sequences, plus stitched ones
 //!    when augmentation is on, teach the GPT planner (`planner.safetensors`).
-//! 3. `landmark_policy`: IQL on (s_t, a_t, s_t+1) with the goal the centroid of the first
-//!    later landmark that differs from s_t's; reward -1 per step, the episode of that goal
-//!    ending when s_t+1 is inside it (`landmark_policy.safetensors`).
+//! 3. `landmark_policy`: IQL on (s_t, a_t, s_t+1) with the goal the first later landmark
+//!    that differs from s_t's, given as its centroid or as the gateway into it
+//!    (`landmark_goal`); reward -1 per step, the episode of that goal ending when s_t+1 is
+//!    inside it (`landmark_policy.safetensors`).
 //! 4. `goal_policy`: IQL toward positions, HIQL's way: value goals are the state itself
 //!    (20%, reward 0 and the end), a state of the same trajectory a geometric number of
 //!    steps later (50%) or a random dataset state (30%); actor goals are the state 1 to
@@ -18,7 +19,9 @@
 //! `--resume` keeps the stages whose checkpoint exists and was trained from the same
 //! dataset (by a fingerprint of its contents), seed and stage settings, recorded beside it
 //! in `STAGE.settings.json`; a stage can also be rerun alone (the ones before it must exist).
-//! Resuming is per stage: a stage interrupted part-way starts again.
+//! A tokenizer trained anew retrains the two stages that learn from its tokens (planner and
+//! landmark policy) whatever their stamps say. Resuming is per stage: a stage interrupted
+//! part-way starts again.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -31,7 +34,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{read_checkpoint, AgentOverrides, Kind, SlotPolicy, TrainedAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::landmark_relabel::LandmarkSampler;
-use crate::landmarks::{dataset_tokens, LandmarkMap, Landmarks, TrainedTokenizer};
+use crate::landmarks::{dataset_tokens, LandmarkGoal, LandmarkMap, Landmarks, TrainedTokenizer};
 use crate::navigation::{Agent, AgentConfig, Replan, SlotAgent};
 use crate::nn::activation::Activation;
 use crate::planner::{Planner, PlannerConfig};
@@ -46,6 +49,10 @@ pub const KIND_NAME: &str = "qphil";
 /// their defaults); the IQL policies' knobs are [`IqlConfig::DOCS`], under `landmark_policy`
 /// and `goal_policy.iql`.
 const DOCS: &[(&str, &str)] = &[
+    (
+        "landmark_goal",
+        "the landmark policy's goal for a target landmark: centroid, or gateway (where the data enters it from the agent's landmark)",
+    ),
     ("tokenizer.kind", "vq (QPHIL's VQ-VAE with the time-contrastive loss) or grid (the uniform grid ablation)"),
     ("tokenizer.grid_tokens", "cells of the grid tokenizer"),
     ("tokenizer.vq.codes", "codebook size K: the most landmarks there can be"),
@@ -102,6 +109,7 @@ fn iql_defaults() -> IqlConfig {
         learn_actor_std: false,
         value_activation: Activation::Gelu,
         actor_activation: Activation::Gelu,
+        standardize: true,
     }
 }
 
@@ -110,6 +118,7 @@ impl Default for QphilConfig {
     /// `qphil train qphil --print-config` prints both).
     fn default() -> Self {
         QphilConfig {
+            landmark_goal: LandmarkGoal::Centroid,
             tokenizer: TokenizerConfig {
                 kind: "vq".into(),
                 grid_tokens: 48,
@@ -214,6 +223,9 @@ pub struct GoalPolicyConfig {
     pub value_p_random: f64,
 }
 
+fn landmark_goal_is_default(v: &LandmarkGoal) -> bool {
+    crate::config::hide(*v == LandmarkGoal::Centroid)
+}
 fn p_cur_is_default(v: &f64) -> bool {
     crate::config::hide(*v == 0.2)
 }
@@ -241,6 +253,8 @@ impl GoalPolicyConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct QphilConfig {
+    #[serde(skip_serializing_if = "landmark_goal_is_default")]
+    pub landmark_goal: LandmarkGoal,
     pub tokenizer: TokenizerConfig,
     pub augmentation: AugmentConfig,
     pub planner: PlannerConfig,
@@ -295,7 +309,12 @@ impl Stage {
         match self {
             Stage::Tokenizer => serde_json::to_value(&c.tokenizer).unwrap(),
             Stage::Planner => serde_json::json!({"planner": c.planner, "augmentation": c.augmentation}),
-            Stage::LandmarkPolicy => serde_json::to_value(&c.landmark_policy).unwrap(),
+            // The bare IQL settings while the goal is the centroid, as before the choice
+            // existed, so earlier runs' stamps still match.
+            Stage::LandmarkPolicy => match c.landmark_goal {
+                LandmarkGoal::Centroid => serde_json::to_value(&c.landmark_policy).unwrap(),
+                g => serde_json::json!({"iql": c.landmark_policy, "landmark_goal": g}),
+            },
             Stage::GoalPolicy => serde_json::to_value(&c.goal_policy).unwrap(),
         }
     }
@@ -331,6 +350,16 @@ impl Run<'_> {
         self.dir.reuse(stage.name(), &stage.settings(self.config), |line| self.note(stage, line))
     }
 
+    /// [`Run::reuse`] for a stage that learns from the tokens: never kept when the tokenizer
+    /// was trained anew in this run.
+    fn reuse_after_tokens(&self, stage: Stage, tokens_kept: bool) -> Result<Option<Vec<u8>>, String> {
+        if tokens_kept {
+            return self.reuse(stage);
+        }
+        self.note(stage, "trained anew, as the tokenizer was");
+        Ok(None)
+    }
+
     fn save(&self, stage: Stage, bytes: &[u8], rows: &Rows) -> Result<(), String> {
         self.dir.save(stage.name(), &stage.settings(self.config), bytes, rows)
     }
@@ -352,26 +381,50 @@ pub fn train(
     let dir = RunDir::open(opts, KIND_NAME, &names, dataset, &config.to_toml())?;
     let run = Run { dataset, config, seed: opts.seed, dir: &dir, observer: std::sync::Mutex::new(observer) };
     let mut rows = Rows::default();
-    let landmarks = tokenizer_stage(&run, &mut rows)?;
+    let (landmarks, tokenizer_kept) = tokenizer_stage(&run, &mut rows)?;
+    // The planner and the landmark policy learn from the tokens: a tokenizer trained anew
+    // (its settings changed, or it had no checkpoint) retrains them too.
+    let tokens_kept = tokenizer_kept || !run.dir.resumes();
     let tokens = dataset_tokens(dataset, &landmarks.tokenizer);
     let norm = Standardizer::fit(&dataset.observations, dataset.obs_dim);
     let mut r = [Rows::default(), Rows::default(), Rows::default()];
     let [r1, r2, r3] = &mut r;
     let (planner, landmark_policy, goal_policy) = std::thread::scope(|scope| {
-        let p = scope.spawn(|| planner_stage(&run, &tokens, &landmarks, r1));
-        let l = scope.spawn(|| landmark_stage(&run, &tokens, &landmarks, &norm, r2));
+        let p = scope.spawn(|| planner_stage(&run, &tokens, &landmarks, tokens_kept, r1));
+        let l = scope.spawn(|| landmark_stage(&run, &tokens, &landmarks, &norm, tokens_kept, r2));
         let g = goal_stage(&run, &norm, r3);
         (p.join().expect("planner thread"), l.join().expect("landmark policy thread"), g)
     });
     let (planner, landmark_policy, goal_policy) = (planner?, landmark_policy?, goal_policy?);
     dir.finish_snapshots()?;
-    Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config: config.agent.clone() })
+    Ok(Agent {
+        landmarks,
+        planner,
+        landmark_policy,
+        goal_policy,
+        landmark_goal: config.landmark_goal,
+        config: config.agent.clone(),
+    })
 }
 
-fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<Landmarks, String> {
+/// The landmarks, and whether they were kept from an earlier run.
+fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<(Landmarks, bool), String> {
     let stage = Stage::Tokenizer;
     if let Some(bytes) = run.reuse(stage)? {
-        return Landmarks::from_bytes(&bytes).map_err(|e| format!("{}: {e}", stage.file()));
+        let mut l = Landmarks::from_bytes(&bytes).map_err(|e| format!("{}: {e}", stage.file()))?;
+        if !l.map.has_gateways() {
+            // Written before gateways were kept: add them from the same data (the stamp
+            // says it is the same dataset), checking the rest of the map comes out equal.
+            let tokens = dataset_tokens(run.dataset, &l.tokenizer);
+            let map = LandmarkMap::new(run.dataset, &tokens, crate::quantizer::Tokenizer::tokens(&l.tokenizer));
+            if (&map.centroids, &map.counts, &map.edges) != (&l.map.centroids, &l.map.counts, &l.map.edges) {
+                return Err(format!("{}: its landmark map does not match the dataset's", stage.file()));
+            }
+            l.map = map;
+            run.dir.replace_checkpoint(stage.name(), &l.to_bytes())?;
+            run.note(stage, "gateways added to the kept checkpoint");
+        }
+        return Ok((l, true));
     }
     let (dataset, tc) = (run.dataset, &run.config.tokenizer);
     let tokenizer = match tc.kind.as_str() {
@@ -403,12 +456,18 @@ fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<Landmarks, String> {
     run.note(stage, &format!("{} of {k} tokens used by the dataset, {} landmark edges", map.used(), map.edges.len()));
     let l = Landmarks { tokenizer, map };
     run.save(stage, &l.to_bytes(), rows)?;
-    Ok(l)
+    Ok((l, false))
 }
 
-fn planner_stage(run: &Run, tokens: &[u32], landmarks: &Landmarks, rows: &mut Rows) -> Result<Planner, String> {
+fn planner_stage(
+    run: &Run,
+    tokens: &[u32],
+    landmarks: &Landmarks,
+    tokens_kept: bool,
+    rows: &mut Rows,
+) -> Result<Planner, String> {
     let stage = Stage::Planner;
-    if let Some(bytes) = run.reuse(stage)? {
+    if let Some(bytes) = run.reuse_after_tokens(stage, tokens_kept)? {
         return Planner::from_bytes(&bytes).map_err(|e| format!("{}: {e}", stage.file()));
     }
     let config = run.config;
@@ -451,21 +510,23 @@ fn landmark_stage(
     tokens: &[u32],
     landmarks: &Landmarks,
     norm: &Standardizer,
+    tokens_kept: bool,
     rows: &mut Rows,
 ) -> Result<GoalPolicy, String> {
     let stage = Stage::LandmarkPolicy;
-    if let Some(bytes) = run.reuse(stage)? {
+    if let Some(bytes) = run.reuse_after_tokens(stage, tokens_kept)? {
         return GoalPolicy::from_bytes(&bytes, stage.name()).map_err(|e| format!("{}: {e}", stage.file()));
     }
     let dataset = run.dataset;
-    let sampler = LandmarkSampler::new(dataset, tokens, landmarks);
+    let sampler = LandmarkSampler::new(dataset, tokens, landmarks, run.config.landmark_goal);
     if sampler.rows.is_empty() {
         return Err("landmark policy: no dataset step has a later landmark (one landmark only?)".into());
     }
     run.note(stage, &format!("{} steps with a next landmark", sampler.rows.len()));
     let c = &run.config.landmark_policy;
     c.check().map_err(|e| format!("landmark_policy: {e}"))?;
-    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm.clone(), run.seed(stage));
+    let norm = if c.standardize { norm.clone() } else { Standardizer::identity(dataset.obs_dim) };
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm, run.seed(stage));
     let mut trainer = p.trainer();
     let mut rng = Rng::new(run.seed(stage) ^ 3);
     let mut batch = GoalBatch::default();
@@ -494,7 +555,8 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
     let (value_goals, actor_goals) = (gc.value_goals(), GoalMix::actor_within(gc.actor_goal_horizon));
     value_goals.check().map_err(|e| format!("goal_policy: {e}"))?;
     c.check().map_err(|e| format!("goal_policy.iql: {e}"))?;
-    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm.clone(), run.seed(stage));
+    let norm = if c.standardize { norm.clone() } else { Standardizer::identity(dataset.obs_dim) };
+    let mut p = GoalPolicy::new(c, dataset.obs_dim, 2, dataset.act_dim, norm, run.seed(stage));
     let mut trainer = p.trainer();
     let mut rng = Rng::new(run.seed(stage) ^ 4);
     let (mut vb, mut ab) = (GoalBatch::default(), GoalBatch::default());
@@ -540,11 +602,21 @@ pub fn load_agent(dir: &Path) -> Result<Agent, String> {
             dir.display()
         ));
     }
-    let config = match std::fs::read_to_string(dir.join("config.toml")) {
-        Ok(text) => QphilConfig::from_toml(&text)?.agent,
-        Err(_) => AgentConfig::default(),
+    let (landmark_goal, config) = match std::fs::read_to_string(dir.join("config.toml")) {
+        Ok(text) => {
+            let c = QphilConfig::from_toml(&text)?;
+            (c.landmark_goal, c.agent)
+        }
+        Err(_) => (LandmarkGoal::default(), AgentConfig::default()),
     };
-    Ok(Agent { landmarks, planner, landmark_policy, goal_policy, config })
+    if landmark_goal == LandmarkGoal::Gateway && !landmarks.map.has_gateways() {
+        return Err(format!(
+            "{}: the landmark policy was trained toward gateways, but tokenizer.safetensors has none \
+             (written before gateways were kept; `qphil train qphil --resume` on the same data adds them)",
+            dir.display()
+        ));
+    }
+    Ok(Agent { landmarks, planner, landmark_policy, goal_policy, landmark_goal, config })
 }
 
 /// A trained QPHIL agent for evaluation: the agent of a run folder with the evaluation's
@@ -611,8 +683,12 @@ mod tests {
         assert_eq!(QphilConfig::from_toml(&text).unwrap(), c, "the printed settings read back");
         // Every documented key is a setting.
         for (k, _) in docs() {
-            let (section, key) = k.rsplit_once('.').unwrap_or(("", &k));
-            assert!(full.contains(&format!("[{section}]\n")) && full.contains(&format!("\n{key} = ")), "{k}");
+            match k.rsplit_once('.') {
+                Some((section, key)) => {
+                    assert!(full.contains(&format!("[{section}]\n")) && full.contains(&format!("\n{key} = ")), "{k}")
+                }
+                None => assert!(full.starts_with(&format!("{k} = ")), "top-level {k}"),
+            }
         }
     }
 
