@@ -8,14 +8,17 @@ compares:
 - every loss and metric of the first batch (difference relative to max(|JAX value|, 1));
 - every gradient of the first batch (per tensor: max |difference| / max |JAX gradient|);
 - every weight after the last update, target networks included (max |difference|), and each
-  tensor's whole update (L2 of the difference of the updates over L2 of JAX's update).
+  tensor's whole update (L2 of the difference of the updates over L2 of JAX's update);
+- with `init = "flax"` in the trace's settings (HIQL's default), the starts themselves: per
+  tensor the spread of qphil's initial draws over that of the JAX agent's own init, and the
+  biases and LayerNorm parameters equal (zeros, ones).
 
 Prints one JSON object; exits 1 when a comparison is over its tolerance.
 
 usage: python ogbench_agreement.py --trace FILE [--impls DIR]
        (run with the OGBench venv of ../shared/peers/README.md: jax flax optax distrax ml_collections)
 """
-import argparse, json, os, struct, sys
+import argparse, json, os, sys
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -29,6 +32,7 @@ ap.add_argument("--metric-tol", type=float, default=2e-4)
 ap.add_argument("--grad-tol", type=float, default=1e-3)
 ap.add_argument("--weight-tol", type=float, default=1e-3)
 ap.add_argument("--update-tol", type=float, default=5e-2)
+ap.add_argument("--init-tol", type=float, default=0.15, help="per tensor |std ratio - 1| of the starts (init = flax)")
 a = ap.parse_args()
 sys.path.insert(0, os.path.abspath(a.impls))
 
@@ -36,21 +40,8 @@ import numpy as np  # noqa: E402
 import jax  # noqa: E402
 import flax  # noqa: E402
 
-
-def read_safetensors(path):
-    with open(path, "rb") as f:
-        raw = f.read()
-    (n,) = struct.unpack("<Q", raw[:8])
-    header = json.loads(raw[8:8 + n])
-    meta = json.loads(header.pop("__metadata__")["config"])
-    body = raw[8 + n:]
-    tensors = {}
-    for name, h in header.items():
-        assert h["dtype"] == "F32", name
-        s, e = h["data_offsets"]
-        tensors[name] = np.frombuffer(body[s:e], dtype="<f4").reshape(h["shape"])
-    return tensors, meta
-
+sys.path.insert(0, here)
+from qphil_flax_params import qphil_into_tree as into_tree, read_safetensors  # noqa: E402
 
 t, meta = read_safetensors(a.trace)
 kind = meta["kind"]
@@ -69,51 +60,8 @@ O, A = meta["obs_dim"], meta["act_dim"]
 agent = AGENTS[kind].create(0, np.zeros((1, O), np.float32), np.zeros((1, A), np.float32), cfg)
 
 
-def mlp_into(tree, prefix, src, names, ensemble=None, final=None):
-    """Writes qphil's MLP `prefix` (layers.K.weight [out, in], norms.K.weight/bias) into a
-    flax MLP subtree: Dense_K kernel [in, out], LayerNorm_K scale/bias; `final` names the
-    last Dense when it lives outside the MLP (the actors' mean_net)."""
-    layers = sorted({int(k.split(".")[-2]) for k in src if k.startswith(prefix + ".layers.")})
-    for k in layers:
-        w, b = src[f"{prefix}.layers.{k}.weight"].T, src[f"{prefix}.layers.{k}.bias"]
-        if final is not None and k == layers[-1]:
-            dst = final
-        else:
-            dst = tree[f"Dense_{k}"]
-        put(dst, "kernel", w, ensemble)
-        put(dst, "bias", b, ensemble)
-        names.append(f"{prefix}.layers.{k}")
-        if f"{prefix}.norms.{k}.weight" in src:
-            put(tree[f"LayerNorm_{k}"], "scale", src[f"{prefix}.norms.{k}.weight"], ensemble)
-            put(tree[f"LayerNorm_{k}"], "bias", src[f"{prefix}.norms.{k}.bias"], ensemble)
-
-
-def put(d, key, value, ensemble):
-    v = np.array(d[key])
-    if ensemble is None:
-        assert v.shape == value.shape, (key, v.shape, value.shape)
-        v[...] = value
-    else:
-        assert v[ensemble].shape == value.shape, (key, v.shape, value.shape)
-        v[ensemble] = value
-    d[key] = v
-
-
 def qphil_into_tree(src, params):
-    """qphil's tensors (prefix stripped) into a copy of the JAX parameter tree."""
-    p = jax.tree_util.tree_map(np.array, flax.core.unfreeze(params))
-    names = []
-    for k in range(2):
-        mlp_into(p["modules_value"]["value_net"], f"policy.value.{k}", src, names, ensemble=k)
-        if f"policy.target_value.{k}.layers.0.weight" in src:
-            mlp_into(p["modules_target_value"]["value_net"], f"policy.target_value.{k}", src, names, ensemble=k)
-    actors = [("modules_actor", "policy.actor")] if kind == "gcivl" else [
-        ("modules_low_actor", "policy.low_actor"), ("modules_high_actor", "policy.high_actor")]
-    for m, prefix in actors:
-        mlp_into(p[m]["actor_net"], prefix, src, names, final=p[m]["mean_net"])
-    if kind == "hiql":
-        mlp_into(p["modules_goal_rep"]["layers_0"], "policy.goal_rep", src, names)
-    return p
+    return into_tree(src, params, kind)
 
 
 def stripped(prefix):
@@ -128,6 +76,17 @@ def batch(k):
 
 
 init = qphil_into_tree(stripped("init."), agent.network.params)
+# The two starts: with `init = "flax"` qphil's initial weights should be drawn as flax's are,
+# so per tensor (target included) the spread of qphil's draws over that of JAX's own init,
+# and zeros where JAX's are zero (the biases).
+init_flax = meta["config"].get("init", "torch") == "flax" or meta["config"].get("iql", {}).get("init") == "flax"
+init_ratio = {}
+for k, vj in flax.traverse_util.flatten_dict(flax.core.unfreeze(agent.network.params), sep="/").items():
+    vj, vo = np.asarray(vj), flax.traverse_util.flatten_dict(init, sep="/")[k]
+    if k.endswith("/bias") or k.endswith("/scale"):
+        init_ratio[k] = float(np.abs(vo - vj).max())  # both constant: 0 when they agree
+    else:
+        init_ratio[k] = float(vo.std() / vj.std()) - 1.0
 agent = agent.replace(network=agent.network.replace(params=init))
 b0 = batch(0)
 
@@ -184,14 +143,20 @@ worst = {
     "update_rel": max(v for k, v in update_err.items() if not k.startswith("modules_target_value")),
     "target_update_rel": max((v for k, v in update_err.items() if k.startswith("modules_target_value")), default=0.0),
 }
-ok = (worst["metric_rel"] <= a.metric_tol and worst["grad_rel"] <= a.grad_tol and worst["weight_abs"] <= a.weight_tol
+# The spread of a tensor of n uniform draws is within a few 1/sqrt(n) of its expectation; the
+# smallest kernels (a 256 -> 1 value head) have 256 entries, so 15% holds every tensor.
+worst["init"] = max(abs(v) for v in init_ratio.values())
+init_ok = not init_flax or worst["init"] <= a.init_tol
+ok = init_ok and (worst["metric_rel"] <= a.metric_tol and worst["grad_rel"] <= a.grad_tol and worst["weight_abs"] <= a.weight_tol
       and worst["update_rel"] <= a.update_tol)
 print(json.dumps({
     "agent": kind, "use_rep": meta["config"].get("use_rep"), "jax": jax.__version__, "batch": meta["batch"],
     "hidden": list(hidden), "updates": meta["updates"],
     "tolerances": {"metric_rel": a.metric_tol, "grad_rel": a.grad_tol, "weight_abs": a.weight_tol,
-                   "update_rel": a.update_tol},
+                   "update_rel": a.update_tol, "init": a.init_tol},
+    "init": "flax" if init_flax else "torch (starts not compared)",
     "worst": worst, "max_weight_movement": moved, "pass": ok,
+    "init_rel": init_ratio,
     "metrics": metrics, "grad_rel": grad_err, "weight_abs": weight_err, "update_rel": update_err,
 }, indent=1))
 sys.exit(0 if ok else 1)

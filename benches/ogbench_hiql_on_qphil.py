@@ -10,6 +10,11 @@ ogbench) and the qphil package importable (`python/test.sh` installs it into its
     python benches/ogbench_hiql_on_qphil.py --dataset antmaze-medium-navigate.npz --env antmaze-medium \
         --steps 60000 --small --tasks ogbench --episodes 50 --seed 0 --out hiql-jax-medium.json
 
+`--from-qphil FILE` starts from a qphil HIQL's weights instead of flax's init: a trained
+checkpoint with `--steps 0` evaluates qphil's trained networks with OGBench's `sample_actions`
+(is the gap in training or in acting?); the initial weights of a `qphil bench trace hiql` file
+train OGBench's code from qphil's start (is it the init?).
+
 `--small`: 256x2 networks, batch 256 (qphil's shared budget; OGBench's defaults are 512x3,
 batch 1024). Evaluation: deterministic actions (temperature 0) clipped to [-1, 1], the goal
 being `info["goal"]` (the ant standing at the goal), as in OGBench. Prints a progress line and
@@ -38,6 +43,10 @@ ap.add_argument("--episodes", type=int, default=50)
 ap.add_argument("--eval-seed", type=int, default=0)
 ap.add_argument("--seed", type=int, default=0)
 ap.add_argument("--envs", type=int, default=50, help="episodes run side by side")
+ap.add_argument("--from-qphil", default=None, metavar="FILE",
+                help="start from a qphil HIQL's weights: a checkpoint (RUN/policy.safetensors) or a "
+                     "`qphil bench trace hiql` file (its initial weights); with --steps 0 they are "
+                     "evaluated as they are")
 ap.add_argument("--out", required=True)
 a = ap.parse_args()
 sys.path.insert(0, a.impls)
@@ -65,6 +74,27 @@ train = HGCDataset(Dataset.create(**data), cfg)
 np.random.seed(a.seed)  # OGBench's samplers draw from NumPy's global stream
 example = train.sample(1)
 agent = AGENTS["hiql"].create(a.seed, example["observations"], example["actions"], cfg)
+if a.from_qphil:
+    sys.path.insert(0, here)
+    from qphil_flax_params import qphil_into_tree, read_safetensors
+
+    tensors, meta = read_safetensors(a.from_qphil)
+    prefix = "init." if any(k.startswith("init.") for k in tensors) else ""
+    src = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+    settings = meta.get("hiql") or meta.get("config")
+    norm = meta.get("norm")
+    if meta.get("kind") != "hiql" or settings is None:
+        sys.exit(f"{a.from_qphil}: not a qphil HIQL checkpoint or trace")
+    if norm is not None and (any(m != 0 for m in norm["mean"]) or any(s != 1 for s in norm["std"])):
+        sys.exit(f"{a.from_qphil}: trained on standardised inputs (standardize = true); OGBench's agent feeds raw ones")
+    if tuple(settings["value_hidden"]) != tuple(cfg.value_hidden_dims) or tuple(settings["actor_hidden"]) != tuple(cfg.actor_hidden_dims):
+        sys.exit(f"{a.from_qphil}: networks {settings['value_hidden']} / {settings['actor_hidden']}, the JAX agent's "
+                 f"{cfg.value_hidden_dims} / {cfg.actor_hidden_dims} (--small: 256 x 2)")
+    params = qphil_into_tree(src, agent.network.params, "hiql")
+    if not any(k.startswith("policy.target_value.") for k in src):
+        params["modules_target_value"] = jax.tree_util.tree_map(np.array, params["modules_value"])
+    agent = agent.replace(network=agent.network.replace(params=params))
+    print(f"  weights from {a.from_qphil} ({'initial, of a trace' if prefix else 'a checkpoint'})", flush=True)
 t0 = time.perf_counter()
 every = max(a.steps // 20, 1)
 for step in range(1, a.steps + 1):
@@ -119,6 +149,7 @@ out = {
     "hidden": list(cfg.value_hidden_dims),
     "lr": cfg.lr,
     "seed": a.seed,
+    "from_qphil": a.from_qphil,
     "train_seconds": train_s,
     "eval_seconds": time.perf_counter() - t1,
     "success_rate": float(np.mean([r["success"] for r in results])),

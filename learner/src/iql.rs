@@ -23,6 +23,7 @@ use crate::config::hide;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
 use crate::nn::checkpoint::{self, CheckpointError, Tensor};
+use crate::nn::init::{Init, FLAX_ACTOR_OUTPUT_SCALE};
 use crate::nn::loss::{expectile, weighted_gaussian_nll};
 use crate::nn::mlp::{Ensemble, Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
@@ -69,6 +70,10 @@ pub struct IqlConfig {
     /// Standardise states and goals by the dataset's mean and spread (false: feed them raw).
     #[serde(skip_serializing_if = "standardize_is_default")]
     pub standardize: bool,
+    /// How the networks start: torch (PyTorch's uniform) or flax (OGBench's fan-average
+    /// uniform, zero biases, the actor's output scaled by 0.01).
+    #[serde(skip_serializing_if = "crate::nn::init::hide_init")]
+    pub init: Init,
 }
 
 const DEFAULT_ENSEMBLE: usize = 2;
@@ -115,6 +120,7 @@ impl Default for IqlConfig {
             value_activation: DEFAULT_ACTIVATION,
             actor_activation: DEFAULT_ACTIVATION,
             standardize: true,
+            init: Init::Torch,
         }
     }
 }
@@ -137,6 +143,7 @@ impl IqlConfig {
         ("value_activation", "activation of the value MLP's hidden layers: gelu or relu"),
         ("actor_activation", "activation of the actor MLP's hidden layers: gelu or relu"),
         ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw)"),
+        ("init", "how the networks start: torch (PyTorch's uniform) or flax (OGBench's: fan-average, zero biases, actor output x 0.01)"),
     ];
 
     /// Refuses settings no policy can be built or trained with.
@@ -337,10 +344,14 @@ impl GoalPolicy {
         let mut value_params = Params::new();
         let value_net = MlpConfig { widths: vw, activation: config.value_activation, layer_norm: true };
         let value = Ensemble::new(&mut value_params, value_net, config.ensemble, &mut rng);
-        let target_params = value_params.clone();
         let mut actor_params = Params::new();
         let actor_net = MlpConfig { widths, activation: config.actor_activation, layer_norm: false };
         let actor = Mlp::new(&mut actor_params, actor_net, &mut rng);
+        if config.init == Init::Flax {
+            value.init_flax(&mut value_params.values, 1.0, &mut rng);
+            actor.init_flax(&mut actor_params.values, FLAX_ACTOR_OUTPUT_SCALE, &mut rng);
+        }
+        let target_params = value_params.clone();
         let mut log_std = Params::new();
         log_std.values = vec![config.actor_std.ln() as f32; act_dim];
         log_std.grads = vec![0.0; act_dim];

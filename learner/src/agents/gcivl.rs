@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{no_plans, read_checkpoint, resting_pose, ActScratch, GoalActor, GoalForm, Kind, PositionAgent};
 use crate::iql::{GoalPolicy, IqlConfig, Standardizer};
 use crate::nn::activation::Activation;
+use crate::nn::init::Init;
 use crate::run_dir::{metric, Metrics, RunDir, TrainObserver, TrainOptions};
 
 /// The kind's name, in `qphil train gcivl` and in the run folder's `agent.json`.
@@ -89,6 +90,7 @@ impl Default for GcivlConfig {
                 value_activation: Activation::Gelu,
                 actor_activation: Activation::Gelu,
                 standardize: true,
+                init: Init::Torch,
             },
             goal: GoalForm::Position,
             value_p_cur: 0.2,

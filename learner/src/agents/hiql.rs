@@ -30,8 +30,11 @@
 //! trajectory (OGBench's `actor_p_trajgoal = 1`). An evaluation goal observation is the
 //! dataset's resting pose at the goal position ([`crate::agents::resting_pose`]).
 //!
-//! qphil's addition: states and goals are standardised by the dataset's mean and spread (a
-//! goal like the state's first entries) before every network; the identity standardiser gives
+//! By default the networks see raw states and goals and start from flax's initialisation, as
+//! OGBench's do: with PyTorch's init (`init = "torch"`, what qphil used before) the same data
+//! and budget gave 0-0.4% on antmaze-medium-navigate against 27.6% (RESULTS.md, 2026-12-23).
+//! `standardize = true` standardises states and goals by the dataset's mean and spread (a goal
+//! like the state's first entries) before every network; the identity standardiser gives
 //! OGBench's networks exactly (the agreement check in `benches/ogbench_agreement.py` uses it).
 //! Acting: z = normalise(pi_hi(s, g)) (its mean), a = clip(pi_lo(s, z), -1, 1), every step.
 
@@ -47,6 +50,7 @@ use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
 use crate::nn::checkpoint::{self, CheckpointError, Tensor};
+use crate::nn::init::{Init, FLAX_ACTOR_OUTPUT_SCALE};
 use crate::nn::loss::{expectile, l2_normalize, l2_normalize_backward, weighted_gaussian_nll};
 use crate::nn::mlp::{Ensemble, Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
@@ -118,10 +122,16 @@ pub struct HiqlConfig {
     pub value_p_cur: f64,
     pub value_p_traj: f64,
     pub value_p_random: f64,
-    /// Standardise states and goals by the dataset's mean and spread (qphil's); false feeds
-    /// them raw, as OGBench does.
+    /// Standardise states and goals by the dataset's mean and spread; false (the default)
+    /// feeds them raw, as OGBench does. Settings saved before the knob existed were
+    /// standardised, so a missing key reads as true and true is the value left unwritten.
     #[serde(skip_serializing_if = "crate::config::hide_standardize", default = "crate::config::standardize_default")]
     pub standardize: bool,
+    /// How the networks start: flax (the default: OGBench's fan-average uniform, zero biases,
+    /// actor outputs scaled by 0.01) or torch (PyTorch's uniform, what runs before the knob
+    /// used: a missing key reads as torch, and torch is the value left unwritten).
+    #[serde(skip_serializing_if = "crate::nn::init::hide_init", default)]
+    pub init: Init,
 }
 
 const DOCS: &[(&str, &str)] = &[
@@ -148,12 +158,13 @@ const DOCS: &[(&str, &str)] = &[
     ("value_p_traj", "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)"),
     ("value_p_random", "share of value goals drawn from anywhere in the dataset"),
     ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw, as OGBench)"),
+    ("init", "how the networks start: flax (OGBench's: fan-average, zero biases, actor outputs x 0.01) or torch (PyTorch's uniform)"),
 ];
 
 impl Default for HiqlConfig {
     /// OGBench's HIQL for AntMaze (expectile 0.7, alphas 3, subgoals 25 steps ahead, a
-    /// 10-d representation, fixed std 1, lr 3e-4) at QPHIL's policy size and step budget
-    /// (256 x 2, batch 256, 16,000 updates).
+    /// 10-d representation, fixed std 1, lr 3e-4, raw inputs, flax's initialisation) at
+    /// QPHIL's policy size and step budget (256 x 2, batch 256, 16,000 updates).
     fn default() -> Self {
         HiqlConfig {
             value_hidden: vec![256, 256],
@@ -178,7 +189,8 @@ impl Default for HiqlConfig {
             value_p_cur: 0.2,
             value_p_traj: 0.5,
             value_p_random: 0.3,
-            standardize: true,
+            standardize: false,
+            init: Init::Flax,
         }
     }
 }
@@ -423,7 +435,7 @@ impl Hiql {
             layer_norm: c.layer_norm,
         };
         let value = Ensemble::new(&mut value_params, net, 2, &mut rng);
-        let target_params = value_params.clone();
+        let mut target_params = value_params.clone();
         let actor = |input: usize, output: usize, params: &mut Params<f32>, rng: &mut Rng| {
             let net = MlpConfig {
                 widths: widths(input, &c.actor_hidden, output),
@@ -435,6 +447,15 @@ impl Hiql {
         let (mut low_params, mut high_params) = (Params::new(), Params::new());
         let low = actor(obs_dim + z_dim, act_dim, &mut low_params, &mut rng);
         let high = actor(obs_dim + goal_dim, z_dim, &mut high_params, &mut rng);
+        if c.init == Init::Flax {
+            if let Some(rep) = &rep {
+                rep.init_flax(&mut rep_params.values, 1.0, &mut rng);
+            }
+            value.init_flax(&mut value_params.values, 1.0, &mut rng);
+            target_params.values.copy_from_slice(&value_params.values);
+            low.init_flax(&mut low_params.values, FLAX_ACTOR_OUTPUT_SCALE, &mut rng);
+            high.init_flax(&mut high_params.values, FLAX_ACTOR_OUTPUT_SCALE, &mut rng);
+        }
         Hiql {
             config: c.clone(),
             obs_dim,
@@ -1127,5 +1148,43 @@ mod tests {
         assert!(HiqlConfig::parse(Some("subgoal_step = 3\n")).unwrap_err().contains("subgoal_step"));
         assert!(HiqlConfig::parse(Some("goal = \"velocity\"\n")).is_err());
         assert!(HiqlConfig::parse(Some("value_p_cur = 0.9\n")).unwrap_err().contains("sum to 1"));
+    }
+
+    #[test]
+    fn the_defaults_are_ogbench_start_and_inputs_and_old_settings_keep_theirs() {
+        let c = HiqlConfig::parse(None).unwrap();
+        assert_eq!((c.init, c.standardize), (Init::Flax, false));
+        // New runs write both knobs, so their stamps say what they used ...
+        let saved = c.to_toml();
+        assert!(saved.contains("init = \"flax\"") && saved.contains("standardize = false"), "{saved}");
+        // ... and settings saved before the knobs existed (a checkpoint's metadata lacks
+        // them) read as what those runs used: PyTorch's start, standardised inputs.
+        let mut old = serde_json::to_value(&c).unwrap();
+        old.as_object_mut().unwrap().remove("init");
+        old.as_object_mut().unwrap().remove("standardize");
+        let old: HiqlConfig = serde_json::from_value(old).unwrap();
+        assert_eq!((old.init, old.standardize), (Init::Torch, true));
+        assert!(!old.to_toml().contains("init") && !old.to_toml().contains("standardize"));
+        // Flax's start: zero biases in every network, a small actor output layer.
+        let h = Hiql::new(&c, (6, 6, 2), Standardizer::identity(6), vec![0.0; 6], 1);
+        let torch = Hiql::new(
+            &HiqlConfig { init: Init::Torch, ..c.clone() },
+            (6, 6, 2),
+            Standardizer::identity(6),
+            vec![0.0; 6],
+            1,
+        );
+        let last = |m: &Mlp, p: &[f32]| {
+            let l = m.linears().last().unwrap();
+            p[l.offset..l.offset + l.inputs * l.outputs].iter().fold(0f32, |a, v| a.max(v.abs()))
+        };
+        assert!(last(&h.low, &h.low_params.values) < 0.1 * last(&torch.low, &torch.low_params.values));
+        let bias = |m: &Mlp, p: &[f32]| {
+            let l = &m.linears()[0];
+            p[l.offset + l.inputs * l.outputs..l.offset + l.inputs * l.outputs + l.outputs].to_vec()
+        };
+        assert!(bias(&h.value.members[1], &h.value_params.values).iter().all(|&v| v == 0.0));
+        assert!(bias(&torch.value.members[1], &torch.value_params.values).iter().any(|&v| v != 0.0));
+        assert_eq!(h.value_params.values, h.target_params.values, "the target starts as the value");
     }
 }

@@ -37,6 +37,7 @@ use crate::landmark_relabel::LandmarkSampler;
 use crate::landmarks::{dataset_tokens, LandmarkGoal, LandmarkMap, Landmarks, TrainedTokenizer};
 use crate::navigation::{Agent, AgentConfig, Replan, SlotAgent};
 use crate::nn::activation::Activation;
+use crate::nn::init::Init;
 use crate::planner::{Planner, PlannerConfig};
 use crate::quantizer::{GridTokenizer, VqConfig, VqTokenizer};
 use crate::run_dir::{metric, Metrics, Rows, RunDir, TrainObserver, TrainOptions};
@@ -110,6 +111,7 @@ fn iql_defaults() -> IqlConfig {
         value_activation: Activation::Gelu,
         actor_activation: Activation::Gelu,
         standardize: true,
+        init: Init::Torch,
     }
 }
 

@@ -20,6 +20,7 @@ pub mod bf16;
 pub mod checkpoint;
 pub mod fused_attention;
 pub mod gpt;
+pub mod init;
 pub mod int8;
 pub mod layer_norm;
 pub mod linear;
