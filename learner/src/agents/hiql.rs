@@ -1176,9 +1176,13 @@ mod tests {
         );
         let last = |m: &Mlp, p: &[f32]| {
             let l = m.linears().last().unwrap();
-            p[l.offset..l.offset + l.inputs * l.outputs].iter().fold(0f32, |a, v| a.max(v.abs()))
+            let max = p[l.offset..l.offset + l.inputs * l.outputs].iter().fold(0f32, |a, v| a.max(v.abs()));
+            // flax's limit for the output layer, scale 0.01: sqrt(3 * 0.01 / fan_avg).
+            (max, (3.0 * FLAX_ACTOR_OUTPUT_SCALE / ((l.inputs + l.outputs) as f64 / 2.0)).sqrt() as f32)
         };
-        assert!(last(&h.low, &h.low_params.values) < 0.1 * last(&torch.low, &torch.low_params.values));
+        let (flax_max, limit) = last(&h.low, &h.low_params.values);
+        assert!(flax_max <= limit && flax_max > 0.8 * limit, "{flax_max} against flax's limit {limit}");
+        assert!(last(&torch.low, &torch.low_params.values).0 > 2.0 * limit, "PyTorch's start is wider");
         let bias = |m: &Mlp, p: &[f32]| {
             let l = &m.linears()[0];
             p[l.offset + l.inputs * l.outputs..l.offset + l.inputs * l.outputs + l.outputs].to_vec()
