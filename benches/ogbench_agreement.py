@@ -81,8 +81,9 @@ init = qphil_into_tree(stripped("init."), agent.network.params)
 # and zeros where JAX's are zero (the biases).
 init_flax = meta["config"].get("init", "torch") == "flax" or meta["config"].get("iql", {}).get("init") == "flax"
 init_ratio = {}
+init_o = flax.traverse_util.flatten_dict(init, sep="/")
 for k, vj in flax.traverse_util.flatten_dict(flax.core.unfreeze(agent.network.params), sep="/").items():
-    vj, vo = np.asarray(vj), flax.traverse_util.flatten_dict(init, sep="/")[k]
+    vj, vo = np.asarray(vj), init_o[k]
     if k.endswith("/bias") or k.endswith("/scale"):
         init_ratio[k] = float(np.abs(vo - vj).max())  # both constant: 0 when they agree
     else:
@@ -144,7 +145,7 @@ worst = {
     "target_update_rel": max((v for k, v in update_err.items() if k.startswith("modules_target_value")), default=0.0),
 }
 # The spread of a tensor of n uniform draws is within a few 1/sqrt(n) of its expectation; the
-# smallest kernels (a 256 -> 1 value head) have 256 entries, so 15% holds every tensor.
+# smallest kernel of the default trace (the 64 -> 1 value head, 2 x 64 entries) is within 15%.
 worst["init"] = max(abs(v) for v in init_ratio.values())
 init_ok = not init_flax or worst["init"] <= a.init_tol
 ok = init_ok and (worst["metric_rel"] <= a.metric_tol and worst["grad_rel"] <= a.grad_tol and worst["weight_abs"] <= a.weight_tol

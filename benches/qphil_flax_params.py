@@ -42,7 +42,7 @@ def put(d, key, value, ensemble):
     d[key] = v
 
 
-def mlp_into(tree, prefix, src, names, ensemble=None, final=None):
+def mlp_into(tree, prefix, src, ensemble=None, final=None):
     """Writes qphil's MLP `prefix` into a flax MLP subtree; `final` names the last Dense when
     it lives outside the MLP (the actors' mean_net)."""
     layers = sorted({int(k.split(".")[-2]) for k in src if k.startswith(prefix + ".layers.")})
@@ -52,7 +52,6 @@ def mlp_into(tree, prefix, src, names, ensemble=None, final=None):
         dst = final if final is not None and k == layers[-1] else tree[f"Dense_{k}"]
         put(dst, "kernel", w, ensemble)
         put(dst, "bias", b, ensemble)
-        names.append(f"{prefix}.layers.{k}")
         if f"{prefix}.norms.{k}.weight" in src:
             put(tree[f"LayerNorm_{k}"], "scale", src[f"{prefix}.norms.{k}.weight"], ensemble)
             put(tree[f"LayerNorm_{k}"], "bias", src[f"{prefix}.norms.{k}.bias"], ensemble)
@@ -62,15 +61,14 @@ def qphil_into_tree(src, params, kind):
     """qphil's tensors of agent `kind` (hiql or gcivl; names with `policy.` first) into a copy
     of the JAX agent's parameter tree."""
     p = jax.tree_util.tree_map(np.array, flax.core.unfreeze(params))
-    names = []
     for k in range(2):
-        mlp_into(p["modules_value"]["value_net"], f"policy.value.{k}", src, names, ensemble=k)
+        mlp_into(p["modules_value"]["value_net"], f"policy.value.{k}", src, ensemble=k)
         if f"policy.target_value.{k}.layers.0.weight" in src:
-            mlp_into(p["modules_target_value"]["value_net"], f"policy.target_value.{k}", src, names, ensemble=k)
+            mlp_into(p["modules_target_value"]["value_net"], f"policy.target_value.{k}", src, ensemble=k)
     actors = [("modules_actor", "policy.actor")] if kind == "gcivl" else [
         ("modules_low_actor", "policy.low_actor"), ("modules_high_actor", "policy.high_actor")]
     for m, prefix in actors:
-        mlp_into(p[m]["actor_net"], prefix, src, names, final=p[m]["mean_net"])
+        mlp_into(p[m]["actor_net"], prefix, src, final=p[m]["mean_net"])
     if kind == "hiql":
-        mlp_into(p["modules_goal_rep"]["layers_0"], "policy.goal_rep", src, names)
+        mlp_into(p["modules_goal_rep"]["layers_0"], "policy.goal_rep", src)
     return p

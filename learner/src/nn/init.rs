@@ -22,7 +22,8 @@ pub enum Init {
 /// The scale OGBench gives an actor's output layer (`GCActor.final_fc_init_scale`).
 pub const FLAX_ACTOR_OUTPUT_SCALE: f64 = 1e-2;
 
-/// For `skip_serializing_if`: the default scheme is left out of saved settings.
+/// For `skip_serializing_if`: PyTorch's scheme, what settings saved before the knob used, is
+/// left out of saved settings (so a missing key reads as torch).
 pub fn hide_init(v: &Init) -> bool {
     crate::config::hide(*v == Init::Torch)
 }
