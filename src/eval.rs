@@ -571,6 +571,10 @@ pub struct Diagnostics {
     pub failures_with_a_bad_plan: usize,
     /// The rest: a good plan, and the agent stopped on the way (landmark reaching failed).
     pub failures_on_the_way: usize,
+    /// Of those, the ones that ended outside their plan's landmarks: the agent had left the
+    /// plan (absent for results written before the final landmark was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failures_on_the_way_off_plan: Option<usize>,
 }
 
 impl Diagnostics {
@@ -584,7 +588,11 @@ impl Diagnostics {
         let share = |f: &dyn Fn(&EpisodePlan) -> bool| planned.iter().filter(|(_, p)| f(p)).count() as f64 / n;
         let failed: Vec<&(&EpisodeResult, &EpisodePlan)> = planned.iter().filter(|(e, _)| !e.success).collect();
         let in_goal = failed.iter().filter(|(_, p)| p.ended_in_goal_landmark).count();
-        let bad_plan = failed.iter().filter(|(_, p)| !(p.ended_in_goal_landmark || p.valid && p.reaches_goal)).count();
+        let bad_plan = |p: &EpisodePlan| !(p.ended_in_goal_landmark || p.valid && p.reaches_goal);
+        let on_the_way: Vec<&EpisodePlan> =
+            failed.iter().map(|(_, p)| *p).filter(|p| !p.ended_in_goal_landmark && !bad_plan(p)).collect();
+        let off_plan = on_the_way.iter().map(|p| p.ended_on_plan().map(|on| !on as usize)).sum::<Option<usize>>();
+        let bad_plan = failed.iter().filter(|(_, p)| bad_plan(p)).count();
         Some(Diagnostics {
             plan_validity: share(&|p| p.valid),
             plans_reaching_goal: share(&|p| p.reaches_goal),
@@ -604,6 +612,7 @@ impl Diagnostics {
             failures_in_goal_landmark: in_goal,
             failures_with_a_bad_plan: bad_plan,
             failures_on_the_way: failed.len() - in_goal - bad_plan,
+            failures_on_the_way_off_plan: off_plan,
         })
     }
 }
@@ -736,5 +745,65 @@ impl Report {
     /// evaluation, rewritten every 1% of its tasks, at about half the bytes.
     pub fn save_compact(&self, path: &std::path::Path) -> anyhow::Result<()> {
         crate::write_atomically(path, |w| Ok(serde_json::to_writer(w, self)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(
+        success: bool,
+        landmarks: &[u32],
+        reaches_goal: bool,
+        final_landmark: Option<u32>,
+        goal: u32,
+    ) -> EpisodeResult {
+        EpisodeResult {
+            task_id: 0,
+            group: 0,
+            start: [0.0; 2],
+            goal: [0.0; 2],
+            success,
+            steps: 10,
+            final_distance: 1.0,
+            physics_error: false,
+            final_position: [0.0; 2],
+            plan: Some(EpisodePlan {
+                landmarks: landmarks.to_vec(),
+                valid: true,
+                reaches_goal,
+                landmarks_reached: vec![],
+                replans: 0,
+                ended_in_goal_landmark: final_landmark == Some(goal),
+                final_landmark,
+            }),
+            position_before_end: None,
+        }
+    }
+
+    #[test]
+    fn failures_on_the_way_split_by_where_the_agent_ended() {
+        let plan = [1, 2, 3, 9];
+        let episodes = [
+            episode(true, &plan, true, Some(9), 9),
+            episode(false, &plan, true, Some(2), 9),  // on the way, on the plan
+            episode(false, &plan, true, Some(5), 9),  // on the way, off the plan
+            episode(false, &plan, true, Some(7), 9),  // on the way, off the plan
+            episode(false, &plan, true, Some(9), 9),  // in the goal's landmark
+            episode(false, &plan, false, Some(3), 9), // a plan that misses the goal
+        ];
+        let d = Diagnostics::of(&episodes).unwrap();
+        assert_eq!((d.failures, d.failures_in_goal_landmark, d.failures_with_a_bad_plan), (5, 1, 1));
+        assert_eq!(d.failures_on_the_way, 3);
+        assert_eq!(d.failures_on_the_way_off_plan, Some(2));
+        // Results written before the final landmark was recorded give no split.
+        let mut old = episodes.to_vec();
+        old[2].plan.as_mut().unwrap().final_landmark = None;
+        assert_eq!(Diagnostics::of(&old).unwrap().failures_on_the_way_off_plan, None);
+        let json = serde_json::to_string(&old[2]).unwrap();
+        assert!(!json.contains("final_landmark"), "{json}");
+        let back: EpisodeResult = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.plan.unwrap().final_landmark, None);
     }
 }

@@ -99,6 +99,8 @@ fn qphil_learns_pointmaze_medium_at_ci_size() {
     }
     assert!(e["plan"]["landmarks"].as_array().is_some_and(|p| !p.is_empty()), "{e}");
     assert!(e["plan"]["landmarks_reached"].is_array(), "the landmarks reached, in order: {e}");
+    assert!(e["plan"]["final_landmark"].is_u64(), "the agent's landmark at the end: {e}");
+    assert!(r["diagnostics"]["failures_on_the_way_off_plan"].is_u64(), "{}", r["diagnostics"]);
     assert!(r["diagnostics"]["plan_validity"].as_f64().unwrap() > 0.8, "{}", r["diagnostics"]);
 
     // The same evaluation through two worker processes gives the same episodes: both paths

@@ -308,13 +308,15 @@ impl SlotPolicy for SlotAgent {
         let e = &self.episodes[slot];
         let plan = e.plan.as_ref()?;
         let end = [final_position[0] as f64, final_position[1] as f64];
+        let end_token = self.agent.landmarks.tokenizer.token(end);
         Some(EpisodePlan {
             landmarks: plan.landmarks.clone(),
             valid: self.agent.landmarks.map.plan_is_valid(&plan.landmarks),
             reaches_goal: plan.reaches_goal,
             landmarks_reached: e.reached.clone(),
             replans: e.replans,
-            ended_in_goal_landmark: self.agent.landmarks.tokenizer.token(end) == e.goal_token,
+            ended_in_goal_landmark: end_token == e.goal_token,
+            final_landmark: Some(end_token),
         })
     }
 }

@@ -178,6 +178,15 @@ fn finish(report: Report, out: &std::path::Path) -> Result<()> {
             if m.unclassified > 0 { format!(", {} unclassified", m.unclassified) } else { String::new() }
         );
     }
+    if let Some(d) = &report.diagnostics {
+        println!(
+            "plans: {} failures with a bad plan, {} on the way{}, {} in the goal's landmark",
+            d.failures_with_a_bad_plan,
+            d.failures_on_the_way,
+            d.failures_on_the_way_off_plan.map(|n| format!(" ({n} of them off the plan)")).unwrap_or_default(),
+            d.failures_in_goal_landmark
+        );
+    }
     if !report.complete {
         eprintln!("interrupted: {} episodes written; `--resume` runs the rest", report.episodes.len());
         std::process::exit(130);

@@ -293,4 +293,15 @@ pub struct EpisodePlan {
     pub replans: u32,
     /// The episode ended inside the goal's landmark.
     pub ended_in_goal_landmark: bool,
+    /// The agent's landmark at the end (absent in results written before 2026-12-23).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_landmark: Option<u32>,
+}
+
+impl EpisodePlan {
+    /// Whether the episode ended in a landmark of its (last) plan: an agent that stopped
+    /// there was following the plan; one that did not had left it.
+    pub fn ended_on_plan(&self) -> Option<bool> {
+        self.final_landmark.map(|t| self.landmarks.contains(&t))
+    }
 }
