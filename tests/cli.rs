@@ -428,3 +428,29 @@ fn resume_refuses_episodes_that_are_not_the_runs_tasks() {
         assert!(std::fs::read(&results).unwrap() == text, "the refused file changed");
     }
 }
+
+/// Every settings file RESULTS.md points to in `benches/` (`qphil-*.toml`, QPHIL's) loads:
+/// a misspelt key or a wrong type in a published recipe fails here, not in a user's run.
+#[test]
+fn the_committed_qphil_configs_load() {
+    let benches = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches");
+    let mut configs: Vec<_> = std::fs::read_dir(&benches)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with("qphil-"))
+        .collect();
+    configs.sort();
+    assert!(configs.len() >= 4, "{configs:?}");
+    for c in &configs {
+        let (ok, out, err) = qphil(&["train", "qphil", "--config", c.to_str().unwrap(), "--print-config"]);
+        assert!(ok, "{}: {err}", c.display());
+        assert!(out.contains("[landmark_policy]"), "{}: {out}", c.display());
+    }
+    // And a bad one is refused, naming the key.
+    let dir = temp_dir("configs");
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[planner]\ncontext_length = 64\n").unwrap();
+    let (ok, _, err) = qphil(&["train", "qphil", "--config", bad.to_str().unwrap(), "--print-config"]);
+    assert!(!ok && err.contains("context_length"), "{err}");
+}
