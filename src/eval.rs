@@ -611,7 +611,7 @@ impl Diagnostics {
             failures: failed.len(),
             failures_in_goal_landmark: in_goal,
             failures_with_a_bad_plan: bad_plan,
-            failures_on_the_way: failed.len() - in_goal - bad_plan,
+            failures_on_the_way: on_the_way.len(),
             failures_on_the_way_off_plan: off_plan,
         })
     }

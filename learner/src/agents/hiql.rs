@@ -435,7 +435,6 @@ impl Hiql {
             layer_norm: c.layer_norm,
         };
         let value = Ensemble::new(&mut value_params, net, 2, &mut rng);
-        let mut target_params = value_params.clone();
         let actor = |input: usize, output: usize, params: &mut Params<f32>, rng: &mut Rng| {
             let net = MlpConfig {
                 widths: widths(input, &c.actor_hidden, output),
@@ -452,10 +451,10 @@ impl Hiql {
                 rep.init_flax(&mut rep_params.values, 1.0, &mut rng);
             }
             value.init_flax(&mut value_params.values, 1.0, &mut rng);
-            target_params.values.copy_from_slice(&value_params.values);
             low.init_flax(&mut low_params.values, FLAX_ACTOR_OUTPUT_SCALE, &mut rng);
             high.init_flax(&mut high_params.values, FLAX_ACTOR_OUTPUT_SCALE, &mut rng);
         }
+        let target_params = value_params.clone();
         Hiql {
             config: c.clone(),
             obs_dim,
