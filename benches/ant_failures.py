@@ -15,17 +15,19 @@ import json
 import numpy as np
 import qphil
 from qphil import _qphil
+from qphil.tasks import TaskDrawer
 
 
-def wall_distance(p, free, cell, rows, cols):
+def wall_distance(p, maze: TaskDrawer, rows, cols):
     """Distance from point p to the nearest wall cell (the maze's non-free cells and its border)."""
     best = np.inf
+    half = maze.cell_size / 2
     for i in range(-1, rows + 1):
         for j in range(-1, cols + 1):
-            if (i, j) in free:
+            if (i, j) in maze.free:
                 continue
-            c = np.array([cell * j - cell, cell * i - cell])
-            q = np.clip(p, c - cell / 2, c + cell / 2)
+            c = maze.center((i, j))
+            q = np.clip(p, c - half, c + half)
             best = min(best, float(np.hypot(*(p - q))))
     return best
 
@@ -67,13 +69,11 @@ def main():
         if not running.any():
             break
     mismatch = max(float(np.hypot(*(xy[-1, i] - e["final_position"]))) for i, e in enumerate(failed))
-    spec = _qphil.env_spec(env_id, None, None)
-    free = {tuple(c) for c in spec["free_cells"]}
-    cell = spec["cell_size"]
-    rows, cols = max(i for i, _ in free) + 2, max(j for _, j in free) + 2
-    walls = np.array([wall_distance(xy[-1, i], free, cell, rows, cols) for i in range(n)])
+    maze = TaskDrawer(_qphil.env_spec(env_id, None, None))
+    rows, cols = max(i for i, _ in maze.free) + 2, max(j for _, j in maze.free) + 2
+    walls = np.array([wall_distance(xy[-1, i], maze, rows, cols) for i in range(n)])
     ok = [np.array(e["final_position"]) for e in r["episodes"] if e["success"]]
-    walls_ok = np.array([wall_distance(p, free, cell, rows, cols) for p in ok])
+    walls_ok = np.array([wall_distance(p, maze, rows, cols) for p in ok])
     last = min(1000, limit - 1)
     shift = np.hypot(*(xy[-1] - xy[-1 - last]).T)
     path = np.hypot(*np.diff(xy[-1 - last:], axis=0).transpose(2, 0, 1)).sum(axis=0)
