@@ -236,6 +236,7 @@ fn write_host_seed_corpus() {
         replan: None,
         constrain_plans: true,
         keep_goal_policy: Some(false),
+        step_back: None,
     };
     let mut custom = job(agent);
     custom.env = EnvWire { env: "pointmaze-custom".into(), maze: Some("###\n#r#\n#g#\n###\n".into()), physics: None };

@@ -4,7 +4,10 @@
 //!
 //! Following a plan: the agent's current landmark is the token of its position. When that
 //! token appears further along the plan, the agent has reached that landmark and targets
-//! the one after it (landmarks skipped on the way count as passed). The landmark policy is
+//! the one after it (landmarks skipped on the way count as passed). An agent that falls back
+//! into an earlier landmark of its plan keeps its target by default; with `step_back` it
+//! targets the landmark after the one it is in, the kind of goal the landmark policy was
+//! trained on (the next landmark, not one several landmarks on). The landmark policy is
 //! given the target landmark's centroid, or the gateway into it from the agent's landmark,
 //! as its goal (the one it was trained with: [`LandmarkGoal`]). A plan that stopped short of the goal
 //! is followed to its end, then the goal landmark is the target. With replanning on, an
@@ -64,6 +67,9 @@ pub struct AgentConfig {
     /// Off by default: it helped the point mass on 12 of 14 checkpoints and cost the ant
     /// 10 points (RESULTS.md).
     pub keep_goal_policy: bool,
+    /// Back in an earlier landmark of its plan, the agent targets the landmark after that
+    /// one (off: the one after the furthest landmark it reached).
+    pub step_back: bool,
 }
 
 /// A trained QPHIL agent.
@@ -84,13 +90,36 @@ pub struct Episode {
     pub goal_token: u32,
     /// None until the first step plans.
     pub plan: Option<Plan>,
-    /// Index in the plan of the last landmark reached.
+    /// Index in the plan of the landmark the agent counts itself in: the furthest one it
+    /// reached, or with `step_back` the one it fell back into.
     pub at: usize,
+    /// Index in the plan of the furthest landmark reached.
+    #[serde(default)]
+    pub furthest: usize,
     /// The plan landmarks reached after the start's, in order (the goal's included).
     pub reached: Vec<u32>,
     pub replans: u32,
     /// Whether the agent has been inside the goal's landmark.
     pub in_goal_landmark: bool,
+}
+
+impl Episode {
+    /// Moves the agent's place along its plan for its current landmark `tok`: a landmark
+    /// further along than the furthest reached is reached (the ones skipped count as
+    /// passed); with `step_back`, one at or before it becomes the agent's place again.
+    /// A landmark off the plan changes nothing.
+    pub fn follow(&mut self, tok: u32, step_back: bool) {
+        let Some(plan) = &self.plan else { return };
+        if let Some(p) = plan.landmarks[self.furthest + 1..].iter().position(|&t| t == tok) {
+            self.furthest += 1 + p;
+            self.at = self.furthest;
+            self.reached.push(tok);
+        } else if step_back {
+            if let Some(k) = plan.landmarks[..=self.furthest].iter().rposition(|&t| t == tok) {
+                self.at = k;
+            }
+        }
+    }
 }
 
 /// Buffers of [`Agent::act`], reused between calls.
@@ -116,6 +145,7 @@ impl Agent {
             goal_token: self.landmarks.tokenizer.token(goal),
             plan: None,
             at: 0,
+            furthest: 0,
             reached: Vec::new(),
             replans: 0,
             in_goal_landmark: false,
@@ -205,6 +235,7 @@ impl Agent {
                 e.replans += pass as u32;
                 e.plan = Some(p);
                 e.at = 0;
+                e.furthest = 0;
             }
         }
         // Advance along the plans; pick each row's policy and goal.
@@ -221,11 +252,8 @@ impl Agent {
                 s.goal_rows.push((i, e.goal));
                 continue;
             }
+            e.follow(tok, self.config.step_back);
             let plan = e.plan.as_ref().unwrap();
-            if let Some(p) = plan.landmarks[e.at + 1..].iter().position(|&t| t == tok) {
-                e.at += 1 + p;
-                e.reached.push(tok);
-            }
             let target = plan.landmarks.get(e.at + 1).copied().unwrap_or(e.goal_token);
             match self.landmarks.goal(self.landmark_goal, tok, target) {
                 Some(c) => s.landmark_rows.push((i, [c[0] as f32, c[1] as f32])),
@@ -318,5 +346,57 @@ impl SlotPolicy for SlotAgent {
             ended_in_goal_landmark: end_token == e.goal_token,
             final_landmark: Some(end_token),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn on_plan(landmarks: Vec<u32>) -> Episode {
+        let plan = Plan { landmarks, reaches_goal: true };
+        Episode {
+            goal: [0.0, 0.0],
+            goal_token: 9,
+            plan: Some(plan),
+            at: 0,
+            furthest: 0,
+            reached: vec![],
+            replans: 0,
+            in_goal_landmark: false,
+        }
+    }
+
+    #[test]
+    fn following_a_plan_counts_skipped_landmarks_as_passed() {
+        for step_back in [false, true] {
+            let mut e = on_plan(vec![1, 2, 3, 4, 9]);
+            e.follow(1, step_back);
+            assert_eq!((e.at, e.furthest), (0, 0), "still in the start's landmark");
+            e.follow(3, step_back);
+            assert_eq!((e.at, e.furthest, e.reached.clone()), (2, 2, vec![3]), "2 skipped");
+            e.follow(7, step_back);
+            assert_eq!((e.at, e.furthest), (2, 2), "off the plan: nothing moves");
+        }
+    }
+
+    #[test]
+    fn stepping_back_targets_the_landmark_after_the_one_fallen_back_into() {
+        let mut kept = on_plan(vec![1, 2, 3, 4, 9]);
+        let mut back = kept.clone();
+        for tok in [2, 3, 1] {
+            kept.follow(tok, false);
+            back.follow(tok, true);
+        }
+        assert_eq!((kept.at, kept.furthest), (2, 2), "by default the target stays 4");
+        assert_eq!((back.at, back.furthest), (0, 2), "stepped back: the target is 2 again");
+        // Walking forward again moves the place without counting landmarks twice.
+        back.follow(2, true);
+        assert_eq!((back.at, back.furthest, back.reached.clone()), (1, 2, vec![2, 3]));
+        back.follow(3, true);
+        assert_eq!((back.at, back.furthest), (2, 2));
+        back.follow(4, true);
+        assert_eq!((back.at, back.furthest, back.reached.clone()), (3, 3, vec![2, 3, 4]));
+        assert_eq!(kept.reached, vec![2, 3]);
     }
 }

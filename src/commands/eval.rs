@@ -47,6 +47,11 @@ pub struct EvalArgs {
     /// the folder's config.toml (false unless set).
     #[arg(long, requires = "checkpoint")]
     keep_goal_policy: Option<bool>,
+    /// With --checkpoint: back in an earlier landmark of its plan, the agent targets the
+    /// landmark after that one (true) or keeps the one after the furthest it reached
+    /// (false). Default: the folder's config.toml (false unless set).
+    #[arg(long, requires = "checkpoint")]
+    step_back: Option<bool>,
     /// antmaze-MAZE or pointmaze-MAZE.
     #[arg(long)]
     env: String,
@@ -100,6 +105,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         replan,
         constrain_plans,
         keep_goal_policy,
+        step_back,
         env,
         maze_file,
         physics,
@@ -140,7 +146,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         if !(host_timeout > 0.0 && host_timeout.is_finite()) {
             bail!("--host-timeout must be a positive number of seconds");
         }
-        let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy };
+        let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back };
         let env = EnvOf { env: &env, maze_file: maze_file.as_deref(), physics: physics.map(physics_of) };
         let plan = Hosts { endpoints: hosts, zenoh_config, chunk, deadline: Duration::from_secs_f64(host_timeout) };
         let report = on_hosts(spec, set, seed, env, checkpoint.as_deref(), overrides, plan, previous, &out)?;
@@ -152,7 +158,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
             eprintln!("{what}, agent of {}", dir.display());
-            let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy };
+            let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back };
             qphil::agents::evaluate_checkpoint(request, &dir, overrides)?
         }
         (Some(PolicyArg::Expert), None) => {
@@ -240,6 +246,7 @@ fn on_hosts(
                     replan: overrides.replan,
                     constrain_plans: overrides.constrain_plans,
                     keep_goal_policy: overrides.keep_goal_policy,
+                    step_back: overrides.step_back,
                 };
                 (agent.describe(), wire, Some(bundle))
             }

@@ -271,11 +271,12 @@ fn take_job(
             }
             (Loaded::Expert, false)
         }
-        PolicyWire::Checkpoint { hash, replan, constrain_plans, keep_goal_policy } => {
+        PolicyWire::Checkpoint { hash, replan, constrain_plans, keep_goal_policy, step_back } => {
             let overrides = AgentOverrides {
                 replan: *replan,
                 constrain_plans: *constrain_plans,
                 keep_goal_policy: *keep_goal_policy,
+                step_back: *step_back,
             };
             match pinned {
                 Some((dir, mine)) if mine != hash => bail!(

@@ -39,8 +39,9 @@ use sim_workers::EnvSpec;
 
 use crate::eval::EpisodeResult;
 
-/// Bumped whenever a message changes shape.
-pub const PROTOCOL: u32 = 1;
+/// Bumped whenever a message changes shape (2: the agent's `step_back` in a job's policy, so
+/// a host that would ignore it refuses the job).
+pub const PROTOCOL: u32 = 2;
 
 /// The qphil version a host and a coordinator must share (the physics and the networks are
 /// this version's).
@@ -163,6 +164,9 @@ pub enum PolicyWire {
         replan: Option<learner::navigation::Replan>,
         constrain_plans: bool,
         keep_goal_policy: Option<bool>,
+        /// Absent in the jobs of coordinators before it existed: the folder's setting.
+        #[serde(default)]
+        step_back: Option<bool>,
     },
 }
 

@@ -96,6 +96,8 @@ pub struct AgentOverrides {
     /// Plan only along landmark pairs the dataset steps between (adds to the folder's).
     pub constrain_plans: bool,
     pub keep_goal_policy: Option<bool>,
+    /// Back in an earlier plan landmark, target the one after it ([`crate::navigation::AgentConfig::step_back`]).
+    pub step_back: Option<bool>,
 }
 
 /// A trained agent at evaluation time.

@@ -91,6 +91,10 @@ const DOCS: &[(&str, &str)] = &[
     ("agent.replan", "replanning off the plan: off (the paper's), 1 (one greedy plan) or 10 (shortest of 10 samples)"),
     ("agent.constrain_plans", "decode only landmark pairs the dataset steps between (qphil's option)"),
     ("agent.keep_goal_policy", "once inside the goal's landmark, keep the goal policy even if the agent drifts out"),
+    (
+        "agent.step_back",
+        "back in an earlier landmark of its plan, target the one after it (off: the one after the furthest reached)",
+    ),
 ];
 
 /// The IQL settings of both of QPHIL's policies.
@@ -160,7 +164,12 @@ impl Default for QphilConfig {
                 value_p_traj: 0.5,
                 value_p_random: 0.3,
             },
-            agent: AgentConfig { replan: Replan::Off, constrain_plans: false, keep_goal_policy: false },
+            agent: AgentConfig {
+                replan: Replan::Off,
+                constrain_plans: false,
+                keep_goal_policy: false,
+                step_back: false,
+            },
         }
     }
 }
@@ -639,6 +648,9 @@ impl Trained {
         if let Some(k) = overrides.keep_goal_policy {
             agent.config.keep_goal_policy = k;
         }
+        if let Some(b) = overrides.step_back {
+            agent.config.step_back = b;
+        }
         Ok(Trained { agent: Arc::new(agent), dir: dir.display().to_string() })
     }
 }
@@ -658,6 +670,7 @@ impl TrainedAgent for Trained {
             serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"),
             if c.constrain_plans { ", constrained plans" } else { "" }
         ) + if c.keep_goal_policy { ", goal policy kept" } else { "" }
+            + if c.step_back { ", stepping back" } else { "" }
     }
     fn policy(self: Arc<Self>, slots: usize, seed: u64) -> Box<dyn SlotPolicy> {
         Box::new(SlotAgent::new(self.agent.clone(), slots, seed))
