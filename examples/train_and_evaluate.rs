@@ -34,7 +34,7 @@ fn main() -> anyhow::Result<()> {
     // 1. An offline dataset: 200 episodes of 500 steps from the noisy expert.
     let data = collect(
         &spec,
-        &CollectConfig { style: Style::Diverse, episodes: 200, steps: 500, noise: 0.2, seed: 100 },
+        &CollectConfig { style: Style::Diverse, episodes: 200, steps: 500, noise: 0.2, seed: 100, corner_visits: 0.0 },
         2,
         &|_, _| {},
     )

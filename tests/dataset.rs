@@ -22,7 +22,8 @@ fn temp(name: &str) -> PathBuf {
 
 fn small(env: &str, style: Style, episodes: usize, steps: usize, seed: u64) -> Dataset {
     let spec = EnvSpec::parse(env, None, None).unwrap();
-    collect(&spec, &CollectConfig { style, episodes, steps, noise: 0.2, seed }, 2, &|_, _| {}).unwrap()
+    collect(&spec, &CollectConfig { style, episodes, steps, noise: 0.2, seed, corner_visits: 0.0 }, 2, &|_, _| {})
+        .unwrap()
 }
 
 #[test]
@@ -260,4 +261,48 @@ fn collect_gives_identical_bytes_whatever_jobs() {
     assert_eq!((v["transitions"].as_u64(), v["episodes"].as_u64()), (Some(120), Some(3)));
     assert_eq!(v["metadata"]["seed"], 7);
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// Distance from `p` to the nearest wall cell's square (walls and the grid's border).
+fn wall_distance(maze: &sim_workers::maze::Maze, p: [f64; 2]) -> f64 {
+    let (rows, cols) = (maze.rows() as i64, maze.cols() as i64);
+    let half = sim_workers::maze::CELL_SIZE / 2.0;
+    let mut best = f64::INFINITY;
+    for i in -1..=rows {
+        for j in -1..=cols {
+            if i >= 0 && j >= 0 && maze.is_free((i as usize, j as usize)) {
+                continue;
+            }
+            let c = [sim_workers::maze::CELL_SIZE * (j - 1) as f64, sim_workers::maze::CELL_SIZE * (i - 1) as f64];
+            let q = [p[0].clamp(c[0] - half, c[0] + half), p[1].clamp(c[1] - half, c[1] + half)];
+            best = best.min((p[0] - q[0]).hypot(p[1] - q[1]));
+        }
+    }
+    best
+}
+
+#[test]
+fn corner_visits_put_the_expert_on_wall_corners_and_leave_the_rest_unchanged() {
+    let spec = EnvSpec::parse("antmaze-medium", None, None).unwrap();
+    let run = |corner_visits: f64| {
+        let cfg = CollectConfig { style: Style::Diverse, episodes: 4, steps: 1001, noise: 0.2, seed: 5, corner_visits };
+        collect(&spec, &cfg, 2, &|_, _| {}).unwrap()
+    };
+    let near = |d: &Dataset, within: f64| {
+        let n = (0..d.len()).filter(|&t| {
+            let o = d.observation(t);
+            wall_distance(&spec.maze, [o[0] as f64, o[1] as f64]) < within
+        });
+        n.count() as f64 / d.len() as f64
+    };
+    let (plain, visiting) = (run(0.0), run(5.0));
+    assert!(near(&plain, 0.4) < 0.005, "the expert alone keeps off the walls: {}", near(&plain, 0.4));
+    assert!(near(&visiting, 0.4) > 0.01, "with visits the torso meets wall corners: {}", near(&visiting, 0.4));
+    assert_eq!(visiting.metadata["corner_visits"], 5.0);
+    assert!(plain.metadata.get("corner_visits").is_none(), "0 visits: the metadata of before");
+    // The visits draw from their own stream: the episodes start where they did.
+    assert_eq!(plain.observation(0), visiting.observation(0));
+    let bad =
+        CollectConfig { style: Style::Diverse, episodes: 1, steps: 10, noise: 0.2, seed: 5, corner_visits: f64::NAN };
+    assert!(collect(&spec, &bad, 1, &|_, _| {}).unwrap_err().contains("corner visits"));
 }

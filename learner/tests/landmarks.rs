@@ -11,7 +11,8 @@ use sim_workers::EnvSpec;
 #[test]
 fn grid_sequences_of_a_collected_dataset_are_walkable_and_stitch() {
     let spec = EnvSpec::parse("pointmaze-medium", None, None).unwrap();
-    let cfg = CollectConfig { style: Style::Diverse, episodes: 12, steps: 301, noise: 0.2, seed: 4 };
+    let cfg =
+        CollectConfig { style: Style::Diverse, episodes: 12, steps: 301, noise: 0.2, seed: 4, corner_visits: 0.0 };
     let data = collect(&spec, &cfg, 1, &|_, _| {}).unwrap();
     let grid = GridTokenizer::for_dataset(&data, 48).unwrap();
     assert!((40..=56).contains(&grid.tokens()), "{} tokens", grid.tokens());

@@ -69,7 +69,7 @@ fn vq_landmarks_are_connected_zones() {
     let spec = EnvSpec::parse("pointmaze-umaze", None, None).unwrap();
     let data = collect(
         &spec,
-        &CollectConfig { style: Style::Diverse, episodes: 40, steps: 500, noise: 0.2, seed: 3 },
+        &CollectConfig { style: Style::Diverse, episodes: 40, steps: 500, noise: 0.2, seed: 3, corner_visits: 0.0 },
         2,
         &|_, _| {},
     )

@@ -12,6 +12,15 @@
 //! - `navigate`: random vertex-cell goals, a new one on each arrival (OGBench).
 //! - `stitch`: short episodes toward a cell exactly 4 BFS steps away (OGBench).
 //!
+//! With `corner_visits` above 0 the expert also walks onto wall corners now and then, so the
+//! data holds the states a policy gets into when it cuts a corner and hooks a leg on it, and
+//! the walk off the corner (the expert's waypoints otherwise keep the torso a metre or more
+//! from every wall): at each step, with probability `corner_visits / 1000`, it turns to a
+//! point [`CORNER_INSET`] from a convex wall corner of its cell (a corner whose diagonal
+//! cell is a wall and whose two side cells are free) for [`VISIT_STEPS`] steps, then
+//! resumes toward its goal. Visits draw from their own stream, so `corner_visits = 0` gives
+//! the datasets of before, byte for byte.
+//!
 //! An episode whose physics blows up is collected again from a fresh stream (counted in the
 //! metadata as `physics_retries`).
 
@@ -32,6 +41,12 @@ pub const GENERATOR_VERSION: &str = "qphil-collect/2";
 const MAX_RETRIES: u64 = 10;
 /// BFS distance of stitch goals, in cells.
 const STITCH_DISTANCE: u32 = 4;
+/// Steps of one corner visit (the walk to the corner and the push against it).
+pub const VISIT_STEPS: usize = 100;
+/// How far inside the cell, along each axis, a visit's target lies from the corner, m.
+pub const CORNER_INSET: f64 = 0.15;
+/// The stream of an episode's corner visits, apart from its other draws.
+const VISIT_STREAM: u64 = 0x7761_6c6c;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Style {
@@ -77,6 +92,22 @@ pub struct CollectConfig {
     /// Standard deviation of the Gaussian action noise.
     pub noise: f64,
     pub seed: u64,
+    /// Expected excursions of the expert onto a convex wall corner per 1,000 steps (0: none).
+    pub corner_visits: f64,
+}
+
+/// For each convex wall corner of `cell` (its diagonal cell a wall, its two side cells
+/// free), the point [`CORNER_INSET`] inside the cell from it along each axis.
+fn corner_points(maze: &Maze, (i, j): Cell) -> Vec<[f64; 2]> {
+    let cell = |di: i64, dj: i64| ((i as i64 + di) as usize, (j as i64 + dj) as usize);
+    let c = Maze::cell_center((i, j));
+    let to_corner = crate::maze::CELL_SIZE / 2.0 - CORNER_INSET;
+    // (row step, column step) toward each corner; a row is y, a column x.
+    [(1, 1), (1, -1), (-1, 1), (-1, -1)]
+        .into_iter()
+        .filter(|&(di, dj)| maze.is_wall(cell(di, dj)) && maze.is_free(cell(di, 0)) && maze.is_free(cell(0, dj)))
+        .map(|(di, dj)| [c[0] + dj as f64 * to_corner, c[1] + di as f64 * to_corner])
+        .collect()
 }
 
 /// One episode's rows.
@@ -153,11 +184,28 @@ fn collect_episode(spec: &Arc<EnvSpec>, cfg: &CollectConfig, index: usize) -> Ep
         let mut action = vec![0.0f32; ad];
         env.reset(task, &mut obs);
         expert.reset(goal_xy);
+        let mut visits = Rng::new(derive_seed(derive_seed(episode_seed, attempt), VISIT_STREAM));
+        let mut visit_left = 0usize;
         let mut data = EpisodeData { retries: attempt, ..Default::default() };
         data.obs.reserve(cfg.steps * od);
         data.actions.reserve(cfg.steps * ad);
         data.goals.reserve(cfg.steps * 2);
         for _ in 0..cfg.steps {
+            if cfg.corner_visits > 0.0 {
+                if visit_left > 0 {
+                    visit_left -= 1;
+                    if visit_left == 0 {
+                        expert.set_goal(goal_xy);
+                    }
+                } else if visits.uniform(0.0, 1.0) < cfg.corner_visits / 1000.0 {
+                    let corners = spec.maze.cell_of(env.xy()).map(|c| corner_points(&spec.maze, c)).unwrap_or_default();
+                    if !corners.is_empty() {
+                        let p = corners[visits.below(corners.len())];
+                        expert.set_goal(p);
+                        visit_left = VISIT_STEPS;
+                    }
+                }
+            }
             expert.act(&obs, &mut action);
             for a in action.iter_mut() {
                 *a = (*a as f64 + cfg.noise * rng.normal()).clamp(-1.0, 1.0) as f32;
@@ -196,6 +244,12 @@ pub fn collect(
     }
     if !(cfg.noise.is_finite() && cfg.noise >= 0.0) {
         return Err(format!("noise must be a finite number >= 0, got {}", cfg.noise));
+    }
+    if !(cfg.corner_visits.is_finite() && (0.0..=1000.0).contains(&cfg.corner_visits)) {
+        return Err(format!(
+            "corner visits must be a number of visits per 1,000 steps in [0, 1000], got {}",
+            cfg.corner_visits
+        ));
     }
     let mut spec = spec.clone();
     spec.end_on_success = false;
@@ -265,5 +319,9 @@ pub fn collect(
         "generator": GENERATOR_VERSION,
         "policy": "scripted expert (BFS waypoints)",
     });
+    if cfg.corner_visits > 0.0 {
+        ds.metadata["corner_visits"] = serde_json::json!(cfg.corner_visits);
+        ds.metadata["corner_visit_steps"] = serde_json::json!(VISIT_STEPS);
+    }
     Ok(ds)
 }

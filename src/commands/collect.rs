@@ -36,6 +36,12 @@ pub struct CollectArgs {
     /// Standard deviation of the Gaussian action noise.
     #[arg(long, default_value_t = 0.2)]
     noise: f64,
+    /// Expected excursions of the expert onto a convex wall corner per 1,000 steps: it walks
+    /// at a corner of its cell whose diagonal cell is a wall, pushes for 100 steps, then
+    /// resumes toward its goal, so the data holds an ant hooked on a corner and the way off
+    /// it. 0: none (the datasets of before).
+    #[arg(long, default_value_t = 0.0)]
+    corner_visits: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Threads (default: all cores). The file does not depend on it.
@@ -47,7 +53,7 @@ pub struct CollectArgs {
 }
 
 pub fn run(a: CollectArgs) -> Result<()> {
-    let CollectArgs { env, style, episodes, steps, noise, seed, jobs, out } = a;
+    let CollectArgs { env, style, episodes, steps, noise, corner_visits, seed, jobs, out } = a;
 
     let spec = env.spec()?;
     let style = match style {
@@ -57,16 +63,24 @@ pub fn run(a: CollectArgs) -> Result<()> {
         StyleArg::Stitch => Style::Stitch,
     };
     let (de, ds) = style.default_size(spec.maze.name());
-    let cfg = CollectConfig { style, episodes: episodes.unwrap_or(de), steps: steps.unwrap_or(ds), noise, seed };
+    let cfg = CollectConfig {
+        style,
+        episodes: episodes.unwrap_or(de),
+        steps: steps.unwrap_or(ds),
+        noise,
+        seed,
+        corner_visits,
+    };
     let jobs = jobs.unwrap_or_else(default_jobs);
     eprintln!(
-        "{} {}: {} episodes x {} steps, noise {}, seed {}, {jobs} threads",
+        "{} {}: {} episodes x {} steps, noise {}, seed {}, {jobs} threads{}",
         spec.name,
         style.name(),
         cfg.episodes,
         cfg.steps,
         noise,
-        seed
+        seed,
+        if corner_visits > 0.0 { format!(", {corner_visits} corner visits per 1,000 steps") } else { String::new() }
     );
     let line = qphil::progress::ProgressLine::new();
     let data = collect(&spec, &cfg, jobs, &|done, total| {

@@ -40,7 +40,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     let t0 = std::time::Instant::now();
     let env = "pointmaze-medium";
     let point = EnvSpec::parse(env, None, None).map_err(anyhow::Error::msg)?;
-    let cfg = CollectConfig { style: Style::Diverse, episodes: 300, steps: 1001, noise: 0.2, seed };
+    let cfg = CollectConfig { style: Style::Diverse, episodes: 300, steps: 1001, noise: 0.2, seed, corner_visits: 0.0 };
     let data = collect(&point, &cfg, default_jobs(), &|_, _| {}).map_err(anyhow::Error::msg)?;
     let npz = out.join("pointmaze-medium-diverse.npz");
     save_dataset(&data, &npz)?;
