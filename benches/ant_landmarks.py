@@ -1,7 +1,7 @@
 """Where a QPHIL agent's failures on the way stopped, landmark by landmark: from a checkpoint's
 landmarks and a `qphil eval` results.json, without replaying anything.
 
-    python benches/ant_landmarks.py --checkpoint RUN --results r.json
+    python benches/ant_landmarks.py --checkpoint RUN --results r.json [--dataset D.npz]
 
 For every failure with a good plan (valid, reaching the goal's landmark) that never got
 into the goal's landmark it finds the plan landmark the agent was heading for when the
@@ -14,7 +14,10 @@ plan) and reports:
 - where the failed agents ended: in the landmark they last reached, in a later or earlier
   landmark of their plan, or in none of its landmarks; within 4 m of the target's
   centroid or farther; with a wall on the straight line to it or not;
-- the targets that hold the most failures.
+- the targets that hold the most failures;
+- how many failures (and successes) ended with the torso against a wall (within 0.35 m),
+  and how many of those at a convex corner of a wall block rather than along a face; with
+  `--dataset`, the share of the dataset's rows that close to a wall, for comparison.
 
 Needs numpy and the qphil Python package (python/test.sh installs it into
 ~/.cache/qphil-py-venv) for the maze's free cells. RESULTS.md (2026-12-23, third section)
@@ -82,11 +85,28 @@ class VqTokens:
         return ((z[:, None, :] - cb[None]) ** 2).sum(-1).argmin(-1)
 
 
+def nearest_wall(points, maze):
+    """Per point: the distance to the nearest wall cell's square (walls and the border), and
+    whether the nearest point of it is one of the square's corners."""
+    half = maze.cell_size / 2
+    rows = max(i for i, _ in maze.free) + 2
+    cols = max(j for _, j in maze.free) + 2
+    walls = np.array([maze.center((i, j)) for i in range(-1, rows) for j in range(-1, cols) if (i, j) not in maze.free])
+    p = np.asarray(points, float)[:, None, :]
+    q = np.clip(p, walls[None] - half, walls[None] + half)
+    d = np.hypot(*(p - q).transpose(2, 0, 1))
+    k = d.argmin(1)
+    n = np.arange(len(k))
+    corner = (np.abs(np.abs(q[n, k] - walls[k]) - half) < 1e-6).all(1)
+    return d[n, k], corner
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--results", required=True)
     ap.add_argument("--top", type=int, default=8, help="list this many targets with the most failures")
+    ap.add_argument("--dataset", help="an .npz dataset: the share of its rows with the torso near a wall")
     a = ap.parse_args()
     tensors, meta = read_safetensors(f"{a.checkpoint}/tokenizer.safetensors")
     tokens = VqTokens(tensors, meta)
@@ -154,6 +174,20 @@ def main():
     print(f"  {len(targets)} distinct targets; the {len(top)} with most failures hold {share:.0f}% of them:")
     for k, v in top:
         print(f"    landmark {k:3d}: {v:3d} failures, centroid {cent[k].round(2).tolist()}, {wall[list(used).index(k)]:.2f} m from a wall")
+
+    for ok, name in [(False, "failures"), (True, "successes")]:
+        ends = [e["final_position"] for e in r["episodes"] if e["success"] == ok and not e["physics_error"]]
+        if not ends:
+            continue
+        d, corner = nearest_wall(ends, maze)
+        close = d < 0.35
+        at = f", {100 * corner[close].mean():.0f}% of them at a wall block's corner" if close.any() else ""
+        print(f"  {name}: {close.sum()} of {len(ends)} ({100 * close.mean():.0f}%) ended with the torso within 0.35 m of a wall{at}")
+    if a.dataset:
+        obs = np.load(a.dataset)["observations"]
+        pick = np.random.default_rng(0).choice(len(obs), min(20000, len(obs)), replace=False)
+        d, corner = nearest_wall(np.asarray(obs[np.sort(pick), :2], float), maze)
+        print(f"  {a.dataset}, {len(pick)} random rows: torso within 0.35 m of a wall {100 * (d < 0.35).mean():.2f}%, of a corner {100 * ((d < 0.35) & corner).mean():.2f}%; within 1 m of a wall {100 * (d < 1).mean():.1f}%")
 
 
 if __name__ == "__main__":
