@@ -12,7 +12,7 @@ peers=${PEERS:-../shared/peers}
 venv_peers=${VENV_PEERS:-../.venv-peers}
 venv_ogbench=${VENV_OGBENCH:-../.venv-ogbench}
 cargo build --release --quiet
-q=target/release/qphil
+q=${CARGO_TARGET_DIR:-target}/release/qphil
 : > "$out"
 run() { taskset -c 0 "$@" 2>/dev/null | tr -d '\n' >> "$out"; echo >> "$out"; }
 for _ in $(seq "$rounds"); do
