@@ -18,18 +18,20 @@ from qphil import _qphil
 from qphil.tasks import TaskDrawer
 
 
-def wall_distance(p, maze: TaskDrawer, rows, cols):
-    """Distance from point p to the nearest wall cell (the maze's non-free cells and its border)."""
-    best = np.inf
+def nearest_wall(points, maze: TaskDrawer):
+    """Per point: the distance to the nearest wall cell's square (the maze's non-free cells and
+    its border), and whether the nearest point of it is one of the square's corners."""
     half = maze.cell_size / 2
-    for i in range(-1, rows + 1):
-        for j in range(-1, cols + 1):
-            if (i, j) in maze.free:
-                continue
-            c = maze.center((i, j))
-            q = np.clip(p, c - half, c + half)
-            best = min(best, float(np.hypot(*(p - q))))
-    return best
+    rows = max(i for i, _ in maze.free) + 2
+    cols = max(j for _, j in maze.free) + 2
+    walls = np.array([maze.center((i, j)) for i in range(-1, rows) for j in range(-1, cols) if (i, j) not in maze.free])
+    p = np.asarray(points, float).reshape(-1, 1, 2)
+    q = np.clip(p, walls[None] - half, walls[None] + half)
+    d = np.hypot(*(p - q).transpose(2, 0, 1))
+    k = d.argmin(1)
+    n = np.arange(len(k))
+    corner = (np.abs(np.abs(q[n, k] - walls[k]) - half) < 1e-6).all(1)
+    return d[n, k], corner
 
 
 def main():
@@ -70,10 +72,9 @@ def main():
             break
     mismatch = max(float(np.hypot(*(xy[-1, i] - e["final_position"]))) for i, e in enumerate(failed))
     maze = TaskDrawer(_qphil.env_spec(env_id, None, None))
-    rows, cols = max(i for i, _ in maze.free) + 2, max(j for _, j in maze.free) + 2
-    walls = np.array([wall_distance(xy[-1, i], maze, rows, cols) for i in range(n)])
+    walls = nearest_wall(xy[-1], maze)[0]
     ok = [np.array(e["final_position"]) for e in r["episodes"] if e["success"]]
-    walls_ok = np.array([wall_distance(p, maze, rows, cols) for p in ok])
+    walls_ok = nearest_wall(ok, maze)[0] if ok else np.array([])
     last = min(1000, limit - 1)
     shift = np.hypot(*(xy[-1] - xy[-1 - last]).T)
     path = np.hypot(*np.diff(xy[-1 - last:], axis=0).transpose(2, 0, 1)).sum(axis=0)

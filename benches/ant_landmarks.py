@@ -33,7 +33,7 @@ import numpy as np
 from qphil import _qphil
 from qphil.tasks import TaskDrawer
 
-from ant_failures import wall_distance
+from ant_failures import nearest_wall
 
 
 def read_safetensors(path):
@@ -85,22 +85,6 @@ class VqTokens:
         return ((z[:, None, :] - cb[None]) ** 2).sum(-1).argmin(-1)
 
 
-def nearest_wall(points, maze):
-    """Per point: the distance to the nearest wall cell's square (walls and the border), and
-    whether the nearest point of it is one of the square's corners."""
-    half = maze.cell_size / 2
-    rows = max(i for i, _ in maze.free) + 2
-    cols = max(j for _, j in maze.free) + 2
-    walls = np.array([maze.center((i, j)) for i in range(-1, rows) for j in range(-1, cols) if (i, j) not in maze.free])
-    p = np.asarray(points, float)[:, None, :]
-    q = np.clip(p, walls[None] - half, walls[None] + half)
-    d = np.hypot(*(p - q).transpose(2, 0, 1))
-    k = d.argmin(1)
-    n = np.arange(len(k))
-    corner = (np.abs(np.abs(q[n, k] - walls[k]) - half) < 1e-6).all(1)
-    return d[n, k], corner
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True)
@@ -113,14 +97,12 @@ def main():
     cent, counts = tensors["landmarks.centroids"], tensors["landmarks.counts"]
     r = json.load(open(a.results))
     maze = TaskDrawer(_qphil.env_spec(r["env"]))
-    rows = max(i for i, _ in maze.free) + 2
-    cols = max(j for _, j in maze.free) + 2
 
     used = np.where(counts > 0)[0]
     own = tokens(cent[used])
     in_wall = [int(k) for k in used if maze.cell_of(cent[k]) not in maze.free]
     elsewhere = [int(k) for k, o in zip(used, own) if o != k]
-    wall = np.array([wall_distance(cent[k], maze, rows, cols) for k in used])
+    wall = nearest_wall(cent[used], maze)[0]
     episodes = [e for e in r["episodes"] if e.get("plan") and e["plan"].get("final_landmark") is not None]
     if episodes:
         final = tokens(np.array([e["final_position"] for e in episodes]))

@@ -263,24 +263,6 @@ fn collect_gives_identical_bytes_whatever_jobs() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// Distance from `p` to the nearest wall cell's square (walls and the grid's border).
-fn wall_distance(maze: &sim_workers::maze::Maze, p: [f64; 2]) -> f64 {
-    let (rows, cols) = (maze.rows() as i64, maze.cols() as i64);
-    let half = sim_workers::maze::CELL_SIZE / 2.0;
-    let mut best = f64::INFINITY;
-    for i in -1..=rows {
-        for j in -1..=cols {
-            if i >= 0 && j >= 0 && maze.is_free((i as usize, j as usize)) {
-                continue;
-            }
-            let c = [sim_workers::maze::CELL_SIZE * (j - 1) as f64, sim_workers::maze::CELL_SIZE * (i - 1) as f64];
-            let q = [p[0].clamp(c[0] - half, c[0] + half), p[1].clamp(c[1] - half, c[1] + half)];
-            best = best.min((p[0] - q[0]).hypot(p[1] - q[1]));
-        }
-    }
-    best
-}
-
 #[test]
 fn corner_visits_put_the_expert_on_wall_corners_and_leave_the_rest_unchanged() {
     let spec = EnvSpec::parse("antmaze-medium", None, None).unwrap();
@@ -291,7 +273,7 @@ fn corner_visits_put_the_expert_on_wall_corners_and_leave_the_rest_unchanged() {
     let near = |d: &Dataset, within: f64| {
         let n = (0..d.len()).filter(|&t| {
             let o = d.observation(t);
-            wall_distance(&spec.maze, [o[0] as f64, o[1] as f64]) < within
+            spec.maze.wall_clearance([o[0] as f64, o[1] as f64]) < within
         });
         n.count() as f64 / d.len() as f64
     };

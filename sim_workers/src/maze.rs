@@ -324,6 +324,25 @@ impl Maze {
         self.cell_of(p).filter(|&c| self.is_free(c))
     }
 
+    /// Distance from world position `p` to the nearest wall cell's square (negative inside
+    /// one). The border is walls, so the grid's cells are all there is to look at.
+    pub fn wall_clearance(&self, p: [f64; 2]) -> f64 {
+        let h = CELL_SIZE / 2.0;
+        let mut best = f64::INFINITY;
+        for (i, j) in (0..self.rows).flat_map(|i| (0..self.cols).map(move |j| (i, j))) {
+            if !self.is_wall((i, j)) {
+                continue;
+            }
+            let c = Self::cell_center((i, j));
+            let dx = (p[0] - c[0]).abs() - h;
+            let dy = (p[1] - c[1]).abs() - h;
+            let outside = (dx.max(0.0).powi(2) + dy.max(0.0).powi(2)).sqrt();
+            let inside = dx.max(dy).min(0.0);
+            best = best.min(outside + inside);
+        }
+        best
+    }
+
     /// World bounds of the whole grid, walls included: ([x_min, y_min], [x_max, y_max]).
     pub fn world_bounds(&self) -> ([f64; 2], [f64; 2]) {
         let h = CELL_SIZE / 2.0;

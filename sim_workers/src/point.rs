@@ -127,19 +127,6 @@ impl PointMass {
 
     /// Distance from the disc's centre to the nearest wall box (negative inside one).
     pub fn wall_clearance(&self, maze: &Maze) -> f64 {
-        let mut best = f64::INFINITY;
-        for (i, j) in (0..maze.rows()).flat_map(|i| (0..maze.cols()).map(move |j| (i, j))) {
-            if !maze.is_wall((i, j)) {
-                continue;
-            }
-            let c = Maze::cell_center((i, j));
-            let h = CELL_SIZE / 2.0;
-            let dx = (self.pos[0] - c[0]).abs() - h;
-            let dy = (self.pos[1] - c[1]).abs() - h;
-            let outside = (dx.max(0.0).powi(2) + dy.max(0.0).powi(2)).sqrt();
-            let inside = dx.max(dy).min(0.0);
-            best = best.min(outside + inside);
-        }
-        best
+        maze.wall_clearance(self.pos)
     }
 }

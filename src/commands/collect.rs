@@ -37,7 +37,7 @@ pub struct CollectArgs {
     #[arg(long, default_value_t = 0.2)]
     noise: f64,
     /// Expected excursions of the expert onto a convex wall corner per 1,000 steps: it walks
-    /// at a corner of its cell whose diagonal cell is a wall, pushes for 100 steps, then
+    /// to a corner of its cell whose diagonal cell is a wall, pushes for 100 steps, then
     /// resumes toward its goal, so the data holds an ant hooked on a corner and the way off
     /// it. 0: none (the datasets of before).
     #[arg(long, default_value_t = 0.0)]
