@@ -133,7 +133,13 @@ impl Lockstep {
         let t0 = Instant::now();
         let mut died = false;
         loop {
-            if let Some(msg) = worker.port.receive()? {
+            // Before blocking: rearm the wake-up, then look once more (transport.rs).
+            let mut msg = worker.port.receive()?;
+            if msg.is_none() && !died {
+                worker.port.rearm_wakeup()?;
+                msg = worker.port.receive()?;
+            }
+            if let Some(msg) = msg {
                 let expected = shape.header(kind, w as u32, 1, worker.seq);
                 let bad = |e: String| RuntimeError::Protocol(format!("bad message from worker {w}: {e}"));
                 msg.header().check(&expected).map_err(|e| bad(e.to_string()))?;
@@ -158,9 +164,6 @@ impl Lockstep {
             let mut fds = [watch(worker.port.wakeup_fd()), watch(worker.process.pidfd())];
             poll_readable(&mut fds, left.min(Duration::from_millis(100)))?;
             died = fds[1].revents != 0;
-            if fds[0].revents != 0 {
-                worker.port.drain_wakeups()?;
-            }
         }
     }
 }

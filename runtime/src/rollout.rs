@@ -256,6 +256,20 @@ pub fn run_feed(
         if !feed.closed() {
             wait = wait.min(FEED_POLL);
         }
+        if !wait.is_zero() {
+            // Before blocking: rearm every listener, then look once more (transport.rs).
+            for (w, f) in workers.iter().zip(failed.iter_mut()) {
+                if f.is_none() {
+                    if let Err(e) = w.port.rearm_wakeup() {
+                        *f = Some(e);
+                    }
+                }
+            }
+            served = serve_arrived(&mut workers, &mut failed, shape, &mut schedule, controller, &mut progress);
+            if served || failed.iter().any(Option::is_some) {
+                wait = Duration::ZERO;
+            }
+        }
         for w in &workers {
             fds.push(watch(w.port.wakeup_fd()));
             fds.push(watch(w.process.pidfd()));
@@ -277,8 +291,6 @@ pub fn run_feed(
                     format!("did not answer within {:.1}s", deadline.unwrap_or_default().as_secs_f64())
                 };
                 Err(RuntimeError::Worker(why))
-            } else if fds[2 * k].revents != 0 {
-                workers[k].port.drain_wakeups()
             } else {
                 Ok(())
             };

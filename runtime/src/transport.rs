@@ -12,7 +12,7 @@
 //! The learner creates the services and its ports before it spawns the worker; the worker
 //! opens them, creates its ports and speaks first (a [`message::HELLO`]), so no sample is sent
 //! before its subscriber exists. Sender: `send()` then `notify()`; receiver: "receive; if
-//! nothing, wait on the listener" — no wake-up is lost.
+//! nothing, rearm the listener, receive again, then block on it" — no wake-up is lost.
 
 use std::time::{Duration, Instant};
 
@@ -259,9 +259,8 @@ impl Inbox {
     }
     /// Waits up to `timeout` for a message: polls for up to `spin`, then blocks on the
     /// listener (a wake-up across the two vCPUs here costs 30-90 us; an answer that comes
-    /// within the spin costs none). A message caught while polling leaves its wake-up
-    /// pending; the next wait then returns at once and finds nothing, which callers treat
-    /// as "no message yet".
+    /// within the spin costs none). Returns `None` at the timeout or when a signal
+    /// interrupts the wait (the caller checks its flag).
     fn wait(&self, timeout: Duration) -> Result<Option<Message>, RuntimeError> {
         if let Some(m) = self.receive()? {
             return Ok(Some(m));
@@ -275,22 +274,32 @@ impl Inbox {
                 std::hint::spin_loop();
             }
         }
-        // Block on the listener's descriptor, then drain it without blocking. iceoryx2's own
+        // Rearm, look once more, then block on the listener's descriptor. iceoryx2's own
         // `timed_wait` switches the listener's socket between blocking and non-blocking modes
         // and sets its timeout on every call (4 `fcntl` and a `setsockopt` beside the
-        // `recvfrom`s); draining with `try_wait` only leaves the socket non-blocking for good,
-        // so a wait costs a `ppoll` and the `recvfrom`s (BENCHMARKS.md, the runtime's
-        // blocking path). An interrupting signal returns early: the caller checks its flag.
+        // `recvfrom`s); polling the descriptor costs a `ppoll`, and the rearm the
+        // `recvfrom`s (BENCHMARKS.md, the runtime's blocking path).
+        self.rearm_wakeup()?;
+        if let Some(m) = self.receive()? {
+            return Ok(Some(m));
+        }
         let mut fds = [crate::process::watch(self.fd())];
         crate::process::poll_readable(&mut fds, timeout)?;
-        if fds[0].revents != 0 {
-            self.drain_wakeups()?;
-        }
         self.receive()
     }
-    /// Clears the listener's pending wake-ups without blocking. A signal that interrupts it
-    /// leaves some pending, which only makes the next wait return at once: not an error.
-    fn drain_wakeups(&self) -> Result<(), RuntimeError> {
+    /// Clears the listener's pending wake-ups, so that the next notification makes its
+    /// descriptor readable. Call it before every block on the descriptor, then `receive`
+    /// once more: a message whose wake-up it cleared is there by then.
+    ///
+    /// Why before, not after a wake-up: a notifier sends a datagram only when the listener's
+    /// state in shared memory is not "notified" yet. A clear that races a notification (it
+    /// resets the state, the notifier sets it and sends, the clear then reads that datagram
+    /// too) leaves the state "notified" with the socket empty, and until the next clear every
+    /// notification is skipped: a listener that only cleared after its descriptor polled
+    /// readable then slept to its timeout on every wait, for good. A clear before each block
+    /// ends that state before it can cost a wait. A signal that interrupts the clear leaves
+    /// wake-ups pending, which only makes the next poll return at once: not an error.
+    fn rearm_wakeup(&self) -> Result<(), RuntimeError> {
         match self.listener.try_wait(|_| {}) {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(RuntimeError::transport("wait", e)),
@@ -403,11 +412,13 @@ impl Port {
     pub fn wait(&self, timeout: Duration) -> Result<Option<Message>, RuntimeError> {
         self.inbox.wait(timeout)
     }
-    /// Clears the wake-ups of the listener (after its descriptor polled ready).
-    pub fn drain_wakeups(&self) -> Result<(), RuntimeError> {
-        self.inbox.drain_wakeups()
+    /// Clears the listener's pending wake-ups: call it before blocking on [`Port::wakeup_fd`],
+    /// then [`Port::receive`] once more, else a notification can be missed (`Inbox::rearm_wakeup`).
+    pub fn rearm_wakeup(&self) -> Result<(), RuntimeError> {
+        self.inbox.rearm_wakeup()
     }
-    /// The descriptor that becomes readable when the other end notifies.
+    /// The descriptor that becomes readable when the other end notifies (after a
+    /// [`Port::rearm_wakeup`]).
     pub fn wakeup_fd(&self) -> i32 {
         self.inbox.fd()
     }

@@ -128,3 +128,40 @@ fn a_stale_generation_finds_no_channel() {
     // The new generation's channel is there.
     Port::worker(&node, &run, 0, 2, SHAPE, Duration::ZERO).expect("generation 2 opens");
 }
+
+/// A wake-up lost to a race with the notifier costs no wait. A clear of the listener that
+/// races a notification can leave the listener's state "notified" with its socket empty;
+/// the notifier then skips the datagrams that would wake it. The test makes that state by
+/// taking the hello's datagram off the socket behind the listener's back; the next wait
+/// rearms the listener before it blocks, so the answer 300 ms later wakes it. Before that
+/// rearm every wait slept to its timeout, for good (a `--resume` that stalled in CI).
+#[test]
+fn a_wake_up_lost_to_a_race_does_not_stall_the_next_wait() {
+    let run = RunId::new();
+    let (_node, port) = learner(&run);
+    let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs: SHAPE.envs, learner_pid: 0, spin_us: 0 };
+    let worker = std::thread::spawn(move || {
+        serve(&args, SHAPE, |msg, out| {
+            if msg.is_some() {
+                std::thread::sleep(Duration::from_millis(300));
+            }
+            out.obs.fill(1.0);
+        })
+    });
+    let fd = port.wakeup_fd();
+    let mut fds = [libc::pollfd { fd, events: libc::POLLIN, revents: 0 }];
+    // SAFETY: plain syscalls on the listener's descriptor and a local buffer.
+    assert_eq!(unsafe { libc::poll(fds.as_mut_ptr(), 1, 5_000) }, 1, "the hello's wake-up");
+    let mut buf = [0u8; 64];
+    let n = unsafe { libc::recv(fd, buf.as_mut_ptr().cast(), buf.len(), libc::MSG_DONTWAIT) };
+    assert!(n > 0, "the hello's datagram");
+    assert_eq!(port.wait(WAIT).unwrap().expect("hello").header().kind, message::HELLO);
+    send(&port, 1, |_, _| {});
+    let t0 = std::time::Instant::now();
+    let reply = port.wait(Duration::from_secs(20)).unwrap().expect("the answer");
+    assert!(t0.elapsed() < Duration::from_secs(10), "the wait slept to its timeout: {:?}", t0.elapsed());
+    reply.header().check(&SHAPE.header(message::OBSERVATIONS, 0, 1, 1)).unwrap();
+    drop(reply);
+    send(&port, 2, |h, _| h.obs_dim = 29);
+    assert!(worker.join().unwrap().is_err());
+}
