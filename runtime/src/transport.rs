@@ -259,8 +259,8 @@ impl Inbox {
     }
     /// Waits up to `timeout` for a message: polls for up to `spin`, then blocks on the
     /// listener (a wake-up across the two vCPUs here costs 30-90 us; an answer that comes
-    /// within the spin costs none). Returns `None` at the timeout or when a signal
-    /// interrupts the wait (the caller checks its flag).
+    /// within the spin costs none). Returns `None` at the timeout, when a signal
+    /// interrupts the wait (the caller checks its flag), or after a left-over wake-up.
     fn wait(&self, timeout: Duration) -> Result<Option<Message>, RuntimeError> {
         if let Some(m) = self.receive()? {
             return Ok(Some(m));
@@ -292,13 +292,14 @@ impl Inbox {
     /// once more: a message whose wake-up it cleared is there by then.
     ///
     /// Why before, not after a wake-up: a notifier sends a datagram only when the listener's
-    /// state in shared memory is not "notified" yet. A clear that races a notification (it
-    /// resets the state, the notifier sets it and sends, the clear then reads that datagram
-    /// too) leaves the state "notified" with the socket empty, and until the next clear every
-    /// notification is skipped: a listener that only cleared after its descriptor polled
-    /// readable then slept to its timeout on every wait, for good. A clear before each block
-    /// ends that state before it can cost a wait. A signal that interrupts the clear leaves
-    /// wake-ups pending, which only makes the next poll return at once: not an error.
+    /// state in shared memory is not "notified" yet. Should that state ever read "notified"
+    /// with the socket empty, every notification is skipped until the next clear, and a
+    /// listener that only cleared after its descriptor polled readable would sleep to its
+    /// timeout on every wait, for good. A clear before each block ends that state before it
+    /// can cost a wait, at the same syscalls. (How such a state would arise is not known:
+    /// each clear reads one datagram, and no interleaving of one notifier and one listener
+    /// was found that leaves it; BENCHMARKS.md, "A stalled wait".) A signal that interrupts
+    /// the clear leaves wake-ups pending, which only makes the next poll return at once.
     fn rearm_wakeup(&self) -> Result<(), RuntimeError> {
         match self.listener.try_wait(|_| {}) {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),

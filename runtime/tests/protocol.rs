@@ -129,14 +129,13 @@ fn a_stale_generation_finds_no_channel() {
     Port::worker(&node, &run, 0, 2, SHAPE, Duration::ZERO).expect("generation 2 opens");
 }
 
-/// A wake-up lost to a race with the notifier costs no wait. A clear of the listener that
-/// races a notification can leave the listener's state "notified" with its socket empty;
-/// the notifier then skips the datagrams that would wake it. The test makes that state by
-/// taking the hello's datagram off the socket behind the listener's back; the next wait
-/// rearms the listener before it blocks, so the answer 300 ms later wakes it. Before that
-/// rearm every wait slept to its timeout, for good (a `--resume` that stalled in CI).
+/// A listener whose state reads "notified" with its socket empty (the notifier then skips
+/// the datagrams that would wake it) costs no wait. The test makes that state by taking the
+/// hello's datagram off the socket behind the listener's back; the next wait rearms the
+/// listener before it blocks, so the answer 300 ms later wakes it. Without that rearm the
+/// wait slept to its timeout (and every later one would).
 #[test]
-fn a_wake_up_lost_to_a_race_does_not_stall_the_next_wait() {
+fn a_skipped_wake_up_does_not_stall_the_next_wait() {
     let run = RunId::new();
     let (_node, port) = learner(&run);
     let args = WorkerArgs { run: run.clone(), worker: 0, generation: 1, envs: SHAPE.envs, learner_pid: 0, spin_us: 0 };
