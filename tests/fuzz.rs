@@ -237,6 +237,7 @@ fn write_host_seed_corpus() {
         constrain_plans: true,
         keep_goal_policy: Some(false),
         step_back: None,
+        approach_step: None,
     };
     let mut custom = job(agent);
     custom.env = EnvWire { env: "pointmaze-custom".into(), maze: Some("###\n#r#\n#g#\n###\n".into()), physics: None };

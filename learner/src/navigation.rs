@@ -12,7 +12,9 @@
 //! as its goal (the one it was trained with: [`LandmarkGoal`]). A plan that stopped short of the goal
 //! is followed to its end, then the goal landmark is the target. With replanning on, an
 //! agent whose landmark is in none of its plan's landmarks plans again from where it is:
-//! greedily (`1`) or as the shortest of 10 plans sampled at temperature 1 (`10`).
+//! greedily (`1`) or as the shortest of 10 plans sampled at temperature 1 (`10`). With
+//! `approach_step` the goal policy, farther from the goal than that, is given the point that
+//! far along the straight line to the goal: its actor was trained on near goals only.
 
 use std::sync::Arc;
 
@@ -70,6 +72,11 @@ pub struct AgentConfig {
     /// Back in an earlier landmark of its plan, the agent targets the landmark after that
     /// one (off: the one after the furthest landmark it reached).
     pub step_back: bool,
+    /// The goal policy's reach in metres: farther from the goal, it is given the point this
+    /// far along the straight line to the goal instead (0: the goal itself, always). Its
+    /// actor was trained on goals at most `actor_goal_horizon` steps ahead (about 1.6 m at
+    /// 25), and a landmark spans a few metres (RESULTS.md, 2026-12-24).
+    pub approach_step: f64,
 }
 
 /// A trained QPHIL agent.
@@ -249,7 +256,7 @@ impl Agent {
                     e.in_goal_landmark = true;
                     e.reached.push(e.goal_token);
                 }
-                s.goal_rows.push((i, e.goal));
+                s.goal_rows.push((i, approach(s.xy[i], e.goal, self.config.approach_step)));
                 continue;
             }
             e.follow(tok, self.config.step_back);
@@ -258,7 +265,7 @@ impl Agent {
             match self.landmarks.goal(self.landmark_goal, tok, target) {
                 Some(c) => s.landmark_rows.push((i, [c[0] as f32, c[1] as f32])),
                 // A landmark no data fell in has no centroid: aim at the goal itself.
-                None => s.goal_rows.push((i, e.goal)),
+                None => s.goal_rows.push((i, approach(s.xy[i], e.goal, self.config.approach_step))),
             }
         }
         let ActScratch { landmark_rows, goal_rows, obs: rows_obs, goals, out, input, cache, .. } = s;
@@ -279,6 +286,17 @@ impl Agent {
             }
         }
     }
+}
+
+/// The goal policy's goal for an agent at `xy`: `goal`, or with `step` > 0 and the goal
+/// farther than `step`, the point `step` metres from `xy` on the straight line to it.
+fn approach(xy: [f64; 2], goal: [f32; 2], step: f64) -> [f32; 2] {
+    let d = [goal[0] as f64 - xy[0], goal[1] as f64 - xy[1]];
+    let r = d[0].hypot(d[1]);
+    if step <= 0.0 || r <= step {
+        return goal;
+    }
+    [(xy[0] + d[0] * step / r) as f32, (xy[1] + d[1] * step / r) as f32]
 }
 
 /// The index of the planning streams among the streams derived from an evaluation's seed.
@@ -352,6 +370,16 @@ impl SlotPolicy for SlotAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_goal_policy_aims_at_most_its_reach_ahead() {
+        // Off, or within reach: the goal itself.
+        assert_eq!(approach([1.0, 1.0], [4.0, 5.0], 0.0), [4.0, 5.0]);
+        assert_eq!(approach([1.0, 1.0], [4.0, 5.0], 5.0), [4.0, 5.0]);
+        // 5 m away with a 2 m reach: 2 m along the line to it.
+        let g = approach([1.0, 1.0], [4.0, 5.0], 2.0);
+        assert!((g[0] - 2.2).abs() < 1e-6 && (g[1] - 2.6).abs() < 1e-6, "{g:?}");
+    }
 
     fn on_plan(landmarks: Vec<u32>) -> Episode {
         let plan = Plan { landmarks, reaches_goal: true };

@@ -52,6 +52,11 @@ pub struct EvalArgs {
     /// (false). Default: the folder's config.toml (false unless set).
     #[arg(long, requires = "checkpoint")]
     step_back: Option<bool>,
+    /// With --checkpoint: the goal policy's reach in metres; farther from the goal, it aims
+    /// this far along the straight line to it (0: at the goal). Default: the folder's
+    /// config.toml (0 unless set).
+    #[arg(long, requires = "checkpoint")]
+    approach_step: Option<f64>,
     /// antmaze-MAZE or pointmaze-MAZE.
     #[arg(long)]
     env: String,
@@ -106,6 +111,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         constrain_plans,
         keep_goal_policy,
         step_back,
+        approach_step,
         env,
         maze_file,
         physics,
@@ -146,7 +152,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         if !(host_timeout > 0.0 && host_timeout.is_finite()) {
             bail!("--host-timeout must be a positive number of seconds");
         }
-        let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back };
+        let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back, approach_step };
         let env = EnvOf { env: &env, maze_file: maze_file.as_deref(), physics: physics.map(physics_of) };
         let plan = Hosts { endpoints: hosts, zenoh_config, chunk, deadline: Duration::from_secs_f64(host_timeout) };
         let report = on_hosts(spec, set, seed, env, checkpoint.as_deref(), overrides, plan, previous, &out)?;
@@ -158,7 +164,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
             eprintln!("{what}, agent of {}", dir.display());
-            let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back };
+            let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back, approach_step };
             qphil::agents::evaluate_checkpoint(request, &dir, overrides)?
         }
         (Some(PolicyArg::Expert), None) => {
@@ -247,6 +253,7 @@ fn on_hosts(
                     constrain_plans: overrides.constrain_plans,
                     keep_goal_policy: overrides.keep_goal_policy,
                     step_back: overrides.step_back,
+                    approach_step: overrides.approach_step,
                 };
                 (agent.describe(), wire, Some(bundle))
             }

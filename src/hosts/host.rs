@@ -271,12 +271,13 @@ fn take_job(
             }
             (Loaded::Expert, false)
         }
-        PolicyWire::Checkpoint { hash, replan, constrain_plans, keep_goal_policy, step_back } => {
+        PolicyWire::Checkpoint { hash, replan, constrain_plans, keep_goal_policy, step_back, approach_step } => {
             let overrides = AgentOverrides {
                 replan: *replan,
                 constrain_plans: *constrain_plans,
                 keep_goal_policy: *keep_goal_policy,
                 step_back: *step_back,
+                approach_step: *approach_step,
             };
             match pinned {
                 Some((dir, mine)) if mine != hash => bail!(

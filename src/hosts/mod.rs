@@ -40,8 +40,8 @@ use sim_workers::EnvSpec;
 use crate::eval::EpisodeResult;
 
 /// Bumped whenever a message changes shape (2: the agent's `step_back` in a job's policy, so
-/// a host that would ignore it refuses the job).
-pub const PROTOCOL: u32 = 2;
+/// a host that would ignore it refuses the job; 3: its `approach_step`).
+pub const PROTOCOL: u32 = 3;
 
 /// The qphil version a host and a coordinator must share (the physics and the networks are
 /// this version's).
@@ -167,6 +167,9 @@ pub enum PolicyWire {
         /// Absent in the jobs of coordinators before it existed: the folder's setting.
         #[serde(default)]
         step_back: Option<bool>,
+        /// Absent in the jobs of coordinators before it existed: the folder's setting.
+        #[serde(default)]
+        approach_step: Option<f64>,
     },
 }
 

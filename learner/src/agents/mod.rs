@@ -98,6 +98,8 @@ pub struct AgentOverrides {
     pub keep_goal_policy: Option<bool>,
     /// Back in an earlier plan landmark, target the one after it ([`crate::navigation::AgentConfig::step_back`]).
     pub step_back: Option<bool>,
+    /// The goal policy's reach in metres ([`crate::navigation::AgentConfig::approach_step`]).
+    pub approach_step: Option<f64>,
 }
 
 /// A trained agent at evaluation time.

@@ -95,6 +95,10 @@ const DOCS: &[(&str, &str)] = &[
         "agent.step_back",
         "back in an earlier landmark of its plan, target the one after it (off: the one after the furthest reached)",
     ),
+    (
+        "agent.approach_step",
+        "farther than this many metres from the goal, the goal policy aims this far along the line to it (0: at the goal)",
+    ),
 ];
 
 /// The IQL settings of both of QPHIL's policies.
@@ -169,6 +173,7 @@ impl Default for QphilConfig {
                 constrain_plans: false,
                 keep_goal_policy: false,
                 step_back: false,
+                approach_step: 0.0,
             },
         }
     }
@@ -651,6 +656,15 @@ impl Trained {
         if let Some(b) = overrides.step_back {
             agent.config.step_back = b;
         }
+        if let Some(m) = overrides.approach_step {
+            agent.config.approach_step = m;
+        }
+        let m = agent.config.approach_step;
+        if !(m.is_finite() && m >= 0.0) {
+            return Err(format!(
+                "the goal policy's reach (approach_step) is {m}: expected 0 (off) or a positive number of metres"
+            ));
+        }
         Ok(Trained { agent: Arc::new(agent), dir: dir.display().to_string() })
     }
 }
@@ -671,6 +685,7 @@ impl TrainedAgent for Trained {
             if c.constrain_plans { ", constrained plans" } else { "" }
         ) + if c.keep_goal_policy { ", goal policy kept" } else { "" }
             + if c.step_back { ", stepping back" } else { "" }
+            + &if c.approach_step > 0.0 { format!(", goal policy reach {} m", c.approach_step) } else { String::new() }
     }
     fn policy(self: Arc<Self>, slots: usize, seed: u64) -> Box<dyn SlotPolicy> {
         Box::new(SlotAgent::new(self.agent.clone(), slots, seed))
