@@ -208,6 +208,7 @@ fn write_seed_corpus() {
 #[test]
 #[ignore]
 fn write_host_seed_corpus() {
+    use learner::agents::AgentOverrides;
     use qphil::hosts::{bundle::Bundle, Chunk, ChunkDone, EnvWire, Job, PolicyWire, TaskWire};
     let dir = root().join("corpus").join("host_messages");
     std::fs::create_dir_all(&dir).unwrap();
@@ -231,14 +232,8 @@ fn write_host_seed_corpus() {
         seed: 3,
     };
     write("job-expert.json", 1, &serde_json::to_vec(&job(PolicyWire::Expert)).unwrap());
-    let agent = PolicyWire::Checkpoint {
-        hash: bundle.hash(),
-        replan: None,
-        constrain_plans: true,
-        keep_goal_policy: Some(false),
-        step_back: None,
-        approach_step: None,
-    };
+    let overrides = AgentOverrides { constrain_plans: true, keep_goal_policy: Some(false), ..Default::default() };
+    let agent = PolicyWire::Checkpoint { hash: bundle.hash(), overrides };
     let mut custom = job(agent);
     custom.env = EnvWire { env: "pointmaze-custom".into(), maze: Some("###\n#r#\n#g#\n###\n".into()), physics: None };
     write("job-agent.json", 1, &serde_json::to_vec(&custom).unwrap());

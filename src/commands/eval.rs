@@ -148,11 +148,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
     runtime::process::install_termination_handler();
+    let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back, approach_step };
     if !hosts.is_empty() {
         if !(host_timeout > 0.0 && host_timeout.is_finite()) {
             bail!("--host-timeout must be a positive number of seconds");
         }
-        let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back, approach_step };
         let env = EnvOf { env: &env, maze_file: maze_file.as_deref(), physics: physics.map(physics_of) };
         let plan = Hosts { endpoints: hosts, zenoh_config, chunk, deadline: Duration::from_secs_f64(host_timeout) };
         let report = on_hosts(spec, set, seed, env, checkpoint.as_deref(), overrides, plan, previous, &out)?;
@@ -164,7 +164,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let report = match (policy, checkpoint) {
         (_, Some(dir)) => {
             eprintln!("{what}, agent of {}", dir.display());
-            let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back, approach_step };
             qphil::agents::evaluate_checkpoint(request, &dir, overrides)?
         }
         (Some(PolicyArg::Expert), None) => {
@@ -247,14 +246,7 @@ fn on_hosts(
             Some(dir) => {
                 let agent = qphil::agents::load_for(dir, &overrides, &spec)?;
                 let bundle = Bundle::read(dir)?;
-                let wire = PolicyWire::Checkpoint {
-                    hash: bundle.hash(),
-                    replan: overrides.replan,
-                    constrain_plans: overrides.constrain_plans,
-                    keep_goal_policy: overrides.keep_goal_policy,
-                    step_back: overrides.step_back,
-                    approach_step: overrides.approach_step,
-                };
+                let wire = PolicyWire::Checkpoint { hash: bundle.hash(), overrides };
                 (agent.describe(), wire, Some(bundle))
             }
             None => ("expert".to_string(), PolicyWire::Expert, None),

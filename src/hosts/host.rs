@@ -271,14 +271,8 @@ fn take_job(
             }
             (Loaded::Expert, false)
         }
-        PolicyWire::Checkpoint { hash, replan, constrain_plans, keep_goal_policy, step_back, approach_step } => {
-            let overrides = AgentOverrides {
-                replan: *replan,
-                constrain_plans: *constrain_plans,
-                keep_goal_policy: *keep_goal_policy,
-                step_back: *step_back,
-                approach_step: *approach_step,
-            };
+        PolicyWire::Checkpoint { hash, overrides } => {
+            let overrides = *overrides;
             match pinned {
                 Some((dir, mine)) if mine != hash => bail!(
                     "this host serves only checkpoint {} (hash {}); the run's checkpoint has hash {}",

@@ -158,18 +158,12 @@ pub fn hex_sha3(bytes: &[u8]) -> String {
 pub enum PolicyWire {
     /// The scripted expert.
     Expert,
-    /// A trained agent: its checkpoint bundle's hash and the evaluation's overrides.
+    /// A trained agent: its checkpoint bundle's hash and the evaluation's overrides (their
+    /// fields inline, as before; an override absent from a job is the folder's setting).
     Checkpoint {
         hash: String,
-        replan: Option<learner::navigation::Replan>,
-        constrain_plans: bool,
-        keep_goal_policy: Option<bool>,
-        /// Absent in the jobs of coordinators before it existed: the folder's setting.
-        #[serde(default)]
-        step_back: Option<bool>,
-        /// Absent in the jobs of coordinators before it existed: the folder's setting.
-        #[serde(default)]
-        approach_step: Option<f64>,
+        #[serde(flatten)]
+        overrides: learner::agents::AgentOverrides,
     },
 }
 
@@ -253,4 +247,27 @@ pub fn default_cache() -> PathBuf {
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
         .unwrap_or_else(std::env::temp_dir);
     base.join("qphil").join("host")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PolicyWire;
+    use learner::agents::AgentOverrides;
+
+    #[test]
+    fn a_jobs_overrides_sit_inline_and_absent_ones_are_the_folders() {
+        let overrides = AgentOverrides { constrain_plans: true, approach_step: Some(1.5), ..Default::default() };
+        let wire = PolicyWire::Checkpoint { hash: "ab".into(), overrides };
+        let text = serde_json::to_string(&wire).unwrap();
+        assert_eq!(
+            text,
+            r#"{"Checkpoint":{"hash":"ab","replan":null,"constrain_plans":true,"keep_goal_policy":null,"step_back":null,"approach_step":1.5}}"#
+        );
+        assert_eq!(serde_json::from_str::<PolicyWire>(&text).unwrap(), wire);
+        let old = r#"{"Checkpoint":{"hash":"ab","replan":null,"constrain_plans":false,"keep_goal_policy":true}}"#;
+        let PolicyWire::Checkpoint { overrides, .. } = serde_json::from_str(old).unwrap() else {
+            panic!("not a checkpoint")
+        };
+        assert_eq!(overrides, AgentOverrides { keep_goal_policy: Some(true), ..Default::default() });
+    }
 }

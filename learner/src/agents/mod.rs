@@ -89,8 +89,10 @@ pub fn checkpoint_files(dir: &Path) -> Result<Vec<String>, String> {
 }
 
 /// Run-time settings of `qphil eval --checkpoint` that override a folder's own. They are
-/// QPHIL's; a kind without plans refuses any of them.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+/// QPHIL's; a kind without plans refuses any of them. Host jobs carry them as they are
+/// (flattened into the job's policy); a field absent from a job reads as not overridden.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct AgentOverrides {
     pub replan: Option<crate::navigation::Replan>,
     /// Plan only along landmark pairs the dataset steps between (adds to the folder's).
