@@ -47,6 +47,7 @@ use serde::{Deserialize, Serialize};
 use sim_workers::{sample_tasks, EnvSpec, TaskSet};
 
 use crate::eval::{Controller, EvalRun, Execution, Report};
+use crate::plot::{success_curves, SuccessPoint, SuccessSeries};
 
 /// What `qphil finetune` was asked to do.
 pub struct FinetuneRun {
@@ -383,7 +384,7 @@ impl Session {
     }
 
     /// `metrics.csv` (the offline run's rows, then the curve and the training metrics) and
-    /// `curve.png`, rewritten whole.
+    /// `curve.png` (success and its 95% interval against online env steps), rewritten whole.
     fn write_curve(&self, counters: &Counters) -> Result<()> {
         let mut text = std::fs::read_to_string(self.out.join(OFFLINE_METRICS)).unwrap_or_default();
         if text.is_empty() {
@@ -406,9 +407,15 @@ impl Session {
         }
         crate::write_atomically(&self.out.join("metrics.csv"), |w| Ok(std::io::Write::write_all(w, text.as_bytes())?))?;
         qphil_data::tensorboard::write_run_events(&self.out, &text).map_err(anyhow::Error::msg)?;
-        let points: Vec<(f64, f64)> = counters.evals.iter().map(|e| (e.env_steps as f64, e.success)).collect();
-        let x_max = (self.config.online_steps as f64).max(points.last().map_or(1.0, |p| p.0));
-        crate::render::Picture::curve(&points, x_max).save(&self.out.join("curve.png"))
+        let points = counters
+            .evals
+            .iter()
+            .map(|e| SuccessPoint { x: e.env_steps as f64, rate: e.success, ci95: e.ci95 })
+            .collect();
+        let run = SuccessSeries { label: format!("seed {}", self.seed), points };
+        let title = format!("{}: fine-tuning, {} pairs", self.spec.name, self.config.eval_pairs);
+        let figure = success_curves(&[run], self.config.online_steps as f64, "online env steps", &title)?;
+        figure.save(&self.out.join("curve.png"))
     }
 }
 

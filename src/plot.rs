@@ -360,6 +360,100 @@ pub fn success_figure(rows: &[SuccessRow], title: &str) -> Result<Canvas> {
     Ok(c)
 }
 
+/// One point of a success curve: x (env steps, updates), the rate and its 95% interval.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SuccessPoint {
+    pub x: f64,
+    pub rate: f64,
+    pub ci95: [f64; 2],
+}
+
+/// One run's success curve.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SuccessSeries {
+    pub label: String,
+    pub points: Vec<SuccessPoint>,
+}
+
+impl SuccessSeries {
+    /// The evaluations of a `qphil finetune` folder's `metrics.csv` (stage `finetune`:
+    /// `eval/success`, `eval/ci_low`, `eval/ci_high` at each online env step count).
+    pub fn of_finetune(dir: &Path, label: Option<&str>) -> Result<SuccessSeries> {
+        let csv = dir.join("metrics.csv");
+        let text = std::fs::read_to_string(&csv).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", csv.display()))?;
+        let series = read_metrics(&text, &csv.display().to_string())?;
+        let of = |metric: &str| series.iter().find(|s| s.stage == "finetune" && s.metric == metric);
+        let (Some(rate), Some(lo), Some(hi)) = (of("eval/success"), of("eval/ci_low"), of("eval/ci_high")) else {
+            bail!(
+                "{}: no fine-tuning evaluations (stage `finetune`, `eval/success`): not a `qphil finetune` folder?",
+                csv.display()
+            );
+        };
+        let points = rate
+            .points
+            .iter()
+            .map(|&(x, r)| {
+                let at = |s: &Series| s.points.iter().find(|p| p.0 == x).map(|p| p.1);
+                match (at(lo), at(hi)) {
+                    (Some(l), Some(h)) => Ok(SuccessPoint { x, rate: r, ci95: [l, h] }),
+                    _ => bail!("{}: the evaluation at step {x} has no interval", csv.display()),
+                }
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let label = label.map_or_else(|| dir.display().to_string(), str::to_string);
+        Ok(SuccessSeries { label, points })
+    }
+}
+
+/// Success (%) against `x_title` from 0 to `x_max`, one curve per series in its colour: a
+/// line through the rates, a bar over each point's 95% interval, and beside the plot the
+/// series' label and its last point's figures. The y axis runs from a round figure below
+/// the lowest interval to 100%.
+pub fn success_curves(series: &[SuccessSeries], x_max: f64, x_title: &str, title: &str) -> Result<Canvas> {
+    if series.iter().all(|s| s.points.is_empty()) {
+        bail!("no evaluations to plot");
+    }
+    let legend_w =
+        series.iter().map(|s| text_width(&s.label)).fold(text_width("100.0% [100.0, 100.0] at 1000000"), f64::max);
+    let plot_w = 480.0;
+    let width = (80.0 + plot_w + 24.0 + legend_w + 10.0).max(20.0 + 16.0 * title.chars().count() as f64);
+    let mut c = Canvas::new(width as usize, 360);
+    c.text(10.0, 8.0, title, 2, INK);
+    let x_max = series.iter().flat_map(|s| &s.points).map(|p| p.x).fold(x_max, f64::max).max(1.0);
+    // The y axis ends at 100% and starts at a multiple of 10 at least 10 below every interval.
+    let lowest = series.iter().flat_map(|s| &s.points).map(|p| 100.0 * p.ci95[0]).fold(100.0, f64::min);
+    let y_lo = (10.0 * (lowest / 10.0).floor() - 10.0).clamp(0.0, 80.0);
+    let axes = Axes { x0: 80.0, y0: 40.0, x1: 80.0 + plot_w, y1: 310.0, xr: (0.0, x_max), yr: (y_lo, 100.0) };
+    axes.draw(&mut c, x_title, "success (%)");
+    for (k, s) in series.iter().enumerate() {
+        let colour = PALETTE[k % PALETTE.len()];
+        let at = |p: &SuccessPoint, v: f64| axes.at(p.x, 100.0 * v);
+        for w in s.points.windows(2) {
+            c.line(at(&w[0], w[0].rate), at(&w[1], w[1].rate), 2.0, colour);
+        }
+        for p in &s.points {
+            let ((x, lo), (_, hi)) = (at(p, p.ci95[0]), at(p, p.ci95[1]));
+            c.line((x, lo), (x, hi), 1.0, colour);
+            c.line((x - 3.0, lo), (x + 3.0, lo), 1.0, colour);
+            c.line((x - 3.0, hi), (x + 3.0, hi), 1.0, colour);
+            c.dot(at(p, p.rate), 3.0, colour);
+        }
+        let y = axes.y0 + 4.0 + 30.0 * k as f64;
+        c.text(axes.x1 + 24.0, y, &s.label, 1, colour);
+        if let Some(last) = s.points.last() {
+            let figures = format!(
+                "{:.1}% [{:.1}, {:.1}] at {}",
+                100.0 * last.rate,
+                100.0 * last.ci95[0],
+                100.0 * last.ci95[1],
+                label(last.x)
+            );
+            c.text(axes.x1 + 24.0, y + 11.0, &figures, 1, INK);
+        }
+    }
+    Ok(c)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -369,6 +463,30 @@ mod tests {
         assert_eq!(ticks(0.0, 100.0, 10), (0..=10).map(|k| 10.0 * k as f64).collect::<Vec<_>>());
         assert_eq!(ticks(0.013, 0.087, 4), vec![0.02, 0.04, 0.06, 0.08]);
         assert_eq!(ticks(-3.0, 7.0, 5), vec![-2.0, 0.0, 2.0, 4.0, 6.0]);
+    }
+
+    #[test]
+    fn a_success_curve_draws_its_points_and_refuses_none() {
+        let p = |x: f64, rate: f64| SuccessPoint { x, rate, ci95: [rate - 0.05, rate + 0.05] };
+        let runs = [
+            SuccessSeries { label: "seed 0".into(), points: vec![p(0.0, 0.5), p(5e5, 0.9)] },
+            SuccessSeries { label: "seed 1".into(), points: vec![p(0.0, 0.2)] },
+        ];
+        let c = success_curves(&runs, 1e6, "online env steps", "t").unwrap();
+        let count = |colour: [u8; 3]| {
+            (0..c.height)
+                .flat_map(|y| (0..c.width).map(move |x| (x, y)))
+                .filter(|&(x, y)| c.pixel(x, y) == colour)
+                .count()
+        };
+        assert!(count(PALETTE[0]) > 100 && count(PALETTE[1]) > 20, "both curves are drawn");
+        assert!(count(INK) > 100, "the axes are labelled");
+        // The y axis starts at 0 (the lowest interval ends at 15%), so the first run's second
+        // point (90% at x = 5e5) sits at the plot's middle, high up.
+        let (x, y) = (80.0 + 480.0 * 0.5, 310.0 - 270.0 * 0.9);
+        assert_eq!(c.pixel(x as usize, y as usize), PALETTE[0]);
+        let empty = [SuccessSeries { label: "x".into(), points: vec![] }];
+        assert!(success_curves(&empty, 1.0, "x", "t").is_err());
     }
 
     #[test]

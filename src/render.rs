@@ -58,32 +58,6 @@ impl Picture {
         pic
     }
 
-    /// A learning curve: `points` (x, success in [0, 1]) on a white plot whose x axis runs
-    /// from 0 to `x_max`, grey lines at every 25% of success and every tenth of x, the curve
-    /// in blue with a dot per point. (No text: the numbers are in `metrics.csv`.)
-    pub fn curve(points: &[(f64, f64)], x_max: f64) -> Picture {
-        let (width, height) = (640, 320);
-        let mut pic = Picture { width, height, rgb: vec![255; width * height * 3], origin: [0.0, 0.0] };
-        // World units are pixels / SCALE; the plot keeps a margin of 1 unit.
-        let (w, h) = (width as f64 / SCALE - 2.0, height as f64 / SCALE - 2.0);
-        let at = |x: f64, y: f64| [1.0 + w * (x / x_max.max(1e-9)).clamp(0.0, 1.0), 1.0 + h * y.clamp(0.0, 1.0)];
-        for k in 0..=4 {
-            let y = k as f64 / 4.0;
-            pic.line(at(0.0, y), at(x_max, y), if k == 0 { WALL } else { GRID });
-        }
-        for k in 0..=10 {
-            let x = x_max * k as f64 / 10.0;
-            pic.line(at(x, 0.0), at(x, 1.0), if k == 0 { WALL } else { GRID });
-        }
-        for p in points.windows(2) {
-            pic.line(at(p[0].0, p[0].1), at(p[1].0, p[1].1), PALETTE[0]);
-        }
-        for &(x, y) in points {
-            pic.dot(at(x, y), 3.0, PALETTE[0]);
-        }
-        pic
-    }
-
     fn to_px(&self, [x, y]: [f64; 2]) -> (f64, f64) {
         ((x - self.origin[0]) * SCALE, self.height as f64 - (y - self.origin[1]) * SCALE)
     }

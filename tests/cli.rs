@@ -197,6 +197,39 @@ fn plot_results_draws_a_row_per_run() {
     assert!(!ok && err.contains("none.json"), "{err}");
 }
 
+#[test]
+fn plot_finetune_draws_a_curve_per_run() {
+    let dir = temp_dir("plot-finetune");
+    let (a, b) = (dir.join("a"), dir.join("b"));
+    for (run, base) in [(&a, 0.6), (&b, 0.7)] {
+        std::fs::create_dir_all(run).unwrap();
+        let mut text = String::from("stage,step,metric,value\ngoal_policy,1,actor/loss,1\n");
+        for k in 0..5u64 {
+            let r = base + 0.05 * k as f64;
+            for (m, v) in [("eval/success", r), ("eval/ci_low", r - 0.06), ("eval/ci_high", r + 0.06)] {
+                text.push_str(&format!("finetune,{},{m},{v}\n", 250_000 * k));
+            }
+        }
+        std::fs::write(run.join("metrics.csv"), text).unwrap();
+    }
+    let out = dir.join("ft.png");
+    let (ok, stdout, err) =
+        qphil(&["plot", "finetune", a.to_str().unwrap(), b.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("2 runs"), "{stdout}");
+    let (_, h, rgb) = png_pixels(&out);
+    assert_eq!(h, 360);
+    for c in [[31, 119, 180], [255, 127, 14], [30, 30, 36]] {
+        assert!(count_colour(&rgb, c) > 100, "{c:?}");
+    }
+    // A folder without fine-tuning evaluations (an offline run's metrics) is refused by name.
+    std::fs::write(b.join("metrics.csv"), "stage,step,metric,value\ngoal_policy,1,actor/loss,1\n").unwrap();
+    let (ok, _, err) = qphil(&["plot", "finetune", b.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!ok && err.contains("no fine-tuning evaluations") && err.contains("b/metrics.csv"), "{err}");
+    let (ok, _, err) = qphil(&["plot", "finetune", a.to_str().unwrap(), "--labels", "x,y", "--out", "/dev/null"]);
+    assert!(!ok && err.contains("2 labels for 1 folders"), "{err}");
+}
+
 /// Starts `qphil args`, waits until `midway()` holds (at most 60 s), checks it is still
 /// running and SIGKILLs it.
 fn kill_midway(args: &[&str], midway: impl Fn() -> bool) {

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
-use qphil::plot::{metrics_figure, read_metrics, success_figure, SuccessRow};
+use qphil::plot::{metrics_figure, read_metrics, success_curves, success_figure, SuccessRow, SuccessSeries};
 
 #[derive(Subcommand)]
 pub enum PlotCommand {
@@ -29,6 +29,22 @@ pub enum PlotCommand {
         labels: Vec<String>,
         /// The figure's title.
         #[arg(long, default_value = "success rate")]
+        title: String,
+        /// Output PNG file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Success against online env steps of `qphil finetune` runs, one curve per folder, each
+    /// evaluation with its 95% interval.
+    Finetune {
+        /// `qphil finetune` output folders.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// A label per folder (comma-separated; default: the folder names).
+        #[arg(long, value_delimiter = ',')]
+        labels: Vec<String>,
+        /// The figure's title.
+        #[arg(long, default_value = "fine-tuning")]
         title: String,
         /// Output PNG file.
         #[arg(long)]
@@ -65,6 +81,19 @@ pub fn run(command: PlotCommand) -> Result<()> {
             let figure = success_figure(&rows, &title)?;
             figure.save(&out)?;
             println!("{} runs, {}x{} px; wrote {}", rows.len(), figure.width, figure.height, out.display());
+        }
+        PlotCommand::Finetune { runs, labels, title, out } => {
+            if !labels.is_empty() && labels.len() != runs.len() {
+                bail!("--labels gives {} labels for {} folders", labels.len(), runs.len());
+            }
+            let series = runs
+                .iter()
+                .enumerate()
+                .map(|(k, d)| SuccessSeries::of_finetune(d, labels.get(k).map(String::as_str)))
+                .collect::<Result<Vec<_>>>()?;
+            let figure = success_curves(&series, 0.0, "online env steps", &title)?;
+            figure.save(&out)?;
+            println!("{} runs, {}x{} px; wrote {}", series.len(), figure.width, figure.height, out.display());
         }
     }
     Ok(())
