@@ -70,31 +70,31 @@ pub fn run(command: PlotCommand) -> Result<()> {
             println!("{} curves, {}x{} px; wrote {}", series.len(), figure.width, figure.height, out.display());
         }
         PlotCommand::Results { results, labels, title, out } => {
-            if !labels.is_empty() && labels.len() != results.len() {
-                bail!("--labels gives {} labels for {} results files", labels.len(), results.len());
-            }
-            let rows = results
-                .iter()
-                .enumerate()
-                .map(|(k, p)| SuccessRow::of_results(p, labels.get(k).map(String::as_str)))
-                .collect::<Result<Vec<_>>>()?;
+            let rows = labelled(&results, &labels, "results files", SuccessRow::of_results)?;
             let figure = success_figure(&rows, &title)?;
             figure.save(&out)?;
             println!("{} runs, {}x{} px; wrote {}", rows.len(), figure.width, figure.height, out.display());
         }
         PlotCommand::Finetune { runs, labels, title, out } => {
-            if !labels.is_empty() && labels.len() != runs.len() {
-                bail!("--labels gives {} labels for {} folders", labels.len(), runs.len());
-            }
-            let series = runs
-                .iter()
-                .enumerate()
-                .map(|(k, d)| SuccessSeries::of_finetune(d, labels.get(k).map(String::as_str)))
-                .collect::<Result<Vec<_>>>()?;
+            let series = labelled(&runs, &labels, "folders", SuccessSeries::of_finetune)?;
             let figure = success_curves(&series, 0.0, "online env steps", &title)?;
             figure.save(&out)?;
             println!("{} runs, {}x{} px; wrote {}", series.len(), figure.width, figure.height, out.display());
         }
     }
     Ok(())
+}
+
+/// Reads each of `paths` with its `--labels` entry (none: the reader's default label); a
+/// label count other than the paths' is an error naming both.
+fn labelled<T>(
+    paths: &[PathBuf],
+    labels: &[String],
+    what: &str,
+    read: impl Fn(&std::path::Path, Option<&str>) -> Result<T>,
+) -> Result<Vec<T>> {
+    if !labels.is_empty() && labels.len() != paths.len() {
+        bail!("--labels gives {} labels for {} {what}", labels.len(), paths.len());
+    }
+    paths.iter().enumerate().map(|(k, p)| read(p, labels.get(k).map(String::as_str))).collect()
 }
