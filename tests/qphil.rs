@@ -321,6 +321,11 @@ fn train_refuses_bad_settings() {
     let (ok, _, err) =
         qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--config", s(&cfg)]);
     assert!(!ok && err.contains("stepz"), "{err}");
+    // A reach the agent cannot act with is refused before any training, not at evaluation.
+    std::fs::write(&cfg, "[agent]\napproach_step = -1.0\n").unwrap();
+    let (ok, _, err) =
+        qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--config", s(&cfg)]);
+    assert!(!ok && err.contains("approach_step") && !err.contains("nope.npz"), "{err}");
     let (ok, _, err) =
         qphil(&["train", "qphil", "--dataset", "nope.npz", "--out", s(&dir.join("o")), "--stage", "plannr"]);
     assert!(!ok && err.contains("plannr"), "{err}");

@@ -79,6 +79,19 @@ pub struct AgentConfig {
     pub approach_step: f64,
 }
 
+impl AgentConfig {
+    /// Refuses settings the agent cannot act with: a reach that is negative or not finite.
+    pub fn check(&self) -> Result<(), String> {
+        let m = self.approach_step;
+        if !(m.is_finite() && m >= 0.0) {
+            return Err(format!(
+                "the goal policy's reach (approach_step) is {m}: expected 0 (off) or a positive number of metres"
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// A trained QPHIL agent.
 pub struct Agent {
     pub landmarks: Landmarks,

@@ -287,6 +287,7 @@ impl QphilConfig {
         c.landmark_policy.check().map_err(|e| format!("config: landmark_policy: {e}"))?;
         c.goal_policy.iql.check().map_err(|e| format!("config: goal_policy.iql: {e}"))?;
         c.goal_policy.value_goals().check().map_err(|e| format!("config: goal_policy: {e}"))?;
+        c.agent.check().map_err(|e| format!("config: agent: {e}"))?;
         Ok(c)
     }
     pub fn to_toml(&self) -> String {
@@ -659,12 +660,7 @@ impl Trained {
         if let Some(m) = overrides.approach_step {
             agent.config.approach_step = m;
         }
-        let m = agent.config.approach_step;
-        if !(m.is_finite() && m >= 0.0) {
-            return Err(format!(
-                "the goal policy's reach (approach_step) is {m}: expected 0 (off) or a positive number of metres"
-            ));
-        }
+        agent.config.check()?;
         Ok(Trained { agent: Arc::new(agent), dir: dir.display().to_string() })
     }
 }
