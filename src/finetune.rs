@@ -27,6 +27,11 @@
 //! steps, at the end and on SIGINT/SIGTERM the folder is checkpointed: `replay.npz`, both
 //! policies, then `finetune_state.safetensors` (optimisers, random stream, counters, and
 //! checksums of the files before it), each written through a temporary name.
+//!
+//! The agent acts as its folder's `[agent]` settings say, with the run's overrides
+//! (`--approach-step`, `--replan`, ..., as in `qphil eval`) over them; the fine-tuned folder's
+//! `config.toml` records the settings it acted with, so `qphil eval --checkpoint` on it
+//! evaluates the agent the curve measured.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -37,7 +42,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context, Result};
 use ipc_schemas::{EnvStatus, TaskSpec};
 use learner::agents::qphil::{load_agent, QphilConfig};
-use learner::agents::SlotPolicy;
+use learner::agents::{AgentOverrides, SlotPolicy};
 use learner::finetune::{FinetuneConfig, OnlineQphil, Replay};
 use learner::navigation::{Agent, SlotAgent};
 use learner::run_dir::Metrics;
@@ -63,6 +68,9 @@ pub struct FinetuneRun {
     pub sync: bool,
     pub resume: bool,
     pub show_progress: bool,
+    /// How the agent acts in the rollouts and evaluations, over the folder's `[agent]`
+    /// settings; the fine-tuned folder's `config.toml` records the result.
+    pub overrides: AgentOverrides,
 }
 
 /// One evaluation of the curve.
@@ -302,14 +310,8 @@ fn training_tasks(
 }
 
 /// The files a fine-tuning folder starts with, copied from the offline run.
-const COPIED: &[&str] = &[
-    "agent.json",
-    "config.toml",
-    "tokenizer.safetensors",
-    "tokenizer.settings.json",
-    "planner.safetensors",
-    "planner.settings.json",
-];
+const COPIED: &[&str] =
+    &["agent.json", "tokenizer.safetensors", "tokenizer.settings.json", "planner.safetensors", "planner.settings.json"];
 const STATE: &str = "finetune_state.safetensors";
 const REPLAY: &str = "replay.npz";
 const SETTINGS: &str = "finetune.toml";
@@ -356,7 +358,7 @@ impl Session {
         // The pairs' seed is the one `qphil eval --pairs N --seed S` draws them with.
         let report = Report::new(
             &self.spec,
-            "qphil finetune",
+            &self.base.config.describe(&self.out.display().to_string()),
             &crate::eval::set_name(TaskSet::Random { count: self.eval_tasks.len() }),
             derive_seed(self.seed, EVAL_TASKS),
             run.results,
@@ -462,7 +464,8 @@ enum Msg {
 
 /// Fine-tunes as `run` says; see the module comment.
 pub fn finetune(run: FinetuneRun) -> Result<FinetuneSummary> {
-    let FinetuneRun { checkpoint, offline, out, spec, config, execution, seed, sync, resume, show_progress } = run;
+    let FinetuneRun { checkpoint, offline, out, spec, config, execution, seed, sync, resume, show_progress, overrides } =
+        run;
     let kind = learner::run_dir::kind_of(&checkpoint).map_err(anyhow::Error::msg)?;
     if kind != "qphil" {
         bail!("{} holds a {kind} agent: qphil finetune fine-tunes QPHIL agents only", checkpoint.display());
@@ -482,7 +485,11 @@ pub fn finetune(run: FinetuneRun) -> Result<FinetuneSummary> {
     }
     // The agent (the offline run's, or the fine-tuned policies of the folder being resumed),
     // checked against the env and the dataset before anything is written.
-    let base = Arc::new(load_agent(if resume { &out } else { &checkpoint }).map_err(anyhow::Error::msg)?);
+    let mut base = load_agent(if resume { &out } else { &checkpoint }).map_err(anyhow::Error::msg)?;
+    overrides.apply(&mut base.config).map_err(anyhow::Error::msg)?;
+    let base = Arc::new(base);
+    // The folder's settings as it acts: the offline run's, `[agent]` as overridden.
+    let config_toml = QphilConfig { agent: base.config.clone(), ..qconfig.clone() }.to_toml();
     if base.goal_policy.obs_dim != spec.obs_dim() || base.goal_policy.act_dim != spec.act_dim() {
         bail!(
             "the agent was trained on {}-d states and {}-d actions; {} has {} and {}",
@@ -503,6 +510,7 @@ pub fn finetune(run: FinetuneRun) -> Result<FinetuneSummary> {
                 save(&out, f, &bytes)?;
             }
         }
+        save(&out, "config.toml", config_toml.as_bytes())?;
         if let Ok(bytes) = std::fs::read(checkpoint.join("metrics.csv")) {
             save(&out, OFFLINE_METRICS, &bytes)?;
         }
@@ -515,6 +523,7 @@ pub fn finetune(run: FinetuneRun) -> Result<FinetuneSummary> {
             bail!("--resume: the settings differ from the run's ({}); only online_steps may change", SETTINGS);
         }
         save(&out, SETTINGS, config.to_toml().as_bytes())?;
+        save(&out, "config.toml", config_toml.as_bytes())?;
     }
     let mut replay = Replay::new(spec.obs_dim(), spec.act_dim());
     let mut counters = Counters { next_eval: 0, next_checkpoint: config.checkpoint_every, ..Default::default() };

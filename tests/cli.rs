@@ -460,6 +460,10 @@ fn resume_refuses_episodes_that_are_not_the_runs_tasks() {
         assert!(!ok && err.contains(wanted), "wanted `{wanted}`: {err}");
         assert!(std::fs::read(&results).unwrap() == text, "the refused file changed");
     }
+    // An agent's run-time settings given to the expert are refused, not ignored.
+    let args = ["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--pairs", "20", "--approach-step", "3"];
+    let (ok, _, err) = qphil(&[&args[..], &["--out", dir.join("never.json").to_str().unwrap()]].concat());
+    assert!(!ok && err.contains("the scripted expert has none of them"), "{err}");
 }
 
 /// Every settings file RESULTS.md points to in `benches/` (`qphil-*.toml`, QPHIL's) loads:

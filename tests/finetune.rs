@@ -303,8 +303,37 @@ fn bad_requests_are_refused_before_anything_is_written() {
     let bad = qphil("ftrefuse").args(sync_args(&out, &config, "1000")).arg("--resume").output().unwrap();
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("holds no fine-tuning state"), "{err}");
+    let bad = qphil("ftrefuse").args(sync_args(&out, &config, "1000")).args(["--approach-step=-1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("approach_step) is -1"), "{err}");
+    assert!(!out.exists(), "nothing written");
     let bad_config = settings(&dir, "online_ratio = 2.0\n");
     let bad = qphil("ftrefuse").args(sync_args(&out, &bad_config, "1000")).output().unwrap();
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("online_ratio 2"), "{err}");
+}
+
+#[test]
+fn the_finetuned_folder_acts_as_the_run_did() {
+    let dir = fresh("overrides");
+    let config = settings(&dir, SYNC);
+    let out = dir.join("reach");
+    run_ok(
+        "ftoverrides",
+        &[&sync_args(&out, &config, "3000")[..], &["--approach-step", "3", "--replan", "1"]].concat(),
+    );
+    let saved = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    let agent = learner::agents::qphil::QphilConfig::from_toml(&saved).unwrap().agent;
+    assert_eq!((agent.approach_step, agent.replan), (3.0, learner::navigation::Replan::One), "{saved}");
+    // The run's last evaluation and `qphil eval` of the folder, with no flags, agree.
+    let read = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };
+    let last = read(&out.join("results.json"));
+    let policy = last["policy"].as_str().unwrap().to_string();
+    assert!(policy.contains("replan 1") && policy.contains("goal policy reach 3 m"), "{policy}");
+    let results = dir.join("results.json");
+    let seed = last["seed"].to_string();
+    let eval = ["eval", "--checkpoint", s(&out), "--env", "pointmaze-medium", "--pairs", "200", "--seed", &seed];
+    run_ok("ftoverrides", &[&eval[..], &["--out", s(&results)]].concat());
+    let again = read(&results);
+    assert_eq!((&again["success_rate"], &again["policy"]), (&last["success_rate"], &last["policy"]));
 }

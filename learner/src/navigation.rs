@@ -90,6 +90,21 @@ impl AgentConfig {
         }
         Ok(())
     }
+
+    /// The agent's name in `results.json`: its folder and how it acts.
+    pub fn describe(&self, dir: &str) -> String {
+        format!(
+            "qphil {dir} (replan {}{})",
+            serde_json::to_value(self.replan).unwrap().as_str().unwrap_or("?"),
+            if self.constrain_plans { ", constrained plans" } else { "" }
+        ) + if self.keep_goal_policy { ", goal policy kept" } else { "" }
+            + if self.step_back { ", stepping back" } else { "" }
+            + &if self.approach_step > 0.0 {
+                format!(", goal policy reach {} m", self.approach_step)
+            } else {
+                String::new()
+            }
+    }
 }
 
 /// A trained QPHIL agent.

@@ -11,7 +11,7 @@ use learner::agents::AgentOverrides;
 use qphil::eval::{set_name, EvalRequest, Report};
 use sim_workers::TaskSet;
 
-use super::{env_spec, physics_of, LocalRunArgs, PhysicsArg};
+use super::{env_spec, physics_of, AgentArgs, LocalRunArgs, PhysicsArg};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum PolicyArg {
@@ -35,28 +35,8 @@ pub struct EvalArgs {
     /// A `qphil train qphil` output folder: evaluate that QPHIL agent.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// With --checkpoint: replanning off the plan: off, 1 (greedy) or 10 (shortest of 10
-    /// samples). Default: the folder's config.toml.
-    #[arg(long, requires = "checkpoint")]
-    replan: Option<learner::navigation::Replan>,
-    /// With --checkpoint: plan only along landmark pairs the dataset steps between.
-    #[arg(long, requires = "checkpoint")]
-    constrain_plans: bool,
-    /// With --checkpoint: once inside the goal's landmark, keep the goal policy (true) or
-    /// let the landmark policy take over when the agent drifts out of it (false). Default:
-    /// the folder's config.toml (false unless set).
-    #[arg(long, requires = "checkpoint")]
-    keep_goal_policy: Option<bool>,
-    /// With --checkpoint: back in an earlier landmark of its plan, the agent targets the
-    /// landmark after that one (true) or keeps the one after the furthest it reached
-    /// (false). Default: the folder's config.toml (false unless set).
-    #[arg(long, requires = "checkpoint")]
-    step_back: Option<bool>,
-    /// With --checkpoint: the goal policy's reach in metres; farther from the goal, it aims
-    /// this far along the straight line to it (0: at the goal). Default: the folder's
-    /// config.toml (0 unless set).
-    #[arg(long, requires = "checkpoint")]
-    approach_step: Option<f64>,
+    #[command(flatten)]
+    agent: AgentArgs,
     /// antmaze-MAZE or pointmaze-MAZE.
     #[arg(long)]
     env: String,
@@ -107,11 +87,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let EvalArgs {
         policy,
         checkpoint,
-        replan,
-        constrain_plans,
-        keep_goal_policy,
-        step_back,
-        approach_step,
+        agent,
         env,
         maze_file,
         physics,
@@ -128,6 +104,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
         out,
     } = a;
 
+    let overrides = agent.overrides();
+    if checkpoint.is_none() && overrides != AgentOverrides::default() {
+        bail!("--replan, --constrain-plans, --keep-goal-policy, --step-back and --approach-step set how a --checkpoint agent acts; the scripted expert has none of them");
+    }
     let spec = Arc::new(env_spec(&env, maze_file.as_deref(), physics)?);
     let set = match (pairs, tasks) {
         (Some(n), None) => TaskSet::Random { count: n },
@@ -148,7 +128,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     // SIGINT / SIGTERM stop the run; the episodes finished so far are written.
     runtime::process::install_termination_handler();
-    let overrides = AgentOverrides { replan, constrain_plans, keep_goal_policy, step_back, approach_step };
     if !hosts.is_empty() {
         if !(host_timeout > 0.0 && host_timeout.is_finite()) {
             bail!("--host-timeout must be a positive number of seconds");

@@ -12,7 +12,7 @@ use qphil::eval::Execution;
 use qphil::finetune::{finetune, FinetuneRun};
 use qphil_data::dataset::Dataset;
 
-use super::{default_jobs, env_spec, physics_of, PhysicsArg};
+use super::{default_jobs, env_spec, physics_of, AgentArgs, PhysicsArg};
 
 #[derive(Args)]
 pub struct FinetuneArgs {
@@ -31,6 +31,8 @@ pub struct FinetuneArgs {
     /// Ant physics variant (default d4rl).
     #[arg(long, value_enum)]
     physics: Option<PhysicsArg>,
+    #[command(flatten)]
+    agent: AgentArgs,
     /// Output folder: the fine-tuned agent (a QPHIL run folder), metrics.csv, curve.png,
     /// replay.npz and the training state.
     #[arg(long, required_unless_present = "print_config")]
@@ -127,6 +129,7 @@ pub fn run(a: FinetuneArgs) -> Result<()> {
         sync: a.sync,
         resume: a.resume,
         show_progress: true,
+        overrides: a.agent.overrides(),
     })?;
     let c = &summary.counters;
     let rate = |n: f64, s: f64| if s > 0.0 { n / s } else { 0.0 };

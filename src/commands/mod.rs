@@ -65,6 +65,46 @@ pub fn save_dataset(data: &Dataset, path: &Path) -> Result<usize> {
 }
 
 /// Where episodes run on this machine: the flags `qphil eval` and `qphil host` share.
+/// How a trained QPHIL agent acts, over its folder's `config.toml` (`[agent]`): the run-time
+/// settings `qphil eval --checkpoint` and `qphil finetune` share.
+#[derive(Args)]
+pub struct AgentArgs {
+    /// With --checkpoint: replanning off the plan: off, 1 (greedy) or 10 (shortest of 10
+    /// samples). Default: the folder's config.toml.
+    #[arg(long, requires = "checkpoint")]
+    replan: Option<learner::navigation::Replan>,
+    /// With --checkpoint: plan only along landmark pairs the dataset steps between.
+    #[arg(long, requires = "checkpoint")]
+    constrain_plans: bool,
+    /// With --checkpoint: once inside the goal's landmark, keep the goal policy (true) or
+    /// let the landmark policy take over when the agent drifts out of it (false). Default:
+    /// the folder's config.toml (false unless set).
+    #[arg(long, requires = "checkpoint")]
+    keep_goal_policy: Option<bool>,
+    /// With --checkpoint: back in an earlier landmark of its plan, the agent targets the
+    /// landmark after that one (true) or keeps the one after the furthest it reached
+    /// (false). Default: the folder's config.toml (false unless set).
+    #[arg(long, requires = "checkpoint")]
+    step_back: Option<bool>,
+    /// With --checkpoint: the goal policy's reach in metres; farther from the goal, it aims
+    /// this far along the straight line to it (0: at the goal). Default: the folder's
+    /// config.toml (0 unless set).
+    #[arg(long, requires = "checkpoint")]
+    approach_step: Option<f64>,
+}
+
+impl AgentArgs {
+    pub fn overrides(&self) -> learner::agents::AgentOverrides {
+        learner::agents::AgentOverrides {
+            replan: self.replan,
+            constrain_plans: self.constrain_plans,
+            keep_goal_policy: self.keep_goal_policy,
+            step_back: self.step_back,
+            approach_step: self.approach_step,
+        }
+    }
+}
+
 #[derive(Args)]
 pub struct LocalRunArgs {
     /// Threads of the in-process path (`--workers 0`; default: all cores).

@@ -104,6 +104,26 @@ pub struct AgentOverrides {
     pub approach_step: Option<f64>,
 }
 
+impl AgentOverrides {
+    /// `config` with these settings over it, checked ([`crate::navigation::AgentConfig::check`]).
+    pub fn apply(&self, config: &mut crate::navigation::AgentConfig) -> Result<(), String> {
+        if let Some(r) = self.replan {
+            config.replan = r;
+        }
+        config.constrain_plans |= self.constrain_plans;
+        if let Some(k) = self.keep_goal_policy {
+            config.keep_goal_policy = k;
+        }
+        if let Some(b) = self.step_back {
+            config.step_back = b;
+        }
+        if let Some(m) = self.approach_step {
+            config.approach_step = m;
+        }
+        config.check()
+    }
+}
+
 /// A trained agent at evaluation time.
 pub trait TrainedAgent: Send + Sync {
     fn obs_dim(&self) -> usize;

@@ -647,20 +647,7 @@ impl Trained {
     /// The agent in `dir` ([`load_agent`]), `overrides` applied.
     pub fn load(dir: &Path, overrides: &AgentOverrides) -> Result<Trained, String> {
         let mut agent = load_agent(dir)?;
-        if let Some(r) = overrides.replan {
-            agent.config.replan = r;
-        }
-        agent.config.constrain_plans |= overrides.constrain_plans;
-        if let Some(k) = overrides.keep_goal_policy {
-            agent.config.keep_goal_policy = k;
-        }
-        if let Some(b) = overrides.step_back {
-            agent.config.step_back = b;
-        }
-        if let Some(m) = overrides.approach_step {
-            agent.config.approach_step = m;
-        }
-        agent.config.check()?;
+        overrides.apply(&mut agent.config)?;
         Ok(Trained { agent: Arc::new(agent), dir: dir.display().to_string() })
     }
 }
@@ -673,15 +660,7 @@ impl TrainedAgent for Trained {
         self.agent.goal_policy.act_dim
     }
     fn describe(&self) -> String {
-        let c = &self.agent.config;
-        format!(
-            "qphil {} (replan {}{})",
-            self.dir,
-            serde_json::to_value(c.replan).unwrap().as_str().unwrap_or("?"),
-            if c.constrain_plans { ", constrained plans" } else { "" }
-        ) + if c.keep_goal_policy { ", goal policy kept" } else { "" }
-            + if c.step_back { ", stepping back" } else { "" }
-            + &if c.approach_step > 0.0 { format!(", goal policy reach {} m", c.approach_step) } else { String::new() }
+        self.agent.config.describe(&self.dir)
     }
     fn policy(self: Arc<Self>, slots: usize, seed: u64) -> Box<dyn SlotPolicy> {
         Box::new(SlotAgent::new(self.agent.clone(), slots, seed))
