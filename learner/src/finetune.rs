@@ -35,6 +35,7 @@ use crate::run_dir::Metrics;
 pub struct FinetuneConfig {
     pub online_steps: u64,
     pub online_ratio: f64,
+    pub landmark_online: bool,
     pub mix: String,
     pub updates_per_step: f64,
     pub snapshot_every: u64,
@@ -51,6 +52,7 @@ pub struct FinetuneConfig {
 pub const DOCS: &[(&str, &str)] = &[
     ("online_steps", "env steps to collect online (rounds of whole episodes: the last round may pass it)"),
     ("online_ratio", "share of every batch drawn from the online episodes (RLPD's 0.5); the rest is offline data"),
+    ("landmark_online", "the landmark policy's batches mix in online episodes too (false: offline data only; the goal policy's always do)"),
     (
         "mix",
         "proportional: the online share is the replay's share of all rows, up to online_ratio; fixed: online_ratio from the first episode",
@@ -71,6 +73,7 @@ impl Default for FinetuneConfig {
         FinetuneConfig {
             online_steps: 200_000,
             online_ratio: 0.5,
+            landmark_online: true,
             mix: "proportional".into(),
             updates_per_step: 0.05,
             snapshot_every: 50,
@@ -239,6 +242,8 @@ pub struct OnlineQphil {
     /// The replay's rows when `online` was built.
     online_rows: usize,
     online_ratio: f64,
+    /// The landmark policy's batches draw from the replay too.
+    landmark_online: bool,
     /// The share follows the replay's size (`mix = "proportional"`).
     proportional: bool,
     /// Rows of the offline dataset.
@@ -290,6 +295,7 @@ impl OnlineQphil {
             online: None,
             online_rows: 0,
             online_ratio: finetune.online_ratio,
+            landmark_online: finetune.landmark_online,
             proportional: finetune.mix == "proportional",
             offline_rows: offline.len(),
             value_goals: config.goal_policy.value_goals(),
@@ -334,10 +340,10 @@ impl OnlineQphil {
         let mut metrics = Metrics::new();
         // The landmark policy: one batch for its value and its actor.
         let n = self.landmark_policy.config.batch;
-        let k = self.online_rows_of(n);
+        let k = if self.landmark_online { self.online_rows_of(n) } else { 0 };
         let [b, _, _] = &mut self.batches;
         self.offline.landmark.fill(offline, n - k, &mut self.rng, b);
-        if let Some(on) = &self.online {
+        if let (Some(on), true) = (&self.online, self.landmark_online) {
             on.landmark.fill(&replay.data, k, &mut self.rng, &mut self.scratch[0]);
             b.append(&self.scratch[0]);
         }
@@ -533,6 +539,17 @@ mod tests {
         learner.refresh(&replay, &agent.landmarks);
         let m = learner.update(&data, &replay).unwrap();
         assert_eq!(crate::run_dir::metric(&m, "batch/online_share"), 1.0 / 16.0);
+        // The landmark policy on offline data only: its batch has no replay row, the goal
+        // policy's have their quarter.
+        let ft =
+            FinetuneConfig { online_ratio: 0.25, mix: "fixed".into(), landmark_online: false, ..Default::default() };
+        let mut learner = OnlineQphil::new(&agent, &config, &data, &ft, 0).unwrap();
+        learner.refresh(&replay, &agent.landmarks);
+        learner.update(&data, &replay).unwrap();
+        let online: Vec<usize> =
+            learner.batches.iter().map(|b| b.obs.chunks(2).filter(|o| o[1] == 0.5).count()).collect();
+        assert_eq!(online, [0, 4, 4]);
+        assert_eq!(learner.batches[0].len(), 16);
     }
 
     #[test]
