@@ -21,11 +21,16 @@
 //!   M (with a fixed `round_episodes`) or the path, and a resumed run the bytes of an
 //!   uninterrupted one.
 //!
+//! With `planner_every` set, the learner also retrains the planner when that many more env
+//! steps have been received (`--sync`: before the round's updates), on the offline sequences
+//! mixed with the successful online episodes' landmark sequences, and publishes a snapshot
+//! with it at once.
+//!
 //! Every `eval_every` env steps (at a round's end) the snapshot is evaluated on one fixed set
 //! of random pairs drawn apart from the training tasks; the curve goes to `metrics.csv`
 //! (stage `finetune`, step = online env steps) and `curve.png`. Every `checkpoint_every` env
 //! steps, at the end and on SIGINT/SIGTERM the folder is checkpointed: `replay.npz`, both
-//! policies, then `finetune_state.safetensors` (optimisers, random stream, counters, and
+//! policies and the planner, then `finetune_state.safetensors` (optimisers, random stream, counters, and
 //! checksums of the files before it), each written through a temporary name.
 //!
 //! The agent acts as its folder's `[agent]` settings say, with the run's overrides
@@ -152,6 +157,8 @@ pub struct OnlineEpisode {
     pub obs: Vec<f32>,
     pub actions: Vec<f32>,
     pub steps: u64,
+    /// It ended within the success radius of its goal.
+    pub success: bool,
 }
 
 /// One slot's episode so far.
@@ -245,7 +252,8 @@ impl Controller for OnlineController {
         let goal = [task.goal[0] as f32, task.goal[1] as f32];
         let steps = (actions.len() / self.dims.1) as u64;
         // The receiver outlives every round; a send fails only when it has stopped.
-        let _ = sink.send(Msg::Episode(OnlineEpisode { task_id: task.task_id, goal, obs, actions, steps }));
+        let success = status.success();
+        let _ = sink.send(Msg::Episode(OnlineEpisode { task_id: task.task_id, goal, obs, actions, steps, success }));
     }
 }
 
@@ -318,6 +326,7 @@ const SETTINGS: &str = "finetune.toml";
 const LOG: &str = "finetune_log.json";
 const OFFLINE_METRICS: &str = "offline_metrics.csv";
 const POLICIES: [&str; 2] = ["landmark_policy", "goal_policy"];
+const PLANNER: &str = "planner.safetensors";
 
 /// Where a run ended.
 pub struct FinetuneSummary {
@@ -440,6 +449,10 @@ fn save_checkpoint(out: &Path, learner: &OnlineQphil, replay: &Replay, counters:
         save(out, &format!("{name}.safetensors"), &bytes)?;
         crcs.push(crc32fast::hash(&bytes));
     }
+    // The planner as it plans now (the offline one until a retraining).
+    let bytes = learner.planner.to_bytes();
+    save(out, PLANNER, &bytes)?;
+    crcs.push(crc32fast::hash(&bytes));
     let meta = serde_json::json!({"counters": counters, "checksums": crcs});
     save(out, STATE, &learner.state_bytes(&meta))?;
     save(out, LOG, serde_json::to_string_pretty(&counters.log)?.as_bytes())
@@ -550,11 +563,16 @@ pub fn finetune(run: FinetuneRun) -> Result<FinetuneSummary> {
             let bytes = std::fs::read(out.join(REPLAY)).with_context(|| format!("{}", out.join(REPLAY).display()))?;
             check(REPLAY, &bytes, crcs[0])?;
             let data = Dataset::from_npz_bytes(&bytes, REPLAY).map_err(|e| anyhow!("{e}"))?;
-            replay = Replay::from_dataset(data, &base.landmarks.tokenizer);
+            replay = Replay::from_dataset(data, &base.landmarks.tokenizer)
+                .map_err(|e| anyhow!("{}: {e}", out.join(REPLAY).display()))?;
         }
         for (k, name) in POLICIES.iter().enumerate() {
             let file = format!("{name}.safetensors");
             check(&file, &std::fs::read(out.join(&file))?, crcs[k + 1])?;
+        }
+        // States written before the planner was checkpointed name three files.
+        if let Some(&crc) = crcs.get(3) {
+            check(PLANNER, &std::fs::read(out.join(PLANNER))?, crc)?;
         }
         learner.refresh(&replay, &base.landmarks);
     }
@@ -674,7 +692,7 @@ fn run_sync(
         counters.dropped += (run.results.len() - episodes.len()) as u64;
         for e in &episodes {
             replay
-                .push_episode(&e.obs, &e.actions, e.goal, &s.base.landmarks.tokenizer)
+                .push_episode(&e.obs, &e.actions, e.goal, e.success, &s.base.landmarks.tokenizer)
                 .map_err(|m| anyhow!("task {}: {m}", e.task_id))?;
         }
         counters.env_steps += run.results.iter().map(|r| r.steps as u64).sum::<u64>();
@@ -685,6 +703,7 @@ fn run_sync(
         let owed = counters.update_credit.floor();
         counters.update_credit -= owed;
         let t = Instant::now();
+        learner.retrain_planner_if_due(counters.env_steps, &replay).map_err(anyhow::Error::msg)?;
         for _ in 0..owed as u64 {
             last_metrics = Some(learner.update(offline, &replay).map_err(anyhow::Error::msg)?);
         }
@@ -753,10 +772,16 @@ fn train_online(
         match msg {
             Some(Msg::Episode(e)) => {
                 replay
-                    .push_episode(&e.obs, &e.actions, e.goal, &s.base.landmarks.tokenizer)
+                    .push_episode(&e.obs, &e.actions, e.goal, e.success, &s.base.landmarks.tokenizer)
                     .map_err(|m| anyhow!("task {}: {m}", e.task_id))?;
                 received += e.steps;
                 dirty = true;
+                let t = Instant::now();
+                if learner.retrain_planner_if_due(received, replay).map_err(anyhow::Error::msg)? {
+                    published.set(Arc::new(learner.snapshot(&s.base)));
+                    snapshots += 1;
+                }
+                busy += t.elapsed().as_secs_f64();
             }
             Some(Msg::Checkpoint(counters, reply)) => {
                 let mut c = *counters;

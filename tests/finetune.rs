@@ -5,7 +5,8 @@
 //! worker or the in-process path; success on the 200 evaluation pairs
 //! ends at least at the offline score minus 5 points; the default mode (training thread,
 //! policy snapshots) runs, stops on SIGINT with a checkpoint and resumes; the fine-tuned
-//! folder is a QPHIL run folder `qphil eval` reads.
+//! folder is a QPHIL run folder `qphil eval` reads; a planner retrained online resumes to
+//! the same bytes.
 
 mod common;
 use common::children;
@@ -182,6 +183,32 @@ fn sync_finetuning_keeps_its_score_and_resumes_bit_for_bit() {
     let other = dir.join("other");
     run_ok("ftsync", &[&sync_args(&other, &config, "3000")[..], &["--seed", "1"]].concat());
     assert!(std::fs::read(other.join("replay.npz")).unwrap() != std::fs::read(parts.join("replay.npz")).unwrap());
+}
+
+/// The planner retrained online (`planner_every`): it changes at its schedule, the
+/// folder's `planner.safetensors` is the retrained one, the curve logs its retrainings, and
+/// a run stopped between retrainings resumes to the same bytes.
+#[test]
+fn the_planner_retrains_online_and_resumes_bit_for_bit() {
+    let dir = fresh("planner");
+    // Every round (16 episodes, some thousand steps) passes a multiple of 1,000 env steps:
+    // one retraining per round, those it passed more are not made up.
+    let config = settings(&dir, &format!("{SYNC}planner_every = 1000\nplanner_steps = 20\n"));
+    let whole = dir.join("whole");
+    run_ok("ftplan", &sync_args(&whole, &config, "12000"));
+    let planner = |d: &Path| std::fs::read(d.join("planner.safetensors")).unwrap();
+    assert!(planner(&whole) != planner(&offline().1), "the planner was not retrained");
+    let rows = curve(&whole);
+    let rounds = rows.iter().filter(|r| r.1 == "eval/success").count() - 1;
+    let retrains: Vec<f64> = rows.iter().filter(|r| r.1 == "planner/retrains").map(|r| r.2).collect();
+    assert!(rounds >= 2, "{rows:?}");
+    assert_eq!(retrains, (1..=rounds).map(|k| k as f64).collect::<Vec<_>>());
+    assert!(curve(&whole).iter().any(|r| r.1 == "planner/online_sequences" && r.2 > 0.0));
+    let parts = dir.join("parts");
+    run_ok("ftplan", &sync_args(&parts, &config, "6000"));
+    run_ok("ftplan", &[&sync_args(&parts, &config, "12000")[..], &["--resume"]].concat());
+    same_files(&whole, &parts);
+    assert!(planner(&whole) == planner(&parts), "planner.safetensors differs");
 }
 
 #[test]

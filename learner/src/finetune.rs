@@ -1,15 +1,18 @@
 //! QPHIL's online fine-tuning, the learner's half (`qphil finetune`; the loop through the
-//! runtime is the root package's `finetune.rs`). The tokenizer and the planner stay frozen;
-//! the two low-level policies keep training on mixed batches:
+//! runtime is the root package's `finetune.rs`). The tokenizer stays frozen; the two
+//! low-level policies keep training on mixed batches, and the planner, when `planner_every`
+//! is set, is retrained now and then on the offline sequences mixed with the landmark
+//! sequences of the successful online episodes:
 //!
 //! - [`Replay`]: the online episodes, appended whole (an episode cut short by a worker's
 //!   death is never in it), as a dataset of OGBench's layout plus each row's landmark under
-//!   the frozen tokenizer;
+//!   the frozen tokenizer and each episode's success;
 //! - [`OnlineQphil`]: one update of both policies from batches of which `online_ratio` comes
 //!   from the replay and the rest from the offline dataset, each part drawn by the offline
 //!   training's own samplers (landmark relabelling for the landmark policy, HIQL's hindsight
 //!   goals for the goal policy); [`OnlineQphil::snapshot`] the agent the rollouts act with;
-//!   its training state (optimisers, random stream, counters) as one checkpoint.
+//!   its training state (optimisers, random stream, counters) as one checkpoint;
+//!   [`OnlineQphil::retrain_planner_if_due`] the planner's retraining.
 //!
 //! Whole config at the top ([`FinetuneConfig`], a comment per knob in [`DOCS`]).
 
@@ -20,14 +23,16 @@ use qphil_data::relabel::{GoalBatch, GoalMix, GoalSampler};
 use qphil_data::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::qphil::QphilConfig;
+use crate::agents::qphil::{planner_sequences, QphilConfig};
 use crate::iql::{GoalPolicy, IqlTrainer};
 use crate::landmark_relabel::LandmarkSampler;
 use crate::landmarks::{dataset_tokens, LandmarkGoal, Landmarks};
 use crate::navigation::Agent;
 use crate::nn::checkpoint::{self, Tensor};
+use crate::planner::Planner;
 use crate::quantizer::Tokenizer;
 use crate::run_dir::Metrics;
+use crate::sequences::collapse;
 
 /// Every setting of a fine-tuning run (`--config FILE.toml` over these defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -46,6 +51,10 @@ pub struct FinetuneConfig {
     pub eval_pairs: usize,
     pub checkpoint_every: u64,
     pub lr: f64,
+    pub planner_every: u64,
+    pub planner_steps: usize,
+    pub planner_online_ratio: f64,
+    pub planner_lr: f64,
 }
 
 /// One line per knob, for `--print-config`.
@@ -66,6 +75,10 @@ pub const DOCS: &[(&str, &str)] = &[
     ("eval_pairs", "random pairs of every evaluation: one fixed set, drawn apart from the training tasks"),
     ("checkpoint_every", "online env steps between checkpoints (policies, training state, replay buffer)"),
     ("lr", "Adam's learning rate of both policies (0: the offline run's)"),
+    ("planner_every", "online env steps between retrainings of the planner (0: the planner stays frozen)"),
+    ("planner_steps", "training steps of each retraining (a fresh AdamW, from the planner's current weights)"),
+    ("planner_online_ratio", "share of each planner batch from the successful online episodes' landmark sequences"),
+    ("planner_lr", "AdamW's learning rate of the retrainings (0: the offline run's)"),
 ];
 
 impl Default for FinetuneConfig {
@@ -84,6 +97,10 @@ impl Default for FinetuneConfig {
             eval_pairs: 200,
             checkpoint_every: 100_000,
             lr: 0.0,
+            planner_every: 0,
+            planner_steps: 500,
+            planner_online_ratio: 0.5,
+            planner_lr: 3e-4,
         }
     }
 }
@@ -115,6 +132,15 @@ impl FinetuneConfig {
         if self.mix != "proportional" && self.mix != "fixed" {
             return Err(format!("config: mix `{}`: expected proportional or fixed", self.mix));
         }
+        if !(0.0..=1.0).contains(&self.planner_online_ratio) {
+            return Err(format!("config: planner_online_ratio {} is not in [0, 1]", self.planner_online_ratio));
+        }
+        if !(self.planner_lr.is_finite() && self.planner_lr >= 0.0) {
+            return Err(format!("config: planner_lr {} must be finite and >= 0", self.planner_lr));
+        }
+        if self.planner_every > 0 && self.planner_steps == 0 {
+            return Err("config: planner_steps must be positive when planner_every is set".into());
+        }
         if self.tasks != "random" && self.tasks != "dataset" {
             return Err(format!("config: tasks `{}`: expected random or dataset", self.tasks));
         }
@@ -132,13 +158,19 @@ impl FinetuneConfig {
 }
 
 /// The online episodes: a dataset of OGBench's layout (the last row of each episode
-/// terminal, its action zeros) and each row's landmark under the frozen tokenizer.
+/// terminal, its action zeros), each row's landmark under the frozen tokenizer, and each
+/// episode's success (also in the dataset's metadata, `episode_success`, so that the
+/// `.npz` keeps it).
 #[derive(Clone, Debug)]
 pub struct Replay {
     pub data: Dataset,
     pub tokens: Vec<u32>,
     pub episodes: usize,
+    pub successes: Vec<bool>,
 }
+
+/// The metadata key of the episodes' successes.
+const SUCCESS_KEY: &str = "episode_success";
 
 impl Replay {
     pub fn new(obs_dim: usize, act_dim: usize) -> Replay {
@@ -151,26 +183,35 @@ impl Replay {
             goals: Vec::new(),
             qpos: None,
             qvel: None,
-            metadata: serde_json::json!({"source": "qphil finetune"}),
+            metadata: serde_json::json!({"source": "qphil finetune", SUCCESS_KEY: []}),
         };
-        Replay { data, tokens: Vec::new(), episodes: 0 }
+        Replay { data, tokens: Vec::new(), episodes: 0, successes: Vec::new() }
     }
 
-    /// A replay read back from its `.npz` (written by [`Replay::to_npz_bytes`]).
-    pub fn from_dataset(data: Dataset, tokenizer: &dyn Tokenizer) -> Replay {
+    /// A replay read back from its `.npz` (`data.to_npz_bytes()`); refuses one whose
+    /// metadata lacks a success per episode.
+    pub fn from_dataset(data: Dataset, tokenizer: &dyn Tokenizer) -> Result<Replay, String> {
         let tokens = dataset_tokens(&data, tokenizer);
         let episodes = data.episodes().len();
-        Replay { data, tokens, episodes }
+        let successes: Vec<bool> = serde_json::from_value(data.metadata[SUCCESS_KEY].clone()).map_err(|_| {
+            format!("the replay's metadata has no `{SUCCESS_KEY}` list (written before qphil kept it?)")
+        })?;
+        if successes.len() != episodes {
+            return Err(format!("the replay holds {episodes} episodes but {} successes", successes.len()));
+        }
+        Ok(Replay { data, tokens, episodes, successes })
     }
 
     /// Appends one whole episode: `obs` its T + 1 observations (the last the one after its
-    /// last step), `actions` its T actions, `goal` its task's goal. Refuses rows that are
-    /// not finite and sizes that do not match, leaving the buffer as it was.
+    /// last step), `actions` its T actions, `goal` its task's goal, `success` whether it
+    /// reached it. Refuses rows that are not finite and sizes that do not match, leaving
+    /// the buffer as it was.
     pub fn push_episode(
         &mut self,
         obs: &[f32],
         actions: &[f32],
         goal: [f32; 2],
+        success: bool,
         tokenizer: &dyn Tokenizer,
     ) -> Result<(), String> {
         let (od, ad) = (self.data.obs_dim, self.data.act_dim);
@@ -199,7 +240,24 @@ impl Replay {
         self.tokens.resize(at + rows, 0);
         tokenizer.tokens_of(&xy, &mut self.tokens[at..]);
         self.episodes += 1;
+        self.successes.push(success);
+        if let Some(list) = d.metadata.get_mut(SUCCESS_KEY).and_then(|v| v.as_array_mut()) {
+            list.push(success.into());
+        } else {
+            d.metadata[SUCCESS_KEY] = serde_json::to_value(&self.successes).expect("a list of booleans");
+        }
         Ok(())
+    }
+
+    /// The collapsed landmark sequences of the successful episodes.
+    pub fn successful_sequences(&self) -> Vec<Vec<u32>> {
+        self.data
+            .episodes()
+            .into_iter()
+            .zip(&self.successes)
+            .filter(|(_, s)| **s)
+            .map(|(r, _)| collapse(&self.tokens[r]))
+            .collect()
     }
 
     /// Rows (observations) in the buffer.
@@ -228,11 +286,20 @@ impl Samplers {
     }
 }
 
-/// QPHIL's low-level policies training online: the policies, their optimisers, the offline
-/// samplers and those of the replay as it was at the last [`OnlineQphil::refresh`].
+/// QPHIL training online: the low-level policies, their optimisers, the offline samplers
+/// and those of the replay as it was at the last [`OnlineQphil::refresh`]; the planner and
+/// what its retrainings draw from.
 pub struct OnlineQphil {
     pub landmark_policy: GoalPolicy,
     pub goal_policy: GoalPolicy,
+    /// The planner the snapshots plan with (the offline one while it is not retrained).
+    pub planner: Planner,
+    planner_schedule: PlannerSchedule,
+    /// The offline run's planner sequences (collapsed and stitched); empty while the
+    /// planner is not retrained.
+    offline_sequences: Vec<Vec<u32>>,
+    /// The last retraining's metrics, reported with every update's.
+    planner_metrics: Metrics,
     landmark_trainer: IqlTrainer,
     goal_trainer: IqlTrainer,
     offline: Samplers,
@@ -257,8 +324,26 @@ pub struct OnlineQphil {
     batches: [GoalBatch; 3],
 }
 
+/// When and how the planner is retrained, and how often it has been.
+#[derive(Clone, Debug, PartialEq)]
+struct PlannerSchedule {
+    /// Online env steps between retrainings (0: never).
+    every: u64,
+    steps: usize,
+    online_ratio: f64,
+    lr: f64,
+    /// Retrainings so far.
+    retrains: u64,
+    /// Online env steps at which the next is due.
+    next_due: u64,
+    /// The retrainings' seeds derive from it.
+    seed: u64,
+}
+
 /// The stream the fine-tuning's batches are drawn from.
 const FINETUNE_STREAM: u64 = 0x6669_6e65;
+/// The stream of the planner's retrainings (stitching and batches).
+const PLANNER_STREAM: u64 = 0x706c_616e;
 
 impl OnlineQphil {
     /// The policies of `agent`, trained by the offline run of `config` on `offline`, now
@@ -285,7 +370,26 @@ impl OnlineQphil {
         let samplers = Samplers::new(offline, &tokens, &agent.landmarks, agent.landmark_goal)
             .ok_or("the offline dataset has no step toward a later landmark")?;
         let actor_goal_horizon = config.goal_policy.actor_goal_horizon;
+        let planner_seed = qphil_data::rng::derive_seed(seed, PLANNER_STREAM);
+        let offline_sequences = if finetune.planner_every > 0 {
+            planner_sequences(offline, &tokens, &config.augmentation, planner_seed).0
+        } else {
+            Vec::new()
+        };
+        let planner_schedule = PlannerSchedule {
+            every: finetune.planner_every,
+            steps: finetune.planner_steps,
+            online_ratio: finetune.planner_online_ratio,
+            lr: if finetune.planner_lr > 0.0 { finetune.planner_lr } else { agent.planner.config.lr },
+            retrains: 0,
+            next_due: finetune.planner_every,
+            seed: planner_seed,
+        };
         Ok(OnlineQphil {
+            planner: agent.planner.clone(),
+            planner_schedule,
+            offline_sequences,
+            planner_metrics: Metrics::new(),
             landmark_trainer: landmark_policy.trainer(),
             goal_trainer: goal_policy.trainer(),
             landmark_policy,
@@ -363,6 +467,7 @@ impl OnlineQphil {
         let m = self.goal_policy.update(vb, ab, &mut self.goal_trainer);
         metrics.extend(m.into_iter().map(|(name, v)| (prefixed("goal", name), v)));
         metrics.push(("batch/online_share", k as f64 / n as f64));
+        metrics.extend(self.planner_metrics.iter().cloned());
         self.updates += 1;
         for name in ["landmark/value/loss", "landmark/actor/loss", "goal/value/loss", "goal/actor/loss"] {
             let v = crate::run_dir::metric(&metrics, name);
@@ -373,12 +478,55 @@ impl OnlineQphil {
         Ok(metrics)
     }
 
-    /// The agent the rollouts act with: `base`'s tokenizer, planner and run-time settings
-    /// with the policies as they are now.
+    /// Retrains the planner when `env_steps` online steps reach the next retraining
+    /// (`planner_every`; never when it is 0): `planner_steps` steps with a fresh AdamW from
+    /// its current weights, each example from the replay's successful episodes with
+    /// probability `planner_online_ratio` (while it has one with two landmarks), else from
+    /// the offline sequences. Returns whether it retrained. Metrics (`planner/...`) go with
+    /// every later update's.
+    pub fn retrain_planner_if_due(&mut self, env_steps: u64, replay: &Replay) -> Result<bool, String> {
+        let schedule = &mut self.planner_schedule;
+        if schedule.every == 0 || env_steps < schedule.next_due {
+            return Ok(false);
+        }
+        let online = replay.successful_sequences();
+        self.planner.config.steps = schedule.steps;
+        self.planner.config.lr = schedule.lr;
+        let seed = qphil_data::rng::derive_seed(schedule.seed, schedule.retrains + 1);
+        let (mut loss, mut accuracy) = (f64::NAN, f64::NAN);
+        self.planner.train_mixed(
+            &self.offline_sequences,
+            &online,
+            schedule.online_ratio,
+            seed,
+            schedule.steps,
+            |p| (loss, accuracy) = (p.loss, p.accuracy),
+        )?;
+        if !loss.is_finite() {
+            return Err(format!(
+                "fine-tuning diverged: planner/loss is {loss} at retraining {}",
+                schedule.retrains + 1
+            ));
+        }
+        // Retrainings missed by a long round are not made up: the next is due at the next
+        // multiple of the interval.
+        schedule.retrains += 1;
+        schedule.next_due = (env_steps / schedule.every + 1) * schedule.every;
+        self.planner_metrics = vec![
+            ("planner/loss", loss),
+            ("planner/next_token_accuracy", accuracy),
+            ("planner/online_sequences", online.len() as f64),
+            ("planner/retrains", schedule.retrains as f64),
+        ];
+        Ok(true)
+    }
+
+    /// The agent the rollouts act with: `base`'s tokenizer and run-time settings with the
+    /// planner and the policies as they are now.
     pub fn snapshot(&self, base: &Agent) -> Agent {
         Agent {
             landmarks: base.landmarks.clone(),
-            planner: base.planner.clone(),
+            planner: self.planner.clone(),
             landmark_policy: self.landmark_policy.clone(),
             goal_policy: self.goal_policy.clone(),
             landmark_goal: base.landmark_goal,
@@ -399,6 +547,8 @@ impl OnlineQphil {
             "rng": rng,
             "landmark_policy_steps": landmark_steps,
             "goal_policy_steps": goal_steps,
+            "planner_retrains": self.planner_schedule.retrains,
+            "planner_next_due": self.planner_schedule.next_due,
             "counters": counters,
         });
         checkpoint::to_bytes(&tensors, &meta)
@@ -426,6 +576,9 @@ impl OnlineQphil {
         let state: [u64; 5] = words.try_into().map_err(|_| "fine-tuning state: rng: expected 5 words".to_string())?;
         self.rng = Rng::from_state(state);
         self.updates = meta["updates"].as_u64().ok_or("fine-tuning state: no update count")?;
+        // States written before the planner could be retrained have none.
+        self.planner_schedule.retrains = meta["planner_retrains"].as_u64().unwrap_or(0);
+        self.planner_schedule.next_due = meta["planner_next_due"].as_u64().unwrap_or(self.planner_schedule.every);
         Ok(meta["counters"].clone())
     }
 }
@@ -453,23 +606,29 @@ mod tests {
         let mut r = Replay::new(2, 1);
         let obs: Vec<f32> = (0..6).flat_map(|x| [x as f32, 0.0]).collect();
         let act = vec![1.0; 5];
-        r.push_episode(&obs, &act, [5.0, 0.0], &grid()).unwrap();
-        r.push_episode(&obs[..6], &act[..2], [2.0, 0.0], &grid()).unwrap();
+        r.push_episode(&obs, &act, [5.0, 0.0], true, &grid()).unwrap();
+        r.push_episode(&obs[..6], &act[..2], [2.0, 0.0], false, &grid()).unwrap();
         assert_eq!((r.rows(), r.episodes, r.transitions()), (9, 2, 7));
         assert_eq!(r.data.terminals, vec![0., 0., 0., 0., 0., 1., 0., 0., 1.]);
         assert_eq!(r.data.actions[5], 0.0, "the last row's action is zero");
         assert_eq!(r.tokens, vec![0, 0, 1, 1, 2, 2, 0, 0, 1]);
         assert_eq!(r.data.episodes(), vec![0..6, 6..9]);
         // Bad episodes leave the buffer as it was.
-        assert!(r.push_episode(&obs[..6], &act[..1], [0.0, 0.0], &grid()).is_err());
+        assert!(r.push_episode(&obs[..6], &act[..1], [0.0, 0.0], true, &grid()).is_err());
         let mut nan = obs.clone();
         nan[3] = f32::NAN;
-        assert!(r.push_episode(&nan, &act, [0.0, 0.0], &grid()).is_err());
+        assert!(r.push_episode(&nan, &act, [0.0, 0.0], true, &grid()).is_err());
         assert_eq!(r.rows(), 9);
         // The npz round trip keeps it.
         let back = Dataset::from_npz_bytes(&r.data.to_npz_bytes(), "replay").unwrap();
-        let r2 = Replay::from_dataset(back, &grid());
+        let r2 = Replay::from_dataset(back, &grid()).unwrap();
         assert_eq!((r2.data.clone(), r2.tokens.clone(), r2.episodes), (r.data.clone(), r.tokens.clone(), 2));
+        assert_eq!(r2.successes, [true, false]);
+        assert_eq!(r.successful_sequences(), [vec![0, 1, 2]]);
+        // A replay without its successes is refused.
+        let mut bare = r.data.clone();
+        bare.metadata = serde_json::json!({"source": "qphil finetune"});
+        assert!(Replay::from_dataset(bare, &grid()).unwrap_err().contains("episode_success"));
     }
 
     /// A line world: episodes along x in [0, 5] both ways, a grid of 3 landmarks.
@@ -479,7 +638,7 @@ mod tests {
             let dir = if k % 2 == 0 { 1.0 } else { -1.0 };
             let obs: Vec<f32> =
                 (0..11).flat_map(|i| [if dir > 0.0 { i as f32 * 0.5 } else { 5.0 - i as f32 * 0.5 }, 0.0]).collect();
-            r.push_episode(&obs, &[dir; 10], [0.0, 0.0], &grid()).unwrap();
+            r.push_episode(&obs, &[dir; 10], [0.0, 0.0], true, &grid()).unwrap();
         }
         let data = r.data;
         let tokens = dataset_tokens(&data, &grid());
@@ -520,7 +679,7 @@ mod tests {
         assert_eq!(crate::run_dir::metric(&m, "batch/online_share"), 0.0);
         // Online episodes at y = 0.5 (no offline row has it): a quarter of each batch.
         let obs: Vec<f32> = (0..11).flat_map(|i| [i as f32 * 0.5, 0.5]).collect();
-        replay.push_episode(&obs, &[1.0; 10], [5.0, 0.5], &agent.landmarks.tokenizer).unwrap();
+        replay.push_episode(&obs, &[1.0; 10], [5.0, 0.5], true, &agent.landmarks.tokenizer).unwrap();
         learner.refresh(&replay, &agent.landmarks);
         let m = learner.update(&data, &replay).unwrap();
         assert_eq!(crate::run_dir::metric(&m, "batch/online_share"), 0.25);
@@ -577,14 +736,63 @@ mod tests {
         assert!(b.restore_state(&state[..state.len() / 2]).is_err());
     }
 
+    /// The planner is retrained at its schedule's points only, from the successful online
+    /// episodes (counted in its metrics), deterministically by seed; a failed episode's
+    /// sequence is not drawn.
+    #[test]
+    fn the_planner_retrains_on_schedule_from_successful_episodes() {
+        let (data, agent, config) = line_world();
+        let ft = FinetuneConfig { planner_every: 20, planner_steps: 5, ..Default::default() };
+        let mut learner = OnlineQphil::new(&agent, &config, &data, &ft, 0).unwrap();
+        let mut replay = Replay::new(2, 1);
+        let obs: Vec<f32> = (0..11).flat_map(|i| [i as f32 * 0.5, 0.0]).collect();
+        replay.push_episode(&obs, &[1.0; 10], [5.0, 0.0], true, &agent.landmarks.tokenizer).unwrap();
+        replay.push_episode(&obs, &[1.0; 10], [5.0, 0.0], false, &agent.landmarks.tokenizer).unwrap();
+        let before = learner.planner.to_bytes();
+        assert!(!learner.retrain_planner_if_due(19, &replay).unwrap());
+        assert_eq!(learner.planner.to_bytes(), before);
+        assert!(learner.retrain_planner_if_due(20, &replay).unwrap());
+        assert_ne!(learner.planner.to_bytes(), before);
+        assert_eq!(learner.snapshot(&agent).planner.to_bytes(), learner.planner.to_bytes());
+        let m = learner.update(&data, &replay).unwrap();
+        assert_eq!(crate::run_dir::metric(&m, "planner/online_sequences"), 1.0);
+        assert_eq!(crate::run_dir::metric(&m, "planner/retrains"), 1.0);
+        assert!(crate::run_dir::metric(&m, "planner/loss").is_finite());
+        // The next is due at 40; a round ending at 65 retrains once, the next due at 80.
+        assert!(!learner.retrain_planner_if_due(39, &replay).unwrap());
+        assert!(learner.retrain_planner_if_due(65, &replay).unwrap());
+        assert!(!learner.retrain_planner_if_due(79, &replay).unwrap());
+        // The schedule survives the training state; the same seed retrains to the same bytes.
+        let state = learner.state_bytes(&serde_json::json!({}));
+        let mut again = OnlineQphil::new(&agent, &config, &data, &ft, 0).unwrap();
+        again.retrain_planner_if_due(20, &replay).unwrap();
+        again.retrain_planner_if_due(65, &replay).unwrap();
+        assert_eq!(again.planner.to_bytes(), learner.planner.to_bytes());
+        let mut restored = OnlineQphil::new(&learner.snapshot(&agent), &config, &data, &ft, 0).unwrap();
+        restored.restore_state(&state).unwrap();
+        assert!(!restored.retrain_planner_if_due(79, &replay).unwrap());
+        assert!(restored.retrain_planner_if_due(80, &replay).unwrap());
+        assert!(learner.retrain_planner_if_due(80, &replay).unwrap());
+        assert_eq!(restored.planner.to_bytes(), learner.planner.to_bytes());
+        // planner_every = 0 (the default): never.
+        let mut frozen = OnlineQphil::new(&agent, &config, &data, &FinetuneConfig::default(), 0).unwrap();
+        assert!(!frozen.retrain_planner_if_due(u64::MAX, &replay).unwrap());
+    }
+
     #[test]
     fn settings_read_from_toml_and_refuse_bad_values() {
         let c = FinetuneConfig::from_toml("online_ratio = 0.3\n").unwrap();
         assert_eq!(c.online_ratio, 0.3);
         assert_eq!(FinetuneConfig::from_toml(&c.documented()).unwrap(), c);
-        for bad in
-            ["online_ratio = 1.5\n", "mix = \"half\"\n", "tasks = \"mine\"\n", "eval_every = 0\n", "unknown = 1\n"]
-        {
+        for bad in [
+            "online_ratio = 1.5\n",
+            "mix = \"half\"\n",
+            "tasks = \"mine\"\n",
+            "eval_every = 0\n",
+            "unknown = 1\n",
+            "planner_online_ratio = 2.0\n",
+            "planner_every = 10\nplanner_steps = 0\n",
+        ] {
             assert!(FinetuneConfig::from_toml(bad).is_err(), "{bad}");
         }
     }

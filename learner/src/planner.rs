@@ -121,21 +121,40 @@ impl Planner {
     }
 
     /// Trains on `sequences` (collapsed landmark sequences; those shorter than 2 are
-    /// skipped). Deterministic by `seed`.
+    /// skipped) for `config.steps` steps with a fresh optimiser. Deterministic by `seed`.
     pub fn train(
         &mut self,
         sequences: &[Vec<u32>],
         seed: u64,
         report_every: usize,
+        progress: impl FnMut(&PlannerProgress),
+    ) -> Result<(), String> {
+        self.train_mixed(sequences, &[], 0.0, seed, report_every, progress)
+    }
+
+    /// [`Planner::train`] on two sets of sequences: each example of a batch comes from
+    /// `extra` with probability `extra_share` (when `extra` has a usable sequence), else
+    /// from `sequences`. With no usable `extra` the draws, and so the weights, are those of
+    /// [`Planner::train`] on `sequences` alone. Fine-tuning uses it to mix the agent's
+    /// successful online episodes into the offline sequences.
+    pub fn train_mixed(
+        &mut self,
+        sequences: &[Vec<u32>],
+        extra: &[Vec<u32>],
+        extra_share: f64,
+        seed: u64,
+        report_every: usize,
         mut progress: impl FnMut(&PlannerProgress),
     ) -> Result<(), String> {
         let usable: Vec<&Vec<u32>> = sequences.iter().filter(|s| s.len() >= 2).collect();
+        let extra: Vec<&Vec<u32>> = extra.iter().filter(|s| s.len() >= 2).collect();
         if usable.is_empty() {
             return Err("planner: no landmark sequence has two landmarks".into());
         }
-        if let Some(t) = usable.iter().flat_map(|s| s.iter()).find(|&&t| t as usize >= self.landmarks) {
+        if let Some(t) = usable.iter().chain(&extra).flat_map(|s| s.iter()).find(|&&t| t as usize >= self.landmarks) {
             return Err(format!("planner: token {t} out of range ({} landmarks)", self.landmarks));
         }
+        let mixed = !extra.is_empty() && extra_share > 0.0;
         let (c, b, k) = (self.config.context, self.config.batch, self.landmarks);
         let vocab = 2 * k + 1;
         let mut rng = Rng::new(seed);
@@ -155,7 +174,11 @@ impl Planner {
         let (mut loss_sum, mut acc_sum, mut seen) = (0.0, 0.0, 0usize);
         for step in 0..self.config.steps {
             for row in 0..b {
-                let s = usable[rng.below(usable.len())];
+                let s = if mixed && rng.next_f64() < extra_share {
+                    extra[rng.below(extra.len())]
+                } else {
+                    usable[rng.below(usable.len())]
+                };
                 let i = rng.below(s.len() - 1);
                 let far = (s.len() - 1).min(i + c - 1);
                 let j0 = i + 1 + rng.below(far - i);
@@ -354,5 +377,36 @@ mod tests {
         assert_eq!(q.plan_batch(&starts, &goals, &mut [Rng::new(0), Rng::new(1), Rng::new(2), Rng::new(3)]), plans);
         let bytes = p.to_bytes();
         assert!(Planner::from_bytes(&bytes[..bytes.len() - 10]).is_err(), "a truncated checkpoint is refused");
+    }
+
+    /// Fine-tuning's mixed training: a planner that only saw the chain walked upwards
+    /// learns the downward walk from a second set of sequences, and with no usable second
+    /// set it trains to the same bytes as `train`.
+    #[test]
+    fn mixed_training_learns_the_second_set() {
+        let up: Vec<Vec<u32>> = vec![(0..8).collect()];
+        let down: Vec<Vec<u32>> = vec![(0..8).rev().collect()];
+        let cfg =
+            PlannerConfig { dim: 32, heads: 2, context: 12, steps: 300, batch: 32, lr: 3e-3, ..Default::default() };
+        let mut p = Planner::new(&cfg, 8, 1).unwrap();
+        p.train(&up, 2, 0, |_| {}).unwrap();
+        let plan = |p: &Planner| p.plan_batch(&[7], &[0], &mut [Rng::new(0)]).remove(0);
+        assert_ne!(plan(&p).landmarks, (0..8).rev().collect::<Vec<u32>>(), "up only: no downward plan");
+        // Nothing usable to mix in (or a share of 0): the bytes of `train`.
+        let mut a = p.clone();
+        a.train(&up, 3, 0, |_| {}).unwrap();
+        for (extra, share) in [(vec![vec![4u32]], 0.5), (down.clone(), 0.0)] {
+            let mut b = p.clone();
+            b.train_mixed(&up, &extra, share, 3, 0, |_| {}).unwrap();
+            assert_eq!(a.to_bytes(), b.to_bytes());
+        }
+        // Half of each batch from the downward walk: both ways are planned.
+        let mut m = p.clone();
+        m.train_mixed(&up, &down, 0.5, 3, 0, |_| {}).unwrap();
+        assert_eq!(plan(&m).landmarks, (0..8).rev().collect::<Vec<u32>>());
+        let up_plan = m.plan_batch(&[0], &[7], &mut [Rng::new(0)]).remove(0);
+        assert_eq!(up_plan.landmarks, (0..8).collect::<Vec<u32>>());
+        // Out-of-range tokens in the second set are refused.
+        assert!(m.train_mixed(&up, &[vec![1, 9]], 0.5, 3, 0, |_| {}).is_err());
     }
 }

@@ -41,7 +41,7 @@ use crate::nn::init::Init;
 use crate::planner::{Planner, PlannerConfig};
 use crate::quantizer::{GridTokenizer, VqConfig, VqTokenizer};
 use crate::run_dir::{metric, Metrics, Rows, RunDir, TrainObserver, TrainOptions};
-use crate::sequences::{collapse, stitch, StitchConfig};
+use crate::sequences::{collapse, stitch, StitchConfig, StitchReport};
 
 /// The kind's name, in `qphil train qphil` and in the run folder's `agent.json`.
 pub const KIND_NAME: &str = "qphil";
@@ -476,6 +476,25 @@ fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<(Landmarks, bool), Stri
     Ok((l, false))
 }
 
+/// The planner's training sequences: each episode of `dataset` as its collapsed landmark
+/// sequence (`tokens` per row), plus the stitched ones when `augmentation` is on (drawn with
+/// `seed`; the report says how many were made).
+pub fn planner_sequences(
+    dataset: &Dataset,
+    tokens: &[u32],
+    augmentation: &AugmentConfig,
+    seed: u64,
+) -> (Vec<Vec<u32>>, Option<StitchReport>) {
+    let mut seqs: Vec<Vec<u32>> = dataset.episodes().into_iter().map(|r| collapse(&tokens[r])).collect();
+    if !augmentation.enabled {
+        return (seqs, None);
+    }
+    let count = (augmentation.factor * seqs.len() as f64).round() as usize;
+    let (more, report) = stitch(&seqs, &StitchConfig { count, tries: augmentation.tries, seed });
+    seqs.extend(more);
+    (seqs, Some(report))
+}
+
 fn planner_stage(
     run: &Run,
     tokens: &[u32],
@@ -488,13 +507,8 @@ fn planner_stage(
         return Planner::from_bytes(&bytes).map_err(|e| format!("{}: {e}", stage.file()));
     }
     let config = run.config;
-    let mut seqs: Vec<Vec<u32>> = run.dataset.episodes().into_iter().map(|r| collapse(&tokens[r])).collect();
-    let before = seqs.len();
-    if config.augmentation.enabled {
-        let count = (config.augmentation.factor * before as f64).round() as usize;
-        let (more, report) =
-            stitch(&seqs, &StitchConfig { count, tries: config.augmentation.tries, seed: run.seed(stage) ^ 1 });
-        seqs.extend(more);
+    let (seqs, report) = planner_sequences(run.dataset, tokens, &config.augmentation, run.seed(stage) ^ 1);
+    if let Some(report) = report {
         run.note(
             stage,
             &format!(
@@ -508,7 +522,7 @@ fn planner_stage(
         rows.add(0, "sequences_before", report.before as f64);
         rows.add(0, "sequences_after", seqs.len() as f64);
     } else {
-        run.note(stage, &format!("{before} sequences (no augmentation)"));
+        run.note(stage, &format!("{} sequences (no augmentation)", seqs.len()));
     }
     let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
     let mut p = Planner::new(&config.planner, k, run.seed(stage))?;
