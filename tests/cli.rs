@@ -466,7 +466,8 @@ fn resume_refuses_episodes_that_are_not_the_runs_tasks() {
     assert!(!ok && err.contains("the scripted expert has none of them"), "{err}");
 }
 
-/// Every settings file RESULTS.md points to in `benches/` (`qphil-*.toml`, QPHIL's) loads:
+/// Every settings file RESULTS.md points to in `benches/` (`qphil-*.toml`, QPHIL's, and
+/// `finetune-*.toml`, `qphil finetune`'s) loads:
 /// a misspelt key or a wrong type in a published recipe fails here, not in a user's run.
 #[test]
 fn the_committed_qphil_configs_load() {
@@ -483,6 +484,19 @@ fn the_committed_qphil_configs_load() {
         let (ok, out, err) = qphil(&["train", "qphil", "--config", c.to_str().unwrap(), "--print-config"]);
         assert!(ok, "{}: {err}", c.display());
         assert!(out.contains("[landmark_policy]"), "{}: {out}", c.display());
+    }
+    // The fine-tuning recipes (`finetune-*.toml`) load as `qphil finetune` settings.
+    let finetune: Vec<_> = std::fs::read_dir(&benches)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with("finetune-"))
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    assert!(!finetune.is_empty());
+    for c in &finetune {
+        let (ok, out, err) = qphil(&["finetune", "--config", c.to_str().unwrap(), "--print-config"]);
+        assert!(ok, "{}: {err}", c.display());
+        assert!(out.contains("planner_every"), "{}: {out}", c.display());
     }
     // And a bad one is refused, naming the key.
     let dir = temp_dir("configs");
