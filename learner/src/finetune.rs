@@ -159,14 +159,13 @@ impl FinetuneConfig {
 
 /// The online episodes: a dataset of OGBench's layout (the last row of each episode
 /// terminal, its action zeros), each row's landmark under the frozen tokenizer, and each
-/// episode's success (also in the dataset's metadata, `episode_success`, so that the
-/// `.npz` keeps it).
+/// episode's success, kept in the dataset's metadata (`episode_success`) so that the
+/// `.npz` carries it.
 #[derive(Clone, Debug)]
 pub struct Replay {
     pub data: Dataset,
     pub tokens: Vec<u32>,
     pub episodes: usize,
-    pub successes: Vec<bool>,
 }
 
 /// The metadata key of the episodes' successes.
@@ -185,7 +184,7 @@ impl Replay {
             qvel: None,
             metadata: serde_json::json!({"source": "qphil finetune", SUCCESS_KEY: []}),
         };
-        Replay { data, tokens: Vec::new(), episodes: 0, successes: Vec::new() }
+        Replay { data, tokens: Vec::new(), episodes: 0 }
     }
 
     /// A replay read back from its `.npz` (`data.to_npz_bytes()`); refuses one whose
@@ -193,13 +192,18 @@ impl Replay {
     pub fn from_dataset(data: Dataset, tokenizer: &dyn Tokenizer) -> Result<Replay, String> {
         let tokens = dataset_tokens(&data, tokenizer);
         let episodes = data.episodes().len();
-        let successes: Vec<bool> = serde_json::from_value(data.metadata[SUCCESS_KEY].clone()).map_err(|_| {
-            format!("the replay's metadata has no `{SUCCESS_KEY}` list (written before qphil kept it?)")
-        })?;
+        let replay = Replay { data, tokens, episodes };
+        let successes = replay.successes()?;
         if successes.len() != episodes {
             return Err(format!("the replay holds {episodes} episodes but {} successes", successes.len()));
         }
-        Ok(Replay { data, tokens, episodes, successes })
+        Ok(replay)
+    }
+
+    /// Each episode's success, in order, from the metadata.
+    pub fn successes(&self) -> Result<Vec<bool>, String> {
+        serde_json::from_value(self.data.metadata[SUCCESS_KEY].clone())
+            .map_err(|_| format!("the replay's metadata has no `{SUCCESS_KEY}` list (written before qphil kept it?)"))
     }
 
     /// Appends one whole episode: `obs` its T + 1 observations (the last the one after its
@@ -227,6 +231,10 @@ impl Replay {
             return Err("an online episode with a value that is not finite".into());
         }
         let d = &mut self.data;
+        let Some(list) = d.metadata.get_mut(SUCCESS_KEY).and_then(|v| v.as_array_mut()) else {
+            return Err(format!("the replay's metadata has no `{SUCCESS_KEY}` list"));
+        };
+        list.push(success.into());
         d.observations.extend_from_slice(obs);
         d.actions.extend_from_slice(actions);
         d.actions.extend(std::iter::repeat_n(0.0, ad));
@@ -240,24 +248,20 @@ impl Replay {
         self.tokens.resize(at + rows, 0);
         tokenizer.tokens_of(&xy, &mut self.tokens[at..]);
         self.episodes += 1;
-        self.successes.push(success);
-        if let Some(list) = d.metadata.get_mut(SUCCESS_KEY).and_then(|v| v.as_array_mut()) {
-            list.push(success.into());
-        } else {
-            d.metadata[SUCCESS_KEY] = serde_json::to_value(&self.successes).expect("a list of booleans");
-        }
         Ok(())
     }
 
     /// The collapsed landmark sequences of the successful episodes.
-    pub fn successful_sequences(&self) -> Vec<Vec<u32>> {
-        self.data
+    pub fn successful_sequences(&self) -> Result<Vec<Vec<u32>>, String> {
+        let successes = self.successes()?;
+        Ok(self
+            .data
             .episodes()
             .into_iter()
-            .zip(&self.successes)
-            .filter(|(_, s)| **s)
+            .zip(successes)
+            .filter(|(_, s)| *s)
             .map(|(r, _)| collapse(&self.tokens[r]))
-            .collect()
+            .collect())
     }
 
     /// Rows (observations) in the buffer.
@@ -489,19 +493,23 @@ impl OnlineQphil {
         if schedule.every == 0 || env_steps < schedule.next_due {
             return Ok(false);
         }
-        let online = replay.successful_sequences();
-        self.planner.config.steps = schedule.steps;
-        self.planner.config.lr = schedule.lr;
+        let online = replay.successful_sequences()?;
+        // The retraining's own steps and rate; the planner keeps its offline settings
+        // (what its saved config records).
+        let offline = (self.planner.config.steps, self.planner.config.lr);
+        (self.planner.config.steps, self.planner.config.lr) = (schedule.steps, schedule.lr);
         let seed = qphil_data::rng::derive_seed(schedule.seed, schedule.retrains + 1);
         let (mut loss, mut accuracy) = (f64::NAN, f64::NAN);
-        self.planner.train_mixed(
+        let trained = self.planner.train_mixed(
             &self.offline_sequences,
             &online,
             schedule.online_ratio,
             seed,
             schedule.steps,
             |p| (loss, accuracy) = (p.loss, p.accuracy),
-        )?;
+        );
+        (self.planner.config.steps, self.planner.config.lr) = offline;
+        trained?;
         if !loss.is_finite() {
             return Err(format!(
                 "fine-tuning diverged: planner/loss is {loss} at retraining {}",
@@ -623,8 +631,8 @@ mod tests {
         let back = Dataset::from_npz_bytes(&r.data.to_npz_bytes(), "replay").unwrap();
         let r2 = Replay::from_dataset(back, &grid()).unwrap();
         assert_eq!((r2.data.clone(), r2.tokens.clone(), r2.episodes), (r.data.clone(), r.tokens.clone(), 2));
-        assert_eq!(r2.successes, [true, false]);
-        assert_eq!(r.successful_sequences(), [vec![0, 1, 2]]);
+        assert_eq!(r2.successes().unwrap(), [true, false]);
+        assert_eq!(r.successful_sequences().unwrap(), [vec![0, 1, 2]]);
         // A replay without its successes is refused.
         let mut bare = r.data.clone();
         bare.metadata = serde_json::json!({"source": "qphil finetune"});
@@ -749,10 +757,14 @@ mod tests {
         replay.push_episode(&obs, &[1.0; 10], [5.0, 0.0], true, &agent.landmarks.tokenizer).unwrap();
         replay.push_episode(&obs, &[1.0; 10], [5.0, 0.0], false, &agent.landmarks.tokenizer).unwrap();
         let before = learner.planner.to_bytes();
+        let offline = (learner.planner.config.steps, learner.planner.config.lr);
         assert!(!learner.retrain_planner_if_due(19, &replay).unwrap());
         assert_eq!(learner.planner.to_bytes(), before);
         assert!(learner.retrain_planner_if_due(20, &replay).unwrap());
         assert_ne!(learner.planner.to_bytes(), before);
+        // The saved planner still records its offline training settings.
+        assert_ne!(offline.0, ft.planner_steps);
+        assert_eq!((learner.planner.config.steps, learner.planner.config.lr), offline);
         assert_eq!(learner.snapshot(&agent).planner.to_bytes(), learner.planner.to_bytes());
         let m = learner.update(&data, &replay).unwrap();
         assert_eq!(crate::run_dir::metric(&m, "planner/online_sequences"), 1.0);
