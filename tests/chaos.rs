@@ -6,23 +6,29 @@ mod common;
 use common::children;
 use common::run::*;
 use std::process::Stdio;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Chaos: while an ant evaluation runs through 2 workers with `--worker-timeout 1`, a random
 /// worker gets SIGKILL or SIGSTOP every 0.2-1 s. Every task is recorded exactly once, with
 /// the undisturbed run's result, and nothing is left behind. `QPHIL_CHAOS_FAULTS` sets how
 /// many faults must land (20 by default; the run grows with it).
+///
+/// Only a worker seen alive for 2 s is signalled: the runtime rightly gives up on a worker
+/// that fails 3 times in a row without completing a step, and on a loaded machine a fresh
+/// worker can take over a second to start, so faults aimed at newborn workers would test
+/// the machine's load rather than the recovery.
 #[test]
 fn chaos_random_worker_kills_and_stops_change_no_result() {
     let wanted: usize = std::env::var("QPHIL_CHAOS_FAULTS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
     let d = domain("chaos");
     let dir = temp_dir("chaos");
-    let pairs = (30 * wanted).to_string();
+    let pairs = (40 * wanted).to_string();
     let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", &pairs, "--envs-per-worker", "4"];
     let (out, calm) = (dir.join("chaos.json"), dir.join("calm.json"));
+    let log = dir.join("chaos.stderr");
     let mut child = qphil(&d, &args)
         .args(["--workers", "2", "--worker-timeout", "1", "--out", out.to_str().unwrap()])
-        .stderr(Stdio::null())
+        .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
         .spawn()
         .unwrap();
     wait_for_children(&child, 2);
@@ -34,9 +40,14 @@ fn chaos_random_worker_kills_and_stops_change_no_result() {
         rng
     };
     let (mut faults, mut hit) = (0usize, Vec::new());
+    let mut first_seen = std::collections::HashMap::new();
     while child.try_wait().unwrap().is_none() {
         std::thread::sleep(Duration::from_millis(200 + next() % 800));
-        let workers = children(child.id());
+        let workers: Vec<u32> = children(child.id())
+            .into_iter()
+            .filter(|&w| !hit.contains(&w))
+            .filter(|w| first_seen.entry(*w).or_insert_with(Instant::now).elapsed() >= Duration::from_secs(2))
+            .collect();
         if workers.is_empty() {
             continue;
         }
@@ -45,13 +56,17 @@ fn chaos_random_worker_kills_and_stops_change_no_result() {
         hit.push(w);
         faults += 1;
     }
-    assert!(child.wait().unwrap().success(), "the evaluation failed under faults");
+    if !child.wait().unwrap().success() {
+        let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+        let tail: Vec<&str> = stderr.lines().rev().take(12).collect::<Vec<_>>().into_iter().rev().collect();
+        panic!("the evaluation failed under faults ({faults} landed); its stderr ends:\n{}", tail.join("\n"));
+    }
     eprintln!("chaos: {faults} faults survived over {pairs} ant tasks");
     assert!(faults >= wanted, "only {faults} faults landed before the run ended: give it more tasks");
     let chaotic = report(&out);
     let eps = episodes(&chaotic);
     let ids: std::collections::BTreeSet<u64> = eps.iter().map(|e| e["task_id"].as_u64().unwrap()).collect();
-    assert_eq!((eps.len(), ids.len()), (30 * wanted, 30 * wanted), "every task exactly once");
+    assert_eq!((eps.len(), ids.len()), (40 * wanted, 40 * wanted), "every task exactly once");
     assert!(chaotic["worker_restarts"].as_u64().unwrap() > 0);
     run_ok(&d, &[&args[..], &["--workers", "2", "--out", calm.to_str().unwrap()]].concat());
     assert_eq!(eps, episodes(&report(&calm)), "faults changed a result");
