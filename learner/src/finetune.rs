@@ -29,7 +29,7 @@ use crate::landmark_relabel::LandmarkSampler;
 use crate::landmarks::{dataset_tokens, LandmarkGoal, Landmarks};
 use crate::navigation::Agent;
 use crate::nn::checkpoint::{self, Tensor};
-use crate::planner::Planner;
+use crate::planner::{Planner, PlannerTraining};
 use crate::quantizer::Tokenizer;
 use crate::run_dir::Metrics;
 use crate::sequences::collapse;
@@ -494,22 +494,17 @@ impl OnlineQphil {
             return Ok(false);
         }
         let online = replay.successful_sequences()?;
-        // The retraining's own steps and rate; the planner keeps its offline settings
-        // (what its saved config records).
-        let offline = (self.planner.config.steps, self.planner.config.lr);
-        (self.planner.config.steps, self.planner.config.lr) = (schedule.steps, schedule.lr);
+        let how = PlannerTraining {
+            extra: &online,
+            extra_share: schedule.online_ratio,
+            steps: schedule.steps,
+            lr: schedule.lr,
+        };
         let seed = qphil_data::rng::derive_seed(schedule.seed, schedule.retrains + 1);
         let (mut loss, mut accuracy) = (f64::NAN, f64::NAN);
-        let trained = self.planner.train_mixed(
-            &self.offline_sequences,
-            &online,
-            schedule.online_ratio,
-            seed,
-            schedule.steps,
-            |p| (loss, accuracy) = (p.loss, p.accuracy),
-        );
-        (self.planner.config.steps, self.planner.config.lr) = offline;
-        trained?;
+        self.planner.train_mixed(&self.offline_sequences, &how, seed, schedule.steps, |p| {
+            (loss, accuracy) = (p.loss, p.accuracy)
+        })?;
         if !loss.is_finite() {
             return Err(format!(
                 "fine-tuning diverged: planner/loss is {loss} at retraining {}",

@@ -93,6 +93,17 @@ pub struct Planner {
     pub params: Params<f32>,
 }
 
+/// What one training run of [`Planner::train_mixed`] draws from and for how long.
+#[derive(Clone, Copy, Debug)]
+pub struct PlannerTraining<'a> {
+    /// A second set of sequences, each example drawn from it with probability `extra_share`.
+    pub extra: &'a [Vec<u32>],
+    pub extra_share: f64,
+    /// Training steps and AdamW's learning rate.
+    pub steps: usize,
+    pub lr: f64,
+}
+
 impl Planner {
     pub fn new(config: &PlannerConfig, landmarks: usize, seed: u64) -> Result<Planner, String> {
         if config.context < 3 || config.dim == 0 || config.heads == 0 || !config.dim.is_multiple_of(config.heads) {
@@ -121,7 +132,8 @@ impl Planner {
     }
 
     /// Trains on `sequences` (collapsed landmark sequences; those shorter than 2 are
-    /// skipped) for `config.steps` steps with a fresh optimiser. Deterministic by `seed`.
+    /// skipped) for `config.steps` steps at `config.lr` with a fresh optimiser.
+    /// Deterministic by `seed`.
     pub fn train(
         &mut self,
         sequences: &[Vec<u32>],
@@ -129,23 +141,25 @@ impl Planner {
         report_every: usize,
         progress: impl FnMut(&PlannerProgress),
     ) -> Result<(), String> {
-        self.train_mixed(sequences, &[], 0.0, seed, report_every, progress)
+        let how = PlannerTraining { extra: &[], extra_share: 0.0, steps: self.config.steps, lr: self.config.lr };
+        self.train_mixed(sequences, &how, seed, report_every, progress)
     }
 
-    /// [`Planner::train`] on two sets of sequences: each example of a batch comes from
-    /// `extra` with probability `extra_share` (when `extra` has a usable sequence), else
-    /// from `sequences`. With no usable `extra` the draws, and so the weights, are those of
-    /// [`Planner::train`] on `sequences` alone. Fine-tuning uses it to mix the agent's
-    /// successful online episodes into the offline sequences.
+    /// [`Planner::train`] for `how.steps` steps at `how.lr` (the config, which the saved
+    /// planner records, is left as it is), on two sets of sequences: each example of a
+    /// batch comes from `how.extra` with probability `how.extra_share` (when it has a usable
+    /// sequence), else from `sequences`. With no usable `extra` the draws, and so the
+    /// weights, are those of [`Planner::train`] on `sequences` alone. Fine-tuning uses it to
+    /// mix the agent's successful online episodes into the offline sequences.
     pub fn train_mixed(
         &mut self,
         sequences: &[Vec<u32>],
-        extra: &[Vec<u32>],
-        extra_share: f64,
+        how: &PlannerTraining,
         seed: u64,
         report_every: usize,
         mut progress: impl FnMut(&PlannerProgress),
     ) -> Result<(), String> {
+        let PlannerTraining { extra, extra_share, steps, lr } = *how;
         let usable: Vec<&Vec<u32>> = sequences.iter().filter(|s| s.len() >= 2).collect();
         let extra: Vec<&Vec<u32>> = extra.iter().filter(|s| s.len() >= 2).collect();
         if usable.is_empty() {
@@ -160,7 +174,7 @@ impl Planner {
         let mut rng = Rng::new(seed);
         let mut opt = Adam::new(
             AdamConfig {
-                lr: self.config.lr,
+                lr,
                 weight_decay: self.config.weight_decay,
                 clip_norm: Some(self.config.clip_norm),
                 ..Default::default()
@@ -172,7 +186,7 @@ impl Planner {
         let mut cache = GptCache::default();
         let mut dlogits = vec![0.0f32; vocab * b * c];
         let (mut loss_sum, mut acc_sum, mut seen) = (0.0, 0.0, 0usize);
-        for step in 0..self.config.steps {
+        for step in 0..steps {
             for row in 0..b {
                 let s = if mixed && rng.next_f64() < extra_share {
                     extra[rng.below(extra.len())]
@@ -203,7 +217,7 @@ impl Planner {
             loss_sum += loss;
             acc_sum += acc;
             seen += 1;
-            if report_every > 0 && ((step + 1) % report_every == 0 || step + 1 == self.config.steps) {
+            if report_every > 0 && ((step + 1) % report_every == 0 || step + 1 == steps) {
                 progress(&PlannerProgress {
                     step: step + 1,
                     loss: loss_sum / seen as f64,
@@ -391,22 +405,25 @@ mod tests {
         let mut p = Planner::new(&cfg, 8, 1).unwrap();
         p.train(&up, 2, 0, |_| {}).unwrap();
         let plan = |p: &Planner| p.plan_batch(&[7], &[0], &mut [Rng::new(0)]).remove(0);
+        fn mix(extra: &[Vec<u32>], extra_share: f64) -> PlannerTraining<'_> {
+            PlannerTraining { extra, extra_share, steps: 300, lr: 3e-3 }
+        }
         assert_ne!(plan(&p).landmarks, (0..8).rev().collect::<Vec<u32>>(), "up only: no downward plan");
         // Nothing usable to mix in (or a share of 0): the bytes of `train`.
         let mut a = p.clone();
         a.train(&up, 3, 0, |_| {}).unwrap();
         for (extra, share) in [(vec![vec![4u32]], 0.5), (down.clone(), 0.0)] {
             let mut b = p.clone();
-            b.train_mixed(&up, &extra, share, 3, 0, |_| {}).unwrap();
+            b.train_mixed(&up, &mix(&extra, share), 3, 0, |_| {}).unwrap();
             assert_eq!(a.to_bytes(), b.to_bytes());
         }
         // Half of each batch from the downward walk: both ways are planned.
         let mut m = p.clone();
-        m.train_mixed(&up, &down, 0.5, 3, 0, |_| {}).unwrap();
+        m.train_mixed(&up, &mix(&down, 0.5), 3, 0, |_| {}).unwrap();
         assert_eq!(plan(&m).landmarks, (0..8).rev().collect::<Vec<u32>>());
         let up_plan = m.plan_batch(&[0], &[7], &mut [Rng::new(0)]).remove(0);
         assert_eq!(up_plan.landmarks, (0..8).collect::<Vec<u32>>());
         // Out-of-range tokens in the second set are refused.
-        assert!(m.train_mixed(&up, &[vec![1, 9]], 0.5, 3, 0, |_| {}).is_err());
+        assert!(m.train_mixed(&up, &mix(&[vec![1, 9]], 0.5), 3, 0, |_| {}).is_err());
     }
 }
