@@ -7,7 +7,8 @@
 //! Goals (`goal`): the position (a state's first two entries, the default: OGBench's point
 //! maze observes the position alone) or the whole observation (OGBench's ant goals); an
 //! evaluation goal observation is the dataset's resting pose at the goal position
-//! ([`crate::agents::resting_pose`]).
+//! ([`crate::agents::resting_pose`]). The actor starts as PyTorch's does, or as flax's with
+//! `init = "flax"` (OGBench's start, [`crate::nn::init`]).
 //!
 //!   L = mean_b -log N(a_b; pi(s_b, g_b), actor_std^2)          ([`Gcbc::actor_loss`])
 
@@ -26,6 +27,7 @@ use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
 use crate::nn::checkpoint::{self, CheckpointError};
+use crate::nn::init::{Init, FLAX_ACTOR_OUTPUT_SCALE};
 use crate::nn::loss::weighted_gaussian_nll;
 use crate::nn::mlp::{Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
@@ -69,6 +71,9 @@ pub struct GcbcConfig {
     /// them raw, as OGBench does.
     #[serde(skip_serializing_if = "crate::config::hide_standardize", default = "crate::config::standardize_default")]
     pub standardize: bool,
+    /// How the actor starts: PyTorch's uniform (qphil's default) or flax's (OGBench's).
+    #[serde(skip_serializing_if = "crate::nn::init::hide_init", default)]
+    pub init: Init,
 }
 
 const DOCS: &[(&str, &str)] = &[
@@ -80,6 +85,10 @@ const DOCS: &[(&str, &str)] = &[
     ("batch", "transitions per update"),
     ("steps", "updates"),
     ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw, as OGBench)"),
+    (
+        "init",
+        "how the actor starts: torch (PyTorch's uniform) or flax (OGBench's: fan-average, zero biases, outputs x 0.01)",
+    ),
 ];
 
 impl Default for GcbcConfig {
@@ -95,6 +104,7 @@ impl Default for GcbcConfig {
             batch: 256,
             steps: 16000,
             standardize: true,
+            init: Init::Torch,
         }
     }
 }
@@ -155,7 +165,11 @@ impl Gcbc {
         widths.push(act_dim);
         let mut params = Params::new();
         let net = MlpConfig { widths, activation: config.activation, layer_norm: false };
-        let actor = Mlp::new(&mut params, net, &mut Rng::new(seed));
+        let mut rng = Rng::new(seed);
+        let actor = Mlp::new(&mut params, net, &mut rng);
+        if config.init == Init::Flax {
+            actor.init_flax(&mut params.values, FLAX_ACTOR_OUTPUT_SCALE, &mut rng);
+        }
         let goal_pose = vec![0.0; goal_dim];
         Gcbc { config: config.clone(), obs_dim, goal_dim, act_dim, norm, goal_pose, actor, params }
     }
@@ -391,5 +405,25 @@ mod tests {
         assert_eq!(GcbcConfig::parse(Some(&text)).unwrap().steps, 5);
         assert!(GcbcConfig::parse(Some("stepz = 5\n")).unwrap_err().contains("stepz"));
         assert!(GcbcConfig::parse(Some("actor_std = 0.0\n")).is_err());
+    }
+
+    #[test]
+    fn flax_start_is_opt_in_and_gives_zero_biases_and_a_small_output_layer() {
+        let torch = GcbcConfig::parse(None).unwrap();
+        assert_eq!(torch.init, Init::Torch, "the default stays PyTorch's, what every GCBC row used");
+        assert!(!torch.to_toml().contains("init"), "a saved torch start reads back without the key");
+        let flax = GcbcConfig::parse(Some("init = \"flax\"\n")).unwrap();
+        assert!(flax.to_toml().contains("init = \"flax\""));
+        let g = |c: &GcbcConfig| Gcbc::new(c, 6, 2, Standardizer::identity(6), 1);
+        let (f, t) = (g(&flax), g(&torch));
+        let last = f.actor.linears().last().unwrap();
+        let weights = last.offset..last.offset + last.inputs * last.outputs;
+        let biases = weights.end..weights.end + last.outputs;
+        let max = |a: &Gcbc| a.params.values[weights.clone()].iter().fold(0f32, |m, v| m.max(v.abs()));
+        let limit = (3.0 * FLAX_ACTOR_OUTPUT_SCALE / ((last.inputs + last.outputs) as f64 / 2.0)).sqrt() as f32;
+        assert!(max(&f) <= limit && max(&f) > 0.8 * limit, "{} against flax's limit {limit}", max(&f));
+        assert!(max(&t) > 2.0 * limit, "PyTorch's start is wider");
+        assert!(f.params.values[biases.clone()].iter().all(|&v| v == 0.0));
+        assert!(t.params.values[biases].iter().any(|&v| v != 0.0));
     }
 }

@@ -13,7 +13,9 @@
 //! Goals (`goal`) are positions (a state's first two entries, the default: OGBench's point
 //! maze observes the position alone) or whole observations (OGBench's ant goals; at
 //! evaluation the dataset's resting pose at the goal position). States
-//! and goals are standardised as in `iql.rs`; actions enter the critic as they are.
+//! and goals are standardised as in `iql.rs` (raw with `standardize = false`); actions enter
+//! the critic as they are. The networks start as PyTorch's do, or as flax's with
+//! `init = "flax"` (OGBench's start, [`crate::nn::init`]).
 
 use std::sync::Arc;
 
@@ -29,6 +31,7 @@ use crate::iql::Standardizer;
 use crate::nn::activation::Activation;
 use crate::nn::adam::{Adam, AdamConfig};
 use crate::nn::checkpoint::{self, CheckpointError};
+use crate::nn::init::{Init, FLAX_ACTOR_OUTPUT_SCALE};
 use crate::nn::loss::{expectile, weighted_gaussian_nll};
 use crate::nn::mlp::{Ensemble, Mlp, MlpCache, MlpConfig};
 use crate::nn::Params;
@@ -85,6 +88,9 @@ pub struct GciqlConfig {
     /// them raw, as OGBench does.
     #[serde(skip_serializing_if = "crate::config::hide_standardize", default = "crate::config::standardize_default")]
     pub standardize: bool,
+    /// How the networks start: PyTorch's uniform (qphil's default) or flax's (OGBench's).
+    #[serde(skip_serializing_if = "crate::nn::init::hide_init", default)]
+    pub init: Init,
 }
 
 const DOCS: &[(&str, &str)] = &[
@@ -103,6 +109,7 @@ const DOCS: &[(&str, &str)] = &[
     ("value_p_traj", "share of value goals later on the same trajectory (geometric offset, p = 1 - discount)"),
     ("value_p_random", "share of value goals drawn from anywhere in the dataset"),
     ("standardize", "standardise states and goals by the dataset's mean and spread (false: raw, as OGBench)"),
+    ("init", "how the networks start: torch (PyTorch's uniform) or flax (OGBench's: fan-average, zero biases, actor outputs x 0.01)"),
 ];
 
 impl Default for GciqlConfig {
@@ -125,6 +132,7 @@ impl Default for GciqlConfig {
             value_p_traj: 0.5,
             value_p_random: 0.3,
             standardize: true,
+            init: Init::Torch,
         }
     }
 }
@@ -232,6 +240,11 @@ impl Gciql {
         let value = Mlp::new(&mut value_params, net(obs_dim + goal_dim, 1, true), &mut rng);
         let critic = Ensemble::new(&mut critic_params, net(obs_dim + goal_dim + act_dim, 1, true), 2, &mut rng);
         let actor = Mlp::new(&mut actor_params, net(obs_dim + goal_dim, act_dim, false), &mut rng);
+        if config.init == Init::Flax {
+            value.init_flax(&mut value_params.values, 1.0, &mut rng);
+            critic.init_flax(&mut critic_params.values, 1.0, &mut rng);
+            actor.init_flax(&mut actor_params.values, FLAX_ACTOR_OUTPUT_SCALE, &mut rng);
+        }
         let target_params = critic_params.clone();
         Gciql {
             config: config.clone(),
@@ -654,5 +667,26 @@ mod tests {
             .unwrap()
             .documented()
             .contains("# weight of the behaviour-cloning term"));
+    }
+
+    #[test]
+    fn flax_start_zeroes_every_bias_and_the_target_starts_as_the_critic() {
+        assert_eq!(GciqlConfig::parse(None).unwrap().init, Init::Torch, "the default stays PyTorch's");
+        let flax = GciqlConfig::parse(Some("init = \"flax\"\nhidden = [8]\n")).unwrap();
+        let norm = Standardizer { mean: vec![0.0; 2], std: vec![1.0; 2] };
+        let g = Gciql::new(&flax, 2, 2, norm.clone(), 3);
+        let t = Gciql::new(&GciqlConfig { init: Init::Torch, ..flax.clone() }, 2, 2, norm, 3);
+        let biases = |m: &Mlp, p: &[f32]| -> Vec<f32> {
+            m.linears().iter().flat_map(|l| p[l.offset + l.inputs * l.outputs..][..l.outputs].to_vec()).collect()
+        };
+        assert!(biases(&g.actor, &g.actor_params.values).iter().all(|&v| v == 0.0));
+        assert!(biases(&g.value, &g.value_params.values).iter().all(|&v| v == 0.0));
+        assert!(biases(&g.critic.members[1], &g.critic_params.values).iter().all(|&v| v == 0.0));
+        assert!(biases(&t.actor, &t.actor_params.values).iter().any(|&v| v != 0.0));
+        assert_eq!(g.critic_params.values, g.target_params.values, "the target starts as the critic");
+        let out = g.actor.linears().last().unwrap();
+        let limit = (3.0 * FLAX_ACTOR_OUTPUT_SCALE / ((out.inputs + out.outputs) as f64 / 2.0)).sqrt() as f32;
+        let w = &g.actor_params.values[out.offset..out.offset + out.inputs * out.outputs];
+        assert!(w.iter().all(|v| v.abs() <= limit), "the actor's outputs start small");
     }
 }
