@@ -400,13 +400,17 @@ mod tests {
     fn mixed_training_learns_the_second_set() {
         let up: Vec<Vec<u32>> = vec![(0..8).collect()];
         let down: Vec<Vec<u32>> = vec![(0..8).rev().collect()];
+        // One step count and rate for `train` (the config) and `train_mixed` (`mix`), so the
+        // two can give the same bytes.
+        const STEPS: usize = 300;
+        const LR: f64 = 3e-3;
         let cfg =
-            PlannerConfig { dim: 32, heads: 2, context: 12, steps: 300, batch: 32, lr: 3e-3, ..Default::default() };
+            PlannerConfig { dim: 32, heads: 2, context: 12, steps: STEPS, batch: 32, lr: LR, ..Default::default() };
         let mut p = Planner::new(&cfg, 8, 1).unwrap();
         p.train(&up, 2, 0, |_| {}).unwrap();
         let plan = |p: &Planner| p.plan_batch(&[7], &[0], &mut [Rng::new(0)]).remove(0);
         fn mix(extra: &[Vec<u32>], extra_share: f64) -> PlannerTraining<'_> {
-            PlannerTraining { extra, extra_share, steps: 300, lr: 3e-3 }
+            PlannerTraining { extra, extra_share, steps: STEPS, lr: LR }
         }
         assert_ne!(plan(&p).landmarks, (0..8).rev().collect::<Vec<u32>>(), "up only: no downward plan");
         // Nothing usable to mix in (or a share of 0): the bytes of `train`.
