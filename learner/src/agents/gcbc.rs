@@ -313,6 +313,7 @@ impl GoalActor for Gcbc {
 mod tests {
     use super::*;
     use crate::agents::AgentOverrides;
+    use crate::nn::init::flax_limit;
 
     /// One episode on a line, x = 0..=9, always stepping right (+1).
     fn line() -> Dataset {
@@ -420,7 +421,7 @@ mod tests {
         let weights = last.offset..last.offset + last.inputs * last.outputs;
         let biases = weights.end..weights.end + last.outputs;
         let max = |a: &Gcbc| a.params.values[weights.clone()].iter().fold(0f32, |m, v| m.max(v.abs()));
-        let limit = (3.0 * FLAX_ACTOR_OUTPUT_SCALE / ((last.inputs + last.outputs) as f64 / 2.0)).sqrt() as f32;
+        let limit = flax_limit(last.inputs, last.outputs, FLAX_ACTOR_OUTPUT_SCALE) as f32;
         assert!(max(&f) <= limit && max(&f) > 0.8 * limit, "{} against flax's limit {limit}", max(&f));
         assert!(max(&t) > 2.0 * limit, "PyTorch's start is wider");
         assert!(f.params.values[biases.clone()].iter().all(|&v| v == 0.0));

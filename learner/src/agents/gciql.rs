@@ -560,6 +560,7 @@ impl GoalActor for Gciql {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::init::flax_limit;
 
     fn tiny_batch() -> GoalBatch {
         GoalBatch {
@@ -685,7 +686,7 @@ mod tests {
         assert!(biases(&t.actor, &t.actor_params.values).iter().any(|&v| v != 0.0));
         assert_eq!(g.critic_params.values, g.target_params.values, "the target starts as the critic");
         let out = g.actor.linears().last().unwrap();
-        let limit = (3.0 * FLAX_ACTOR_OUTPUT_SCALE / ((out.inputs + out.outputs) as f64 / 2.0)).sqrt() as f32;
+        let limit = flax_limit(out.inputs, out.outputs, FLAX_ACTOR_OUTPUT_SCALE) as f32;
         let w = &g.actor_params.values[out.offset..out.offset + out.inputs * out.outputs];
         assert!(w.iter().all(|v| v.abs() <= limit), "the actor's outputs start small");
     }

@@ -955,6 +955,7 @@ impl GoalActor for Hiql {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::init::flax_limit;
 
     /// A tiny agent: 3-d states and goals, 2-d actions, a 4-d representation.
     fn tiny(use_rep: bool, seed: u64) -> (Hiql, HiqlBatch) {
@@ -1176,8 +1177,7 @@ mod tests {
         let last = |m: &Mlp, p: &[f32]| {
             let l = m.linears().last().unwrap();
             let max = p[l.offset..l.offset + l.inputs * l.outputs].iter().fold(0f32, |a, v| a.max(v.abs()));
-            // flax's limit for the output layer, scale 0.01: sqrt(3 * 0.01 / fan_avg).
-            (max, (3.0 * FLAX_ACTOR_OUTPUT_SCALE / ((l.inputs + l.outputs) as f64 / 2.0)).sqrt() as f32)
+            (max, flax_limit(l.inputs, l.outputs, FLAX_ACTOR_OUTPUT_SCALE) as f32)
         };
         let (flax_max, limit) = last(&h.low, &h.low_params.values);
         assert!(flax_max <= limit && flax_max > 0.8 * limit, "{flax_max} against flax's limit {limit}");

@@ -22,6 +22,12 @@ pub enum Init {
 /// The scale OGBench gives an actor's output layer (`GCActor.final_fc_init_scale`).
 pub const FLAX_ACTOR_OUTPUT_SCALE: f64 = 1e-2;
 
+/// The bound flax's `variance_scaling(scale, "fan_avg", "uniform")` draws a layer's weights
+/// within: sqrt(3 scale / fan_avg), fan_avg = (inputs + outputs) / 2.
+pub fn flax_limit(inputs: usize, outputs: usize, scale: f64) -> f64 {
+    (3.0 * scale / ((inputs + outputs) as f64 / 2.0)).sqrt()
+}
+
 /// For `skip_serializing_if`: PyTorch's scheme, what settings saved before the knob used, is
 /// left out of saved settings (so a missing key reads as torch).
 pub fn hide_init(v: &Init) -> bool {
@@ -36,8 +42,7 @@ impl Mlp {
         let last = self.linears().len() - 1;
         for (k, l) in self.linears().iter().enumerate() {
             let scale = if k == last { output_scale } else { 1.0 };
-            let fan_avg = (l.inputs + l.outputs) as f64 / 2.0;
-            let limit = (3.0 * scale / fan_avg).sqrt();
+            let limit = flax_limit(l.inputs, l.outputs, scale);
             let w = l.inputs * l.outputs;
             for v in &mut params[l.offset..l.offset + w] {
                 *v = T::from_f64(rng.uniform(-limit, limit));
@@ -72,7 +77,7 @@ mod tests {
         mlp.init_flax(&mut p.values, 0.01, &mut rng);
         for (k, l) in mlp.linears().iter().enumerate() {
             let scale = if k == 1 { 0.01 } else { 1.0 };
-            let limit = (3.0 * scale / ((l.inputs + l.outputs) as f64 / 2.0)).sqrt() as f32;
+            let limit = flax_limit(l.inputs, l.outputs, scale) as f32;
             let w = &p.values[l.offset..l.offset + l.inputs * l.outputs];
             let b = &p.values[l.offset + w.len()..l.offset + w.len() + l.outputs];
             assert!(b.iter().all(|&v| v == 0.0), "layer {k}: biases start at zero");
