@@ -10,8 +10,10 @@
 //!   from each stage's `STAGE.metrics.csv` (saved with its checkpoint) whenever a stage is
 //!   saved, and its TensorBoard copy `events.out.tfevents.qphil` (tags `STAGE/METRIC`);
 //! - with `--save-every N`, `steps-N/`, `steps-2N/`, ...: run folders of the checkpoints at
-//!   those steps (a stage saves its own; the stages without one there, such as QPHIL's
-//!   tokenizer and planner, are copied in when training ends), for learning curves.
+//!   those steps, for learning curves. A stage saves its own; `agent.json`, `config.toml` and
+//!   the stages this run has already finished (such as QPHIL's tokenizer and planner) are
+//!   copied in with it, so a one-stage run's folder is evaluable while training goes on (or
+//!   after it was killed); the stages without one there are copied in when training ends.
 //!
 //! Every file is written whole (temporary name, flush, rename). An agent's training code
 //! names its stages in order; `--stage NAME` reruns one (the stages before it must be in the
@@ -87,6 +89,8 @@ pub struct RunDir {
     resume: bool,
     only: Option<usize>,
     save_every: Option<usize>,
+    /// The stages whose checkpoint in the folder is this run's final one (saved or kept).
+    finished: std::sync::Mutex<Vec<bool>>,
     /// Serialises the rebuilds of `metrics.csv` (stages save from their own threads).
     metrics_lock: std::sync::Mutex<()>,
 }
@@ -140,6 +144,7 @@ impl RunDir {
             resume: opts.resume,
             only,
             save_every: opts.save_every.filter(|&n| n > 0),
+            finished: std::sync::Mutex::new(vec![false; stages.len()]),
             metrics_lock: std::sync::Mutex::new(()),
         })
     }
@@ -188,6 +193,7 @@ impl RunDir {
             ));
         }
         if found.is_some() {
+            self.finish(k);
             note("kept from an earlier run");
         }
         Ok(found)
@@ -205,6 +211,10 @@ impl RunDir {
         save_atomically(&self.checkpoint(stage), bytes)
     }
 
+    fn finish(&self, k: usize) {
+        self.finished.lock().unwrap_or_else(|e| e.into_inner())[k] = true;
+    }
+
     fn stage_metrics_file(&self, stage: &str) -> PathBuf {
         self.dir.join(format!("{stage}.metrics.csv"))
     }
@@ -217,6 +227,7 @@ impl RunDir {
         save_atomically(&self.stage_metrics_file(stage), rows.to_csv(stage).as_bytes())?;
         save_atomically(&self.checkpoint(stage), bytes)?;
         save_atomically(&self.stamp_file(stage), self.stamp(settings).to_string().as_bytes())?;
+        self.finish(self.index(stage));
         self.write_metrics()
     }
 
@@ -271,7 +282,8 @@ impl RunDir {
     }
 
     /// Saves `bytes()` as `steps-STEP/STAGE.safetensors` when `step` is a multiple of
-    /// `--save-every` (and not the stage's last step, which is the folder's own checkpoint).
+    /// `--save-every` (and not the stage's last step, which is the folder's own checkpoint),
+    /// with `agent.json`, `config.toml` and the checkpoints of the stages already finished.
     pub fn snapshot(
         &self,
         stage: &str,
@@ -283,6 +295,12 @@ impl RunDir {
             Some(n) if step.is_multiple_of(n) && step < last => {
                 let folder = self.dir.join(format!("steps-{step}"));
                 std::fs::create_dir_all(&folder).map_err(|e| format!("{}: {e}", folder.display()))?;
+                // Copied under the lock: stages side by side (QPHIL's two policies) snapshot
+                // the same folders, and two writers of one file would share its temporary.
+                let finished = self.finished.lock().unwrap_or_else(|e| e.into_inner());
+                let done = self.stages.iter().zip(finished.iter()).filter(|(_, f)| **f).map(|(s, _)| *s);
+                self.copy_missing(&folder, done)?;
+                drop(finished);
                 save_atomically(&folder.join(format!("{stage}.safetensors")), &bytes())
             }
             _ => Ok(()),
@@ -298,17 +316,22 @@ impl RunDir {
         let entries = std::fs::read_dir(&self.dir).map_err(|e| format!("{}: {e}", self.dir.display()))?;
         for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            if !(name.starts_with("steps-") && e.path().is_dir()) {
-                continue;
+            if name.starts_with("steps-") && e.path().is_dir() {
+                self.copy_missing(&e.path(), self.stages.iter().copied())?;
             }
-            let mut files: Vec<String> = vec![KIND_FILE.into(), "config.toml".into()];
-            files.extend(self.stages.iter().map(|s| format!("{s}.safetensors")));
-            for f in files {
-                let (from, to) = (self.dir.join(&f), e.path().join(&f));
-                if !to.exists() && from.exists() {
-                    let bytes = std::fs::read(&from).map_err(|e| format!("{}: {e}", from.display()))?;
-                    save_atomically(&to, &bytes)?;
-                }
+        }
+        Ok(())
+    }
+
+    /// Copies `agent.json`, `config.toml` and the checkpoints of `stages` from the run's
+    /// folder into the snapshot folder `to`, each that `to` lacks.
+    fn copy_missing<'a>(&self, to: &Path, stages: impl Iterator<Item = &'a str>) -> Result<(), String> {
+        let files = [KIND_FILE.to_string(), "config.toml".to_string()].into_iter();
+        for f in files.chain(stages.map(|s| format!("{s}.safetensors"))) {
+            let (from, to) = (self.dir.join(&f), to.join(&f));
+            if !to.exists() && from.exists() {
+                let bytes = std::fs::read(&from).map_err(|e| format!("{}: {e}", from.display()))?;
+                save_atomically(&to, &bytes)?;
             }
         }
         Ok(())
@@ -439,6 +462,36 @@ mod tests {
         std::fs::remove_file(dir.join("first.metrics.csv")).unwrap();
         run.save("second", &s1, b"w", &rows(2.0)).unwrap();
         assert_eq!(metrics(), whole);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_snapshot_folder_holds_the_run_files_and_the_finished_stages_at_once() {
+        let dir = std::env::temp_dir().join(format!("qphil-run-snap-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (d, stages, s1) = (tiny(), ["first", "second", "third"], serde_json::json!({}));
+        let snap = dir.join("steps-2");
+        let has = |f: &str| snap.join(f).exists();
+        // An earlier run left `third`; this run trains it again with other settings.
+        let run = RunDir::open(&opts(&dir, false, None), "qphil", &stages, &d, "x = 1\n").unwrap();
+        run.save("third", &serde_json::json!({"old": 1}), b"stale", &Rows::default()).unwrap();
+        let every = TrainOptions { save_every: Some(2), ..opts(&dir, true, None) };
+        let run = RunDir::open(&every, "qphil", &stages, &d, "x = 1\n").unwrap();
+        assert!(run.reuse("third", &s1, |_| ()).unwrap().is_none());
+        run.save("first", &s1, b"first's", &Rows::default()).unwrap();
+        run.snapshot("second", 1, 4, || panic!("step 1 is no multiple of 2")).unwrap();
+        run.snapshot("second", 2, 4, || b"second at 2".to_vec()).unwrap();
+        // Evaluable now: the run's files and the finished first stage, not the stale third.
+        assert!(has(KIND_FILE) && has("config.toml"));
+        assert_eq!(std::fs::read(snap.join("first.safetensors")).unwrap(), b"first's");
+        assert_eq!(std::fs::read(snap.join("second.safetensors")).unwrap(), b"second at 2");
+        assert!(!has("third.safetensors"), "a stage still training was copied in");
+        run.snapshot("second", 4, 4, || panic!("the last step is the folder's own")).unwrap();
+        run.save("second", &s1, b"second's", &Rows::default()).unwrap();
+        run.save("third", &s1, b"third's", &Rows::default()).unwrap();
+        run.finish_snapshots().unwrap();
+        assert_eq!(std::fs::read(snap.join("second.safetensors")).unwrap(), b"second at 2");
+        assert_eq!(std::fs::read(snap.join("third.safetensors")).unwrap(), b"third's");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
