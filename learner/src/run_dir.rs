@@ -47,6 +47,8 @@ pub struct TrainOptions {
 
 /// What the caller sees of a run: progress per stage and notes (counts, skips).
 pub trait TrainObserver {
+    /// `step` of `total` done; each training stage first reports step 0 as it starts its
+    /// updates, so the time per step is measured from there.
     fn progress(&mut self, stage: &str, step: usize, total: usize, status: &str);
     fn note(&mut self, stage: &str, line: &str);
 }
@@ -269,6 +271,7 @@ impl RunDir {
     ) -> Result<(), String> {
         let mut rows = Rows::default();
         let every = (steps / 50).max(1);
+        observer.progress(stage, 0, steps, "started");
         for step in 1..=steps {
             let metrics = update(agent);
             if step % every == 0 || step == steps {

@@ -366,13 +366,20 @@ mod tests {
         // Trained on the line, it steps right (0.6) from everywhere toward any later goal.
         let dir = std::env::temp_dir().join(format!("qphil-gcbc-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        struct Quiet;
-        impl TrainObserver for Quiet {
-            fn progress(&mut self, _: &str, _: usize, _: usize, _: &str) {}
+        /// The steps reported, in order.
+        struct Steps(Vec<usize>);
+        impl TrainObserver for Steps {
+            fn progress(&mut self, _: &str, step: usize, _: usize, _: &str) {
+                self.0.push(step);
+            }
             fn note(&mut self, _: &str, _: &str) {}
         }
         let opts = TrainOptions { out: dir.clone(), seed: 2, resume: false, only: None, save_every: None };
-        let g = train(&d, &config, &opts, &mut Quiet).unwrap();
+        let mut steps = Steps(Vec::new());
+        let g = train(&d, &config, &opts, &mut steps).unwrap();
+        // Step 0 marks the start of the updates (the clock of the time left), then every
+        // fiftieth of the run.
+        assert_eq!(steps.0, (0..=300).step_by(6).collect::<Vec<_>>());
         let mut a = vec![0.0; 3];
         g.act(
             &[1.0, 0.0, 4.0, 0.0, 7.0, 0.0],

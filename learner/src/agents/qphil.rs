@@ -447,6 +447,7 @@ fn tokenizer_stage(run: &Run, rows: &mut Rows) -> Result<(Landmarks, bool), Stri
     let tokenizer = match tc.kind.as_str() {
         "vq" => {
             let total = tc.vq.steps;
+            run.progress(stage, 0, total, "started");
             let t = VqTokenizer::train(dataset, &tc.vq, run.seed(stage), (total / 50).max(1), |p| {
                 run.progress(stage, p.step, total, &format!("loss {:.4}  codes used {}", p.losses.total, p.codes_used));
                 for (name, v) in [
@@ -527,6 +528,7 @@ fn planner_stage(
     let k = crate::quantizer::Tokenizer::tokens(&landmarks.tokenizer);
     let mut p = Planner::new(&config.planner, k, run.seed(stage))?;
     let total = config.planner.steps;
+    run.progress(stage, 0, total, "started");
     p.train(&seqs, run.seed(stage) ^ 2, (total / 50).max(1), |r| {
         run.progress(stage, r.step, total, &format!("loss {:.3}  next-token accuracy {:.3}", r.loss, r.accuracy));
         rows.add(r.step, "loss", r.loss);
@@ -562,6 +564,7 @@ fn landmark_stage(
     let mut rng = Rng::new(run.seed(stage) ^ 3);
     let mut batch = GoalBatch::default();
     let every = (c.steps / 50).max(1);
+    run.progress(stage, 0, c.steps, "started");
     for step in 0..c.steps {
         sampler.fill(dataset, c.batch, &mut rng, &mut batch);
         let l = p.update(&batch, &batch, &mut trainer);
@@ -592,6 +595,7 @@ fn goal_stage(run: &Run, norm: &Standardizer, rows: &mut Rows) -> Result<GoalPol
     let mut rng = Rng::new(run.seed(stage) ^ 4);
     let (mut vb, mut ab) = (GoalBatch::default(), GoalBatch::default());
     let every = (c.steps / 50).max(1);
+    run.progress(stage, 0, c.steps, "started");
     for step in 0..c.steps {
         sampler.fill(dataset, c.batch, &value_goals, &mut rng, &mut vb);
         sampler.fill(dataset, c.batch, &actor_goals, &mut rng, &mut ab);
