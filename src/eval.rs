@@ -297,6 +297,20 @@ pub fn set_name(set: TaskSet) -> String {
     }
 }
 
+/// Whether `set` extends the task set a `results.json` names `earlier`: random pairs (or
+/// D4RL episodes) with at most as many tasks. Task `k` of those samplers depends on the seed
+/// and `k` alone, so the smaller run's tasks are the first of the larger one's, and
+/// `--resume` with a larger `--pairs` runs only the new ones. OGBench's task ids depend on
+/// the episodes per task, so its sets extend none.
+pub fn extends(set: TaskSet, earlier: &str) -> bool {
+    let (prefix, n) = match set {
+        TaskSet::D4rl { episodes } => ("d4rl x ", episodes),
+        TaskSet::Random { count } => ("random pairs x ", count),
+        TaskSet::Ogbench { .. } => return false,
+    };
+    earlier.strip_prefix(prefix).and_then(|m| m.parse::<usize>().ok()).is_some_and(|m| m <= n)
+}
+
 /// Runs the scripted expert over the request's tasks: the report of
 /// `qphil eval --policy expert` (and of the demo).
 pub fn evaluate_expert(request: EvalRequest) -> anyhow::Result<Report> {
@@ -325,7 +339,8 @@ pub struct RunRecord {
 
 impl RunRecord {
     /// Draws the tasks of `set` with `seed`; with `resume`, keeps the earlier report's
-    /// episodes (refused unless it is of the same env, policy, tasks and seed).
+    /// episodes (refused unless it is of the same env, policy and seed, and of `set`'s tasks
+    /// or of fewer that `set` [`extends`]).
     pub fn start(
         spec: Arc<EnvSpec>,
         set: TaskSet,
@@ -339,7 +354,7 @@ impl RunRecord {
         let total = tasks.len();
         let (mut earlier, mut earlier_wall) = (Vec::new(), 0.0);
         if let Some(prev) = resume {
-            prev.check_same_run(&spec, policy, &tasks_name, seed)?;
+            prev.check_same_run(&spec, policy, set, seed)?;
             (tasks, earlier) = resumed(prev.episodes, &tasks)?;
             earlier_wall = prev.wall_seconds;
         }
@@ -726,10 +741,12 @@ impl Report {
         serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{} is not a qphil results file: {e}", path.display()))
     }
 
-    /// Fails unless this report is of the same env, policy, tasks and seed.
-    pub fn check_same_run(&self, spec: &EnvSpec, policy: &str, tasks: &str, seed: u64) -> anyhow::Result<()> {
+    /// Fails unless this report is of the same env, policy and seed, and of the tasks of
+    /// `set` or of a smaller set of the same kind that `set` extends (see [`extends`]).
+    pub fn check_same_run(&self, spec: &EnvSpec, policy: &str, set: TaskSet, seed: u64) -> anyhow::Result<()> {
+        let tasks = if extends(set, &self.tasks) { self.tasks.clone() } else { set_name(set) };
         let mine = (self.env.as_str(), self.physics.as_str(), self.policy.as_str(), self.tasks.as_str(), self.seed);
-        let theirs = (spec.name.as_str(), spec.physics_name(), policy, tasks, seed);
+        let theirs = (spec.name.as_str(), spec.physics_name(), policy, tasks.as_str(), seed);
         if mine != theirs {
             anyhow::bail!("cannot resume: the results file is of {mine:?} (env, physics, policy, tasks, seed), this run is {theirs:?}");
         }
@@ -751,6 +768,18 @@ impl Report {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn random_pairs_and_d4rl_episodes_extend_smaller_sets_of_their_kind() {
+        assert!(extends(TaskSet::Random { count: 1000 }, "random pairs x 500"));
+        assert!(extends(TaskSet::Random { count: 500 }, "random pairs x 500"));
+        assert!(!extends(TaskSet::Random { count: 499 }, "random pairs x 500"));
+        assert!(extends(TaskSet::D4rl { episodes: 50 }, "d4rl x 10"));
+        assert!(!extends(TaskSet::D4rl { episodes: 50 }, "random pairs x 10"));
+        assert!(!extends(TaskSet::Random { count: 50 }, "d4rl x 10"));
+        assert!(!extends(TaskSet::Ogbench { episodes: 50 }, "ogbench 5 x 10"));
+        assert!(!extends(TaskSet::Random { count: 50 }, "random pairs x ten"));
+    }
 
     fn episode(
         success: bool,

@@ -466,6 +466,46 @@ fn resume_refuses_episodes_that_are_not_the_runs_tasks() {
     assert!(!ok && err.contains("the scripted expert has none of them"), "{err}");
 }
 
+/// `--resume` with more `--pairs` than a finished file's extends it: the file's episodes are
+/// kept, only the new pairs run, and the result is the larger run's, episode for episode.
+/// Fewer pairs than the file's, or OGBench's tasks, are refused and leave the file as it was.
+#[test]
+fn resume_with_more_pairs_extends_a_finished_run() {
+    let dir = temp_dir("resume-extend");
+    let run = |pairs: &str, out: &std::path::Path, resume: bool| {
+        let args = ["eval", "--policy", "expert", "--env", "pointmaze-umaze", "--jobs", "1", "--pairs", pairs];
+        let tail = [&["--out", out.to_str().unwrap()][..], if resume { &["--resume"] } else { &[] }].concat();
+        qphil(&[&args[..], &tail[..]].concat())
+    };
+    let episodes = |p: &std::path::Path| {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+        (v["tasks"].clone(), v["episodes"].as_array().unwrap().clone())
+    };
+    let (small, extended, full) = (dir.join("small.json"), dir.join("extended.json"), dir.join("full.json"));
+    assert!(run("8", &small, false).0);
+    std::fs::copy(&small, &extended).unwrap();
+    let (ok, _, err) = run("20", &extended, true);
+    assert!(ok, "{err}");
+    assert!(err.contains("tasks 12/12"), "only the 12 new pairs run: {err}");
+    assert!(run("20", &full, false).0);
+    let (tasks, got) = episodes(&extended);
+    assert_eq!(tasks, "random pairs x 20");
+    assert_eq!(got, episodes(&full).1, "the extended run differs from a 20-pair one");
+    assert_eq!(got[..8], episodes(&small).1[..], "the file's 8 episodes were not kept");
+    let before = std::fs::read(&extended).unwrap();
+    let (ok, _, err) = run("5", &extended, true);
+    assert!(!ok && err.contains("cannot resume") && err.contains("random pairs x 20"), "{err}");
+    let args = ["eval", "--policy", "expert", "--env", "pointmaze-medium", "--tasks", "ogbench", "--episodes"];
+    let ogbench = |n: &str, resume: bool| {
+        let tail = [&["--out", full.to_str().unwrap()][..], if resume { &["--resume"] } else { &[] }].concat();
+        qphil(&[&args[..], &[n], &tail[..]].concat())
+    };
+    assert!(ogbench("1", false).0);
+    let (ok, _, err) = ogbench("2", true);
+    assert!(!ok && err.contains("cannot resume"), "{err}");
+    assert!(std::fs::read(&extended).unwrap() == before, "the refused file changed");
+}
+
 /// Every settings file RESULTS.md points to in `benches/` (`qphil-*.toml`, QPHIL's, and
 /// `finetune-*.toml`, `qphil finetune`'s) loads:
 /// a misspelt key or a wrong type in a published recipe fails here, not in a user's run.

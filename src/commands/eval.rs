@@ -59,7 +59,8 @@ pub struct EvalArgs {
     seed: u64,
     #[command(flatten)]
     local: LocalRunArgs,
-    /// Finish an interrupted run: keep the episodes already in --out, run the others.
+    /// Finish an interrupted run: keep the episodes already in --out, run the others. With
+    /// more --pairs than the file's (the same seed), extend it: its pairs are the run's first.
     #[arg(long)]
     resume: bool,
     /// Run the episodes on these hosts instead: their zenoh endpoints (`tcp/IP:PORT`,

@@ -171,7 +171,7 @@ pub fn results(data: &[u8]) -> bool {
     let spec = EnvSpec::parse("pointmaze-umaze", None, None).expect("a built-in env");
     let set = TaskSet::Random { count: 8 };
     let tasks = sample_tasks(&spec.maze, set, 0).expect("tasks");
-    if let Err(e) = report.check_same_run(&spec, "expert", &crate::eval::set_name(set), 0) {
+    if let Err(e) = report.check_same_run(&spec, "expert", set, 0) {
         return rejected(format!("{e:#}"));
     }
     match crate::eval::resumed(report.episodes, &tasks) {
