@@ -500,10 +500,12 @@ fn resume_with_more_pairs_extends_a_finished_run() {
         let tail = [&["--out", full.to_str().unwrap()][..], if resume { &["--resume"] } else { &[] }].concat();
         qphil(&[&args[..], &[n], &tail[..]].concat())
     };
+    assert!(std::fs::read(&extended).unwrap() == before, "the refused file changed");
     assert!(ogbench("1", false).0);
+    let before = std::fs::read(&full).unwrap();
     let (ok, _, err) = ogbench("2", true);
     assert!(!ok && err.contains("cannot resume"), "{err}");
-    assert!(std::fs::read(&extended).unwrap() == before, "the refused file changed");
+    assert!(std::fs::read(&full).unwrap() == before, "the refused OGBench file changed");
 }
 
 /// Every settings file RESULTS.md points to in `benches/` (`qphil-*.toml`, QPHIL's, and
