@@ -303,12 +303,13 @@ pub fn set_name(set: TaskSet) -> String {
 /// `--resume` with a larger `--pairs` runs only the new ones. OGBench's task ids depend on
 /// the episodes per task, so its sets extend none.
 pub fn extends(set: TaskSet, earlier: &str) -> bool {
-    let (prefix, n) = match set {
-        TaskSet::D4rl { episodes } => ("d4rl x ", episodes),
-        TaskSet::Random { count } => ("random pairs x ", count),
+    let Some(m) = earlier.rsplit(' ').next().and_then(|m| m.parse::<usize>().ok()) else { return false };
+    let (smaller, n) = match set {
+        TaskSet::D4rl { episodes } => (TaskSet::D4rl { episodes: m }, episodes),
+        TaskSet::Random { count } => (TaskSet::Random { count: m }, count),
         TaskSet::Ogbench { .. } => return false,
     };
-    earlier.strip_prefix(prefix).and_then(|m| m.parse::<usize>().ok()).is_some_and(|m| m <= n)
+    m <= n && set_name(smaller) == earlier
 }
 
 /// Runs the scripted expert over the request's tasks: the report of
