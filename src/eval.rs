@@ -328,9 +328,12 @@ pub struct RunRecord {
     seed: u64,
     /// Where the episodes ran, as the report says.
     pub execution: String,
-    /// The earlier report's episodes and wall time (`--resume`).
+    /// The earlier report's episodes, wall time, worker restarts and lost hosts
+    /// (`--resume`): a resumed report counts the whole run's.
     earlier: Vec<EpisodeResult>,
     earlier_wall: f64,
+    earlier_restarts: usize,
+    earlier_hosts_lost: usize,
     started: std::time::Instant,
     /// The tasks still to run, in task order.
     pub tasks: Vec<TaskSpec>,
@@ -353,11 +356,12 @@ impl RunRecord {
         let tasks_name = set_name(set);
         let mut tasks = sample_tasks(&spec.maze, set, seed).map_err(anyhow::Error::msg)?;
         let total = tasks.len();
-        let (mut earlier, mut earlier_wall) = (Vec::new(), 0.0);
+        let (mut earlier, mut earlier_wall, mut earlier_restarts, mut earlier_hosts_lost) = (Vec::new(), 0.0, 0, 0);
         if let Some(prev) = resume {
             prev.check_same_run(&spec, policy, set, seed)?;
+            (earlier_wall, earlier_restarts, earlier_hosts_lost) =
+                (prev.wall_seconds, prev.worker_restarts, prev.hosts_lost);
             (tasks, earlier) = resumed(prev.episodes, &tasks)?;
-            earlier_wall = prev.wall_seconds;
         }
         Ok(RunRecord {
             spec,
@@ -367,13 +371,16 @@ impl RunRecord {
             execution,
             earlier,
             earlier_wall,
+            earlier_restarts,
+            earlier_hosts_lost,
             started: std::time::Instant::now(),
             tasks,
             total,
         })
     }
 
-    /// The report of the earlier episodes and `new` ones.
+    /// The report of the earlier episodes and `new` ones, with the earlier report's worker
+    /// restarts and lost hosts (the caller adds this run's).
     pub fn report(&self, new: Vec<EpisodeResult>, complete: bool) -> Report {
         let mut episodes = self.earlier.clone();
         episodes.extend(new);
@@ -382,6 +389,8 @@ impl RunRecord {
         let mut report = Report::new(&self.spec, &self.policy, &self.tasks_name, self.seed, episodes, wall);
         report.complete = complete;
         report.execution = self.execution.clone();
+        report.worker_restarts = self.earlier_restarts;
+        report.hosts_lost = self.earlier_hosts_lost;
         report
     }
 }
@@ -482,7 +491,7 @@ pub fn evaluate_tasks<P: Controller>(
     let mut results = run.results;
     finish(&mut results);
     let mut report = record.report(results, run.complete);
-    report.worker_restarts = run.worker_restarts;
+    report.worker_restarts += run.worker_restarts;
     Ok(report)
 }
 
@@ -549,10 +558,11 @@ pub struct Report {
     pub env_steps: u64,
     /// Where the episodes ran (in process, or worker processes).
     pub execution: String,
-    /// Worker processes that died or stopped answering and were replaced.
+    /// Worker processes that died or stopped answering and were replaced, over every run
+    /// of a report finished or extended with `--resume`.
     pub worker_restarts: usize,
     /// Hosts of `qphil eval --hosts` that were lost during the run (their unfinished
-    /// chunks ran on the others).
+    /// chunks ran on the others), over every run as `worker_restarts`.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub hosts_lost: usize,
     /// Where a planning agent's episodes succeed and fail (absent for the expert).
@@ -780,6 +790,18 @@ mod tests {
         assert!(!extends(TaskSet::Random { count: 50 }, "d4rl x 10"));
         assert!(!extends(TaskSet::Ogbench { episodes: 50 }, "ogbench 5 x 10"));
         assert!(!extends(TaskSet::Random { count: 50 }, "random pairs x ten"));
+    }
+
+    #[test]
+    fn a_resumed_report_counts_the_earlier_runs_restarts_and_lost_hosts() {
+        let spec = Arc::new(EnvSpec::parse("pointmaze-umaze", None, None).unwrap());
+        let first = RunRecord::start(spec.clone(), TaskSet::Random { count: 2 }, 7, "expert", String::new(), None);
+        let mut earlier = first.unwrap().report(Vec::new(), true);
+        (earlier.worker_restarts, earlier.hosts_lost) = (3, 1);
+        let set = TaskSet::Random { count: 4 };
+        let again = RunRecord::start(spec, set, 7, "expert", String::new(), Some(earlier)).unwrap();
+        let r = again.report(Vec::new(), false);
+        assert_eq!((r.worker_restarts, r.hosts_lost, again.tasks.len()), (3, 1, 4));
     }
 
     fn episode(

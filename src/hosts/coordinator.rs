@@ -369,8 +369,8 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
         );
     }
     let mut report = record.report(results, complete);
-    report.worker_restarts = worker_restarts;
-    report.hosts_lost = lost;
+    report.worker_restarts += worker_restarts;
+    report.hosts_lost += lost;
     Ok(report)
 }
 
