@@ -11,7 +11,9 @@ use std::time::{Duration, Instant};
 /// Chaos: while an ant evaluation runs through 2 workers with `--worker-timeout 1`, a random
 /// worker gets SIGKILL or SIGSTOP every 0.2-1 s. Every task is recorded exactly once, with
 /// the undisturbed run's result, and nothing is left behind. `QPHIL_CHAOS_FAULTS` sets how
-/// many faults must land (20 by default; the run grows with it).
+/// many faults must land (20 by default). The run starts with 40 pairs per fault wanted;
+/// while fewer faults have landed when it ends (a fast machine finishes sooner), it is
+/// extended by `--resume` with as many pairs again, under faults too, at most 5 times.
 ///
 /// Only a worker seen alive for 2 s is signalled: the runtime rightly gives up on a worker
 /// that fails 3 times in a row without completing a step, and on a loaded machine a fresh
@@ -22,16 +24,9 @@ fn chaos_random_worker_kills_and_stops_change_no_result() {
     let wanted: usize = std::env::var("QPHIL_CHAOS_FAULTS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
     let d = domain("chaos");
     let dir = temp_dir("chaos");
-    let pairs = (40 * wanted).to_string();
-    let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--pairs", &pairs, "--envs-per-worker", "4"];
     let (out, calm) = (dir.join("chaos.json"), dir.join("calm.json"));
     let log = dir.join("chaos.stderr");
-    let mut child = qphil(&d, &args)
-        .args(["--workers", "2", "--worker-timeout", "1", "--out", out.to_str().unwrap()])
-        .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
-        .spawn()
-        .unwrap();
-    wait_for_children(&child, 2);
+    let args = ["eval", "--policy", "expert", "--env", "antmaze-umaze", "--envs-per-worker", "4", "--workers", "2"];
     let mut rng = 0x9E37_79B9_7F4A_7C15u64;
     let mut next = move || {
         rng ^= rng << 13;
@@ -41,34 +36,54 @@ fn chaos_random_worker_kills_and_stops_change_no_result() {
     };
     let (mut faults, mut hit) = (0usize, Vec::new());
     let mut first_seen = std::collections::HashMap::new();
-    while child.try_wait().unwrap().is_none() {
-        std::thread::sleep(Duration::from_millis(200 + next() % 800));
-        let workers: Vec<u32> = children(child.id())
-            .into_iter()
-            .filter(|&w| !hit.contains(&w))
-            .filter(|w| first_seen.entry(*w).or_insert_with(Instant::now).elapsed() >= Duration::from_secs(2))
-            .collect();
-        if workers.is_empty() {
-            continue;
+    let (mut pairs, mut restarts, mut rounds) = (40 * wanted, 0u64, 0);
+    loop {
+        let resume: &[&str] = if rounds > 0 { &["--resume"] } else { &[] };
+        let mut child = qphil(&d, &args)
+            .args(["--pairs", &pairs.to_string(), "--worker-timeout", "1", "--out", out.to_str().unwrap()])
+            .args(resume)
+            .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
+            .spawn()
+            .unwrap();
+        wait_for_children(&child, 2);
+        while child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_millis(200 + next() % 800));
+            let workers: Vec<u32> = children(child.id())
+                .into_iter()
+                .filter(|&w| !hit.contains(&w))
+                .filter(|w| first_seen.entry(*w).or_insert_with(Instant::now).elapsed() >= Duration::from_secs(2))
+                .collect();
+            if workers.is_empty() {
+                continue;
+            }
+            let w = workers[(next() % workers.len() as u64) as usize];
+            common::signal(w, if next() % 2 == 0 { 9 } else { 19 });
+            hit.push(w);
+            faults += 1;
         }
-        let w = workers[(next() % workers.len() as u64) as usize];
-        common::signal(w, if next() % 2 == 0 { 9 } else { 19 });
-        hit.push(w);
-        faults += 1;
+        if !child.wait().unwrap().success() {
+            let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+            let tail: Vec<&str> = stderr.lines().rev().take(12).collect::<Vec<_>>().into_iter().rev().collect();
+            panic!("the evaluation failed under faults ({faults} landed); its stderr ends:\n{}", tail.join("\n"));
+        }
+        rounds += 1;
+        // A resumed report counts the restarts of the runs before it too.
+        let now = report(&out)["worker_restarts"].as_u64().unwrap();
+        assert!(now >= restarts, "the resumed report lost the earlier worker restarts ({restarts} -> {now})");
+        restarts = now;
+        if faults >= wanted {
+            break;
+        }
+        assert!(rounds <= 5, "only {faults} faults landed over {rounds} runs of {pairs} tasks in all");
+        pairs += 40 * wanted;
     }
-    if !child.wait().unwrap().success() {
-        let stderr = std::fs::read_to_string(&log).unwrap_or_default();
-        let tail: Vec<&str> = stderr.lines().rev().take(12).collect::<Vec<_>>().into_iter().rev().collect();
-        panic!("the evaluation failed under faults ({faults} landed); its stderr ends:\n{}", tail.join("\n"));
-    }
-    eprintln!("chaos: {faults} faults survived over {pairs} ant tasks");
-    assert!(faults >= wanted, "only {faults} faults landed before the run ended: give it more tasks");
+    eprintln!("chaos: {faults} faults survived over {pairs} ant tasks in {rounds} run(s), {restarts} worker restarts");
     let chaotic = report(&out);
     let eps = episodes(&chaotic);
     let ids: std::collections::BTreeSet<u64> = eps.iter().map(|e| e["task_id"].as_u64().unwrap()).collect();
-    assert_eq!((eps.len(), ids.len()), (40 * wanted, 40 * wanted), "every task exactly once");
-    assert!(chaotic["worker_restarts"].as_u64().unwrap() > 0);
-    run_ok(&d, &[&args[..], &["--workers", "2", "--out", calm.to_str().unwrap()]].concat());
+    assert_eq!((eps.len(), ids.len()), (pairs, pairs), "every task exactly once");
+    assert!(restarts > 0);
+    run_ok(&d, &[&args[..], &["--pairs", &pairs.to_string(), "--out", calm.to_str().unwrap()]].concat());
     assert_eq!(eps, episodes(&report(&calm)), "faults changed a result");
     // No orphan: every process signalled is gone; no shared memory of the run is left.
     let shm = || domain_files(&d).into_iter().filter(|p| p.starts_with("/dev/shm")).collect::<Vec<_>>();
