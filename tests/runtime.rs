@@ -102,7 +102,7 @@ fn a_killed_worker_is_replaced_and_every_task_runs_once() {
 fn a_stuck_worker_is_treated_as_dead() {
     let d = domain("stuck");
     let out = temp_dir("stuck").join("stuck.json");
-    let child = qphil(
+    let mut child = qphil(
         &d,
         &[
             "eval",
@@ -111,7 +111,7 @@ fn a_stuck_worker_is_treated_as_dead() {
             "--env",
             "antmaze-umaze",
             "--pairs",
-            "8",
+            "160",
             "--workers",
             "1",
             "--envs-per-worker",
@@ -127,6 +127,8 @@ fn a_stuck_worker_is_treated_as_dead() {
     .unwrap();
     let workers = wait_for_children(&child, 1);
     std::thread::sleep(Duration::from_millis(300));
+    // The run must still be going (160 ant tasks: seconds on any machine; 8 once ended first).
+    assert!(child.try_wait().unwrap().is_none(), "the run ended before its worker was stopped");
     // SIGSTOP: alive, but silent.
     common::signal(workers[0], 19);
     let output = child.wait_with_output().unwrap();
@@ -135,7 +137,7 @@ fn a_stuck_worker_is_treated_as_dead() {
     assert!(err.contains("did not answer within 0.5s"), "{err}");
     let r = report(&out);
     assert_eq!(r["worker_restarts"], 1);
-    assert_eq!(episodes(&r).len(), 8);
+    assert_eq!(episodes(&r).len(), 160);
     assert!(!alive(workers[0]), "the stuck worker was killed");
     assert!(domain_files(&d).is_empty(), "left behind: {:?}", domain_files(&d));
     forget_domain(&d);
@@ -154,7 +156,7 @@ fn a_killed_learner_takes_its_workers_down_and_leaves_no_files() {
             "--env",
             "antmaze-umaze",
             "--pairs",
-            "64",
+            "256",
             "--workers",
             "2",
             "--envs-per-worker",
@@ -183,7 +185,7 @@ fn a_killed_learner_takes_its_workers_down_and_leaves_no_files() {
     if out.exists() {
         let partial = report(&out);
         assert_eq!(partial["complete"], false);
-        assert!(episodes(&partial).len() < 64);
+        assert!(episodes(&partial).len() < 256);
     }
     forget_domain(&d);
 }
