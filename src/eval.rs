@@ -379,9 +379,10 @@ impl RunRecord {
         })
     }
 
-    /// The report of the earlier episodes and `new` ones, with the earlier report's worker
-    /// restarts and lost hosts (the caller adds this run's).
-    pub fn report(&self, new: Vec<EpisodeResult>, complete: bool) -> Report {
+    /// The report of the earlier episodes and `new` ones; its worker restarts and lost hosts
+    /// are the earlier report's plus this run's so far (`restarts`, `hosts_lost`), in the
+    /// partial reports as in the final one.
+    pub fn report(&self, new: Vec<EpisodeResult>, complete: bool, restarts: usize, hosts_lost: usize) -> Report {
         let mut episodes = self.earlier.clone();
         episodes.extend(new);
         episodes.sort_by_key(|e| e.task_id);
@@ -389,8 +390,8 @@ impl RunRecord {
         let mut report = Report::new(&self.spec, &self.policy, &self.tasks_name, self.seed, episodes, wall);
         report.complete = complete;
         report.execution = self.execution.clone();
-        report.worker_restarts = self.earlier_restarts;
-        report.hosts_lost = self.earlier_hosts_lost;
+        report.worker_restarts = self.earlier_restarts + restarts;
+        report.hosts_lost = self.earlier_hosts_lost + hosts_lost;
         report
     }
 }
@@ -473,12 +474,12 @@ pub fn evaluate_tasks<P: Controller>(
     // reports.
     let finished: Arc<Mutex<Vec<EpisodeResult>>> = Arc::default();
     let writer = PartialWriter::start(partial);
-    let tick = |_: &runtime::RunProgress| {
+    let tick = |progress: &runtime::RunProgress| {
         let n = finished.lock().unwrap().len();
         writer.offer(n, record.total, || {
             let mut new = finished.lock().unwrap().clone();
             finish(&mut new);
-            record.report(new, false)
+            record.report(new, false, progress.restarts, 0)
         });
     };
     let make = |spec: &EnvSpec, slots: usize| {
@@ -490,9 +491,7 @@ pub fn evaluate_tasks<P: Controller>(
     let run = run?;
     let mut results = run.results;
     finish(&mut results);
-    let mut report = record.report(results, run.complete);
-    report.worker_restarts += run.worker_restarts;
-    Ok(report)
+    Ok(record.report(results, run.complete, run.worker_restarts, 0))
 }
 
 /// A controller that also hands the result of each episode it is told has finished to
@@ -796,12 +795,12 @@ mod tests {
     fn a_resumed_report_counts_the_earlier_runs_restarts_and_lost_hosts() {
         let spec = Arc::new(EnvSpec::parse("pointmaze-umaze", None, None).unwrap());
         let first = RunRecord::start(spec.clone(), TaskSet::Random { count: 2 }, 7, "expert", String::new(), None);
-        let mut earlier = first.unwrap().report(Vec::new(), true);
-        (earlier.worker_restarts, earlier.hosts_lost) = (3, 1);
+        let earlier = first.unwrap().report(Vec::new(), true, 3, 1);
+        assert_eq!((earlier.worker_restarts, earlier.hosts_lost), (3, 1));
         let set = TaskSet::Random { count: 4 };
         let again = RunRecord::start(spec, set, 7, "expert", String::new(), Some(earlier)).unwrap();
-        let r = again.report(Vec::new(), false);
-        assert_eq!((r.worker_restarts, r.hosts_lost, again.tasks.len()), (3, 1, 4));
+        let r = again.report(Vec::new(), false, 2, 1);
+        assert_eq!((r.worker_restarts, r.hosts_lost, again.tasks.len()), (5, 2, 4));
     }
 
     fn episode(

@@ -282,7 +282,7 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
         if links.iter().all(|l| !l.alive) {
             writer.finish();
             if let Some(path) = &partial {
-                record.report(results.clone(), false).save(path)?;
+                record.report(results.clone(), false, worker_restarts, lost).save(path)?;
             }
             bail!(
                 "every host was lost ({}); {} of {} tasks are done{}",
@@ -348,7 +348,9 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
                         ),
                     );
                 }
-                writer.offer(results.len(), record.tasks.len(), || record.report(results.clone(), false));
+                writer.offer(results.len(), record.tasks.len(), || {
+                    record.report(results.clone(), false, worker_restarts, lost)
+                });
             }
         }
     }
@@ -368,10 +370,7 @@ pub fn evaluate(request: HostsRequest) -> Result<Report> {
             q(&mut host_times, 0.5)
         );
     }
-    let mut report = record.report(results, complete);
-    report.worker_restarts += worker_restarts;
-    report.hosts_lost += lost;
-    Ok(report)
+    Ok(record.report(results, complete, worker_restarts, lost))
 }
 
 /// A run id unique to this coordinator run.
